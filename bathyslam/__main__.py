@@ -1,0 +1,5 @@
+"""`python -m bathyslam` entry point."""
+
+from bathyslam.cli import main
+
+main()

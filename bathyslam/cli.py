@@ -1,0 +1,179 @@
+"""Command line: `python -m bathyslam {run,simulate,info,dump-config}`.
+
+The CLI only parses arguments and prints; the work lives in the stage modules. Any
+`BathyslamError` (bad config, bad survey file) becomes one line on stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+import sys
+from datetime import datetime
+from pathlib import Path
+from typing import List, Optional
+
+import click
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from bathyslam import __version__
+from bathyslam.errors import BathyslamError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="Offline SLAM for multibeam sonar surveys with PCSS loop detection.")
+console = Console()
+err_console = Console(stderr=True)
+
+SetOption = typer.Option(None, "--set", help="override a config value: section.key=value",
+                         rich_help_panel="Overrides")
+
+
+def _version(value: bool) -> None:
+    if value:
+        console.print(f"bathyslam {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                       help="print the version and exit")) -> None:
+    """bathyslam command line."""
+
+
+def _load(config: Path, overrides: Optional[List[str]]):
+    from bathyslam.config import load_config
+
+    return load_config(config, overrides or [])
+
+
+@app.command()
+def simulate(config: Path = typer.Argument(..., help="config with a `simulation` section"),
+             output: Path = typer.Option(..., "-o", "--output", help="folder to write into"),
+             overrides: Optional[List[str]] = SetOption) -> None:
+    """Simulate a survey with ground truth and write it in bathyslam's own format."""
+    from bathyslam.io.native import write_survey
+    from bathyslam.sim.simulate import simulate as run_simulation
+
+    cfg = _load(config, overrides)
+    if cfg.simulation is None:
+        raise BathyslamError(f"{config}: no `simulation` section to simulate from")
+    with console.status("simulating survey (terrain, trajectory, MBES, sensors)..."):
+        result = run_simulation(cfg.simulation, cfg.seed, name=cfg.name)
+    path = write_survey(result.survey, output)
+    console.print(f"wrote {path} ({result.survey.n_pings} pings, "
+                  f"{result.survey.n_soundings} soundings)")
+
+
+def _summary_table(summary: dict) -> Table:
+    table = Table(title=f"survey {summary['name']}", show_header=False)
+    table.add_column("what", style="bold")
+    table.add_column("value")
+
+    def add(key: str, value: str) -> None:
+        table.add_row(key, value)
+
+    add("source", str(summary["source"]))
+    add("pings", f"{summary['pings']:,} ({summary['empty_pings']:,} with no soundings)")
+    add("soundings", f"{summary['soundings']:,} (median {summary['beams_per_ping_median']:.0f}"
+        " per ping)")
+    add("duration", f"{summary['duration_s']:.1f} s at {summary['ping_rate_hz']:.2f} Hz"
+        f" (first ping t = {summary['start_time_s']:.3f} s)")
+    if "track_length_m" in summary:
+        add("track length", f"{summary['track_length_m'] / 1000:.2f} km ({summary['poses_from']})")
+    if "extent_m" in summary:
+        x, y = summary["extent_m"]["x"], summary["extent_m"]["y"]
+        add("extent", f"x {x[0]:.1f} .. {x[1]:.1f} m, y {y[0]:.1f} .. {y[1]:.1f} m "
+            f"({x[1] - x[0]:.0f} x {y[1] - y[0]:.0f} m)")
+        d = summary["depth_range_m"]
+        add("depth range", f"{d[0]:.2f} .. {d[1]:.2f} m")
+    sensors = summary["sensors"]
+    parts = []
+    for name, s in sensors.items():
+        text = f"{name} ({s['samples']:,} @ {s['rate_hz']:.1f} Hz"
+        if "bottom_lock_fraction" in s:
+            text += f", bottom lock {100 * s['bottom_lock_fraction']:.1f} %"
+        parts.append(text + ")")
+    add("sensors", ", ".join(parts) if parts else "none")
+    add("navigation", "provided poses" if summary["provided_navigation"] else "none provided")
+    add("ground truth", "yes" if summary["ground_truth"] else "no")
+    for key in ("dropped", "mbes_stats"):
+        if key in summary:
+            add(key.replace("_", " "), ", ".join(f"{k}: {v:,}" for k, v in summary[key].items()))
+    return table
+
+
+@app.command()
+def info(path: Path = typer.Argument(..., help="survey file/folder, or a config (.yaml)"),
+         overrides: Optional[List[str]] = SetOption,
+         as_json: bool = typer.Option(False, "--json", help="print the summary as JSON")) -> None:
+    """Print a summary of a survey: size, duration, track, extent, depths, sensors, truth."""
+    import json
+
+    from bathyslam.io import open_path, open_survey
+    from bathyslam.summary import survey_summary
+
+    if path.suffix in (".yaml", ".yml"):
+        cfg = _load(path, overrides)
+        with console.status("opening survey..."):
+            survey = open_survey(cfg)
+    else:
+        survey = open_path(path)
+    summary = survey_summary(survey)
+    if as_json:
+        console.print_json(json.dumps(summary))
+    else:
+        console.print(_summary_table(summary))
+
+
+@app.command()
+def run(config: Path = typer.Argument(..., help="run config (YAML)"),
+        output: Optional[Path] = typer.Option(None, "-o", "--output",
+                                              help="run folder [default: runs/<config>-<time>]"),
+        overrides: Optional[List[str]] = SetOption,
+        no_viz: bool = typer.Option(False, "--no-viz", help="skip the rerun recording")) -> None:
+    """Run the SLAM pipeline on a survey and write every output into a run folder."""
+    from bathyslam.pipeline import run as run_pipeline
+
+    cfg = _load(config, overrides)
+    run_dir = output or cfg.output.root / f"{cfg.name}-{datetime.now():%Y%m%d-%H%M%S}"
+    with console.status(f"running {cfg.name} into {run_dir} ..."):
+        report = run_pipeline(cfg, Path(run_dir), visualise=not no_viz)
+    table = Table(title=f"bathyslam run {cfg.name}")
+    table.add_column("stage")
+    table.add_column("status")
+    table.add_column("time (s)", justify="right")
+    for name, entry in report["stages"].items():
+        table.add_row(name, entry["status"], f"{entry.get('seconds', 0):.2f}")
+    for name in report["not_yet_available"]:
+        table.add_row(name, "[yellow]not yet available in this version[/]", "-")
+    console.print(table)
+    console.print(_summary_table(report["survey"]))
+    console.print(f"outputs in {run_dir}")
+
+
+@app.command("dump-config")
+def dump_config_cmd(config: Path = typer.Argument(..., help="config to resolve"),
+                    overrides: Optional[List[str]] = SetOption) -> None:
+    """Print the effective config with every default and preset value filled in."""
+    from bathyslam.config import dump_config
+
+    console.print(dump_config(_load(config, overrides)), markup=False, highlight=False)
+
+
+def main() -> None:
+    """Entry point: run the app, turning input errors into one line and exit code 2."""
+    try:
+        code = app(standalone_mode=False)
+    except BathyslamError as err:
+        err_console.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)
+        sys.exit(2)
+    except click.ClickException as err:
+        err.show()
+        sys.exit(err.exit_code)
+    except click.exceptions.Abort:
+        err_console.print("aborted")
+        sys.exit(130)
+    except KeyboardInterrupt:
+        err_console.print("interrupted")
+        sys.exit(130)
+    sys.exit(code if isinstance(code, int) else 0)

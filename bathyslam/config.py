@@ -1,0 +1,283 @@
+"""Configuration: pydantic models, one per stage, loaded from YAML with `--set` overrides.
+
+Every model forbids unknown keys (a typo must fail, not be ignored). Errors come out as a
+single `ConfigError` line naming the file, the dotted key and the problem.
+"""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+from typing import Any, Literal, Sequence
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, model_validator
+
+from bathyslam.errors import ConfigError
+from bathyslam.sim.presets import SENSOR_QUALITY, SURVEY_PRESETS, deep_merge
+
+Range = tuple[float, float]
+
+
+class StrictModel(BaseModel):
+    """Base model: unknown keys are errors, assignments are validated."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class DatasetConfig(StrictModel):
+    """Where the survey comes from."""
+
+    format: Literal["synthetic", "bathyslam", "auvlib", "seaward", "table"] = Field(
+        "synthetic", description="reader to use; 'synthetic' simulates from `simulation`"
+    )
+    path: Path | None = Field(None, description="survey file or folder (not for synthetic)")
+
+
+class TerrainConfig(StrictModel):
+    """Seabed height field: fractal base plus explicit, place-dependent features."""
+
+    resolution_m: float = Field(gt=0, description="grid node spacing")
+    margin_m: float = Field(ge=0, description="terrain extends this far beyond the track")
+    base_depth_m: float = Field(lt=0, description="mean seabed height (negative, z up)")
+    depth_limits_m: Range = Field(description="seabed height is clipped to [min, max]")
+    regional_slope: float = Field(ge=0, description="gradient of the regional plane (m/m)")
+    fractal_std_m: float = Field(ge=0, description="std of the fractal (spectral) relief")
+    fractal_beta: float = Field(gt=1, description="power-spectrum exponent, P(k) ~ k^-beta")
+    fractal_max_wavelength_m: float = Field(gt=0, description="longest fractal wavelength")
+    fractal_contrast: float = Field(
+        ge=0, description="log-std of the regional modulation of the relief's amplitude")
+    ridges_per_km2: float = Field(ge=0, description="elongated ridges per km^2 (Poisson)")
+    ridge_height_m: Range
+    ridge_length_m: Range
+    ridge_width_m: Range
+    mounds_per_km2: float = Field(ge=0, description="rounded mounds per km^2 (Poisson)")
+    mound_height_m: Range
+    mound_radius_m: Range
+    pockmarks_per_km2: float = Field(ge=0, description="pockmarks/scours (depressions) per km^2 (Poisson)")
+    pockmark_depth_m: Range
+    pockmark_radius_m: Range
+    roughness_patches_per_km2: float = Field(ge=0, description="sediment patches of other roughness per km^2 (Poisson)")
+    patch_radius_m: Range
+    patch_roughness_m: Range = Field(description="std of the patch's fine relief")
+    boulder_fields_per_km2: float = Field(ge=0, description="boulder fields per km^2 (Poisson)")
+    boulders_per_field: int = Field(ge=0)
+    boulder_field_radius_m: Range
+    boulder_height_m: Range
+    boulder_radius_m: Range
+    ripple_fields_per_km2: float = Field(ge=0, description="ripple/sand-wave fields per km^2 (Poisson)")
+    ripple_field_radius_m: Range
+    ripple_wavelength_m: Range
+    ripple_height_m: Range
+
+
+class TrajectoryConfig(StrictModel):
+    """Lawnmower lines, cross lines at other headings and the turns between them."""
+
+    vehicle: Literal["auv", "surface"]
+    n_lines: int = Field(ge=1)
+    line_length_m: float = Field(gt=0)
+    line_spacing_m: float = Field(gt=0)
+    line_heading_deg: float = Field(description="heading of the first line, ENU (0 = east)")
+    cross_line_headings_deg: list[float] = Field(
+        description="cross lines through the area centre, relative to the lines' heading"
+    )
+    speed_mps: float = Field(gt=0)
+    speed_variation: float = Field(ge=0, lt=0.5, description="relative speed fluctuation")
+    turn_radius_m: float = Field(gt=0)
+    altitude_m: float = Field(gt=0, description="AUV height above the seabed")
+    altitude_smoothing_s: float = Field(gt=0, description="AUV depth follows terrain slowly")
+    roll_amplitude_deg: float = Field(ge=0)
+    roll_period_s: float = Field(gt=0)
+    pitch_amplitude_deg: float = Field(ge=0)
+    pitch_period_s: float = Field(gt=0)
+    heave_amplitude_m: float = Field(ge=0, description="surface vehicles only")
+    control_rate_hz: float = Field(10.0, gt=0, description="rate of the steering simulation")
+
+
+class MbesConfig(StrictModel):
+    """Across-track multibeam fan, ray-cast against the terrain from the true pose."""
+
+    swath_deg: float = Field(gt=0, lt=170)
+    n_beams: int = Field(ge=2, le=4096)
+    ping_rate_hz: float = Field(gt=0)
+    max_range_m: float = Field(gt=0)
+    range_noise_frac: float = Field(ge=0, description="range noise std as fraction of range")
+    dropout_prob: float = Field(ge=0, lt=1, description="probability a beam returns nothing")
+    outlier_prob: float = Field(ge=0, lt=1, description="probability of a spike (0 = off)")
+    refraction_bias_frac: float = Field(
+        ge=0, description="range bias at the outermost beam as a fraction of range (0 = off)"
+    )
+    attitude_latency_s: float = Field(ge=0, description="sonar attitude lag (0 = off)")
+
+
+class SensorsConfig(StrictModel):
+    """IMU, DVL and depth sensor; noise values default from the `quality` preset."""
+
+    quality: Literal["good", "poor"] = "poor"
+    imu_rate_hz: float = Field(gt=0)
+    dvl_rate_hz: float = Field(gt=0)
+    depth_rate_hz: float = Field(gt=0)
+    gyro_noise_dps: float = Field(ge=0, description="gyro white noise std per sample, deg/s")
+    gyro_bias_dps: float = Field(ge=0, description="std of the constant gyro bias, deg/s")
+    accel_noise_mps2: float = Field(ge=0)
+    accel_bias_mps2: float = Field(ge=0)
+    mag_field_ut: float = Field(gt=0, description="total magnetic field strength")
+    mag_dip_deg: float = Field(ge=-90, le=90, description="inclination, + = field points down")
+    mag_noise_ut: float = Field(ge=0)
+    mag_bias_ut: float = Field(ge=0, description="hard-iron bias magnitude (body frame)")
+    dvl_noise_mps: float = Field(ge=0)
+    dvl_scale_error: float = Field(ge=0, lt=0.2, description="std of the DVL scale factor error")
+    dvl_dropout_per_hour: float = Field(ge=0, description="bottom-lock losses per hour")
+    dvl_dropout_mean_s: float = Field(gt=0, description="mean duration of a bottom-lock loss")
+    depth_noise_m: float = Field(ge=0)
+    depth_bias_m: float = Field(ge=0, description="std of the constant depth sensor bias")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _apply_quality(cls, data: Any) -> Any:
+        if isinstance(data, dict):
+            quality = data.get("quality", "poor")
+            if quality in SENSOR_QUALITY:
+                return deep_merge(SENSOR_QUALITY[quality], data)
+        return data
+
+
+class SimulationConfig(StrictModel):
+    """The built-in survey simulator; `preset` fills every value not given explicitly."""
+
+    preset: Literal["deep", "shallow"] = "deep"
+    scale: float = Field(1.0, gt=0, description="area factor; ~17 gives Antarctica size")
+    terrain: TerrainConfig
+    trajectory: TrajectoryConfig
+    mbes: MbesConfig
+    sensors: SensorsConfig
+
+    @model_validator(mode="before")
+    @classmethod
+    def _apply_preset(cls, data: Any) -> Any:
+        if isinstance(data, dict):
+            preset = data.get("preset", "deep")
+            if preset in SURVEY_PRESETS:
+                return deep_merge(SURVEY_PRESETS[preset], data)
+        return data
+
+
+class SubmapConfig(StrictModel):
+    """Keyframes and their submaps (paper III-B)."""
+
+    keyframe_spacing_m: float = Field(gt=0, description="travel between keyframes")
+    half_window_pings: int = Field(250, ge=0, description="+-n pings accumulated (ref. 250)")
+    crop: Literal["square", "cylinder"] = "square"
+    crop_frame: Literal["world", "vehicle"] = "world"
+    crop_half_size_m: float = Field(gt=0, description="d: 100 m deep sea, 10 m rivers/lakes")
+    n_points: int = Field(8192, ge=16, description="points sampled per submap (ref. 8192)")
+
+
+class OutputConfig(StrictModel):
+    """Where `run` writes when no `-o` is given."""
+
+    root: Path = Path("runs")
+
+
+class BathySlamConfig(StrictModel):
+    """Root configuration of a bathyslam run."""
+
+    seed: int = Field(0, ge=0, description="seed of every random choice")
+    dataset: DatasetConfig = DatasetConfig()
+    simulation: SimulationConfig | None = None
+    submaps: SubmapConfig
+    output: OutputConfig = OutputConfig()
+
+    _source: Path | None = PrivateAttr(None)
+
+    @model_validator(mode="after")
+    def _check_dataset(self) -> BathySlamConfig:
+        if self.dataset.format == "synthetic" and self.simulation is None:
+            self.simulation = SimulationConfig()
+        return self
+
+    @property
+    def name(self) -> str:
+        """Short name of the config (its file stem), used for run folders."""
+        return self._source.stem if self._source else "bathyslam"
+
+
+def _parse_override(item: str) -> tuple[list[str], Any]:
+    if "=" not in item:
+        raise ConfigError(f"--set {item!r}: expected section.key=value")
+    key, raw = item.split("=", 1)
+    parts = [p for p in key.strip().split(".") if p]
+    if not parts:
+        raise ConfigError(f"--set {item!r}: empty key")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else None
+    except yaml.YAMLError:
+        value = raw
+    return parts, value
+
+
+def apply_overrides(data: dict, overrides: Sequence[str]) -> dict:
+    """Return a copy of `data` with each `a.b.c=value` (value parsed as YAML) set."""
+    data = copy.deepcopy(data)
+    for item in overrides:
+        parts, value = _parse_override(item)
+        node = data
+        for part in parts[:-1]:
+            child = node.get(part)
+            if child is None:
+                child = node[part] = {}
+            if not isinstance(child, dict):
+                raise ConfigError(f"--set {item!r}: {part} is not a section")
+            node = child
+        node[parts[-1]] = value
+    return data
+
+
+def _format_error(source: str, err: ValidationError) -> str:
+    first = err.errors()[0]
+    key = ".".join(str(p) for p in first["loc"]) or "(root)"
+    if first["type"] == "extra_forbidden":
+        problem = "unknown key"
+    elif first["type"] == "missing":
+        problem = "required key is missing"
+    else:
+        problem = f"{first['msg']} (got {first.get('input')!r})"
+    more = len(err.errors()) - 1
+    tail = f" (and {more} more problem{'s' if more > 1 else ''})" if more else ""
+    return f"{source}: {key}: {problem}{tail}"
+
+
+def config_from_dict(data: dict, source: str = "<config>") -> BathySlamConfig:
+    """Validate a plain dict into a config, raising a one-line ConfigError."""
+    try:
+        return BathySlamConfig.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(_format_error(source, err)) from None
+
+
+def load_config(path: str | Path, overrides: Sequence[str] = ()) -> BathySlamConfig:
+    """Load a YAML config, apply `section.key=value` overrides and validate it."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: config file not found") from None
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read config ({err.strerror})") from None
+    try:
+        data = yaml.safe_load(text) or {}
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark else ""
+        raise ConfigError(f"{path}: not valid YAML{where}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: top level must be a mapping of sections")
+    config = config_from_dict(apply_overrides(data, overrides), str(path))
+    config._source = path
+    return config
+
+
+def dump_config(config: BathySlamConfig) -> str:
+    """The effective config as YAML (what a run used, every default filled in)."""
+    return yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False)

@@ -1,0 +1,63 @@
+"""The orchestrator: survey -> DR -> keyframes -> loops -> graph -> map -> outputs.
+
+`run` is a list of named steps; each is timed into `report.json`. Stages this version does
+not provide yet are listed as such in the report and on the terminal.
+"""
+
+from __future__ import annotations
+
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, Iterator
+
+from bathyslam.config import BathySlamConfig, dump_config
+from bathyslam.io import open_survey
+from bathyslam.outputs import write_json, write_text
+from bathyslam.summary import survey_summary
+
+PLANNED_STAGES = ("survey", "navigation", "submaps", "detection", "verification", "graph",
+                  "mapping", "visualisation")
+
+
+class StageLog:
+    """Times each stage and records what it produced."""
+
+    def __init__(self) -> None:
+        self.stages: dict[str, dict[str, Any]] = {}
+
+    @contextmanager
+    def stage(self, name: str) -> Iterator[dict[str, Any]]:
+        entry: dict[str, Any] = {"status": "running"}
+        self.stages[name] = entry
+        start = time.perf_counter()
+        yield entry
+        entry["seconds"] = round(time.perf_counter() - start, 3)
+        entry["status"] = "done"
+
+    def unavailable(self) -> list[str]:
+        return [s for s in PLANNED_STAGES if s not in self.stages]
+
+
+def run(config: BathySlamConfig, run_dir: Path, visualise: bool = True) -> dict[str, Any]:
+    """Run every available stage on the configured survey, writing into `run_dir`."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_text(run_dir / "config.yaml", dump_config(config))
+    log = StageLog()
+
+    # survey: read or simulate
+    with log.stage("survey") as entry:
+        survey = open_survey(config)
+        summary = survey_summary(survey)
+        entry.update(pings=survey.n_pings, soundings=survey.n_soundings)
+
+    report = {
+        "config": config.name,
+        "run_dir": str(run_dir),
+        "survey": summary,
+        "stages": log.stages,
+        "not_yet_available": log.unavailable(),
+        "visualisation_requested": visualise,
+    }
+    write_json(run_dir / "report.json", report)
+    return report

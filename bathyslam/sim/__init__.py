@@ -1,0 +1,1 @@
+"""Built-in survey simulator with ground truth: terrain, trajectory, MBES and nav sensors."""

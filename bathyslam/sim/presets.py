@@ -1,0 +1,192 @@
+"""Simulator presets: values a config does not set come from here.
+
+`deep` is Antarctica-like (AUV at constant altitude over 150-300 m of water, rugged relief);
+`shallow` is a river or lake surveyed by a surface boat (3-15 m, gentle, few features).
+Sensor quality `good` is a navigation-grade AUV (~0.1 % of distance), `poor` a low-cost one
+(~1-2 %); the reasoning behind each number is in docs/simulator.md.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+
+def deep_merge(base: dict, override: dict) -> dict:
+    """Return `base` updated recursively with `override` (override wins; inputs untouched)."""
+    out = copy.deepcopy(base)
+    for key, value in override.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = deep_merge(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+SURVEY_PRESETS: dict[str, dict[str, Any]] = {
+    "deep": {
+        "terrain": {
+            "resolution_m": 1.0,
+            "margin_m": 250.0,
+            "base_depth_m": -225.0,
+            "depth_limits_m": (-300.0, -150.0),
+            "regional_slope": 0.02,
+            "fractal_std_m": 10.0,
+            "fractal_beta": 3.3,
+            "fractal_max_wavelength_m": 2500.0,
+            "fractal_contrast": 0.5,
+            "ridges_per_km2": 1.5,
+            "ridge_height_m": (8.0, 30.0),
+            "ridge_length_m": (300.0, 1200.0),
+            "ridge_width_m": (25.0, 100.0),
+            "mounds_per_km2": 4.0,
+            "mound_height_m": (3.0, 15.0),
+            "mound_radius_m": (15.0, 70.0),
+            "pockmarks_per_km2": 6.0,
+            "pockmark_depth_m": (1.0, 6.0),
+            "pockmark_radius_m": (5.0, 25.0),
+            "roughness_patches_per_km2": 4.0,
+            "patch_radius_m": (80.0, 300.0),
+            "patch_roughness_m": (0.3, 2.5),
+            "boulder_fields_per_km2": 2.5,
+            "boulders_per_field": 120,
+            "boulder_field_radius_m": (40.0, 120.0),
+            "boulder_height_m": (0.5, 2.5),
+            "boulder_radius_m": (1.5, 4.0),
+            "ripple_fields_per_km2": 2.5,
+            "ripple_field_radius_m": (80.0, 250.0),
+            "ripple_wavelength_m": (8.0, 30.0),
+            "ripple_height_m": (0.3, 1.5),
+        },
+        "trajectory": {
+            "vehicle": "auv",
+            "n_lines": 5,
+            "line_length_m": 1200.0,
+            "line_spacing_m": 150.0,
+            "line_heading_deg": 0.0,
+            "cross_line_headings_deg": [90.0, 45.0],
+            "speed_mps": 2.0,
+            "speed_variation": 0.05,
+            "turn_radius_m": 40.0,
+            "altitude_m": 60.0,
+            "altitude_smoothing_s": 60.0,
+            "roll_amplitude_deg": 1.5,
+            "roll_period_s": 12.0,
+            "pitch_amplitude_deg": 1.0,
+            "pitch_period_s": 20.0,
+            "heave_amplitude_m": 0.0,
+        },
+        "mbes": {
+            "swath_deg": 120.0,
+            "n_beams": 256,
+            "ping_rate_hz": 1.0,
+            "max_range_m": 400.0,
+            "range_noise_frac": 0.002,
+            "dropout_prob": 0.02,
+            "outlier_prob": 0.001,
+            "refraction_bias_frac": 0.002,
+            "attitude_latency_s": 0.01,
+        },
+        "sensors": {"imu_rate_hz": 50.0, "dvl_rate_hz": 5.0, "depth_rate_hz": 2.0},
+    },
+    "shallow": {
+        "terrain": {
+            "resolution_m": 0.2,
+            "margin_m": 40.0,
+            "base_depth_m": -9.0,
+            "depth_limits_m": (-15.0, -3.0),
+            "regional_slope": 0.01,
+            "fractal_std_m": 1.2,
+            "fractal_beta": 3.6,
+            "fractal_max_wavelength_m": 300.0,
+            "fractal_contrast": 0.5,
+            "ridges_per_km2": 16.0,
+            "ridge_height_m": (0.5, 1.5),
+            "ridge_length_m": (30.0, 100.0),
+            "ridge_width_m": (5.0, 15.0),
+            "mounds_per_km2": 50.0,
+            "mound_height_m": (0.3, 1.0),
+            "mound_radius_m": (3.0, 10.0),
+            "pockmarks_per_km2": 80.0,
+            "pockmark_depth_m": (0.3, 1.0),
+            "pockmark_radius_m": (1.5, 5.0),
+            "roughness_patches_per_km2": 160.0,
+            "patch_radius_m": (10.0, 40.0),
+            "patch_roughness_m": (0.02, 0.12),
+            "boulder_fields_per_km2": 50.0,
+            "boulders_per_field": 40,
+            "boulder_field_radius_m": (5.0, 12.0),
+            "boulder_height_m": (0.2, 0.8),
+            "boulder_radius_m": (0.3, 1.0),
+            "ripple_fields_per_km2": 130.0,
+            "ripple_field_radius_m": (15.0, 50.0),
+            "ripple_wavelength_m": (1.5, 8.0),
+            "ripple_height_m": (0.05, 0.4),
+        },
+        "trajectory": {
+            "vehicle": "surface",
+            "n_lines": 8,
+            "line_length_m": 150.0,
+            "line_spacing_m": 12.0,
+            "line_heading_deg": 0.0,
+            "cross_line_headings_deg": [90.0, 45.0],
+            "speed_mps": 1.5,
+            "speed_variation": 0.08,
+            "turn_radius_m": 5.0,
+            "altitude_m": 9.0,
+            "altitude_smoothing_s": 10.0,
+            "roll_amplitude_deg": 3.0,
+            "roll_period_s": 5.0,
+            "pitch_amplitude_deg": 1.5,
+            "pitch_period_s": 7.0,
+            "heave_amplitude_m": 0.1,
+        },
+        "mbes": {
+            "swath_deg": 120.0,
+            "n_beams": 128,
+            "ping_rate_hz": 5.0,
+            "max_range_m": 60.0,
+            "range_noise_frac": 0.002,
+            "dropout_prob": 0.02,
+            "outlier_prob": 0.001,
+            "refraction_bias_frac": 0.002,
+            "attitude_latency_s": 0.01,
+        },
+        "sensors": {"imu_rate_hz": 50.0, "dvl_rate_hz": 5.0, "depth_rate_hz": 2.0},
+    },
+}
+
+SENSOR_QUALITY: dict[str, dict[str, Any]] = {
+    "good": {
+        "gyro_noise_dps": 0.003,
+        "gyro_bias_dps": 0.0005,
+        "accel_noise_mps2": 0.005,
+        "accel_bias_mps2": 0.001,
+        "mag_field_ut": 50.0,
+        "mag_dip_deg": 60.0,
+        "mag_noise_ut": 0.05,
+        "mag_bias_ut": 0.02,
+        "dvl_noise_mps": 0.003,
+        "dvl_scale_error": 0.0005,
+        "dvl_dropout_per_hour": 1.0,
+        "dvl_dropout_mean_s": 10.0,
+        "depth_noise_m": 0.02,
+        "depth_bias_m": 0.01,
+    },
+    "poor": {
+        "gyro_noise_dps": 0.05,
+        "gyro_bias_dps": 0.02,
+        "accel_noise_mps2": 0.05,
+        "accel_bias_mps2": 0.02,
+        "mag_field_ut": 50.0,
+        "mag_dip_deg": 60.0,
+        "mag_noise_ut": 0.3,
+        "mag_bias_ut": 0.25,
+        "dvl_noise_mps": 0.01,
+        "dvl_scale_error": 0.005,
+        "dvl_dropout_per_hour": 6.0,
+        "dvl_dropout_mean_s": 40.0,
+        "depth_noise_m": 0.1,
+        "depth_bias_m": 0.05,
+    },
+}

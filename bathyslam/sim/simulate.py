@@ -1,0 +1,59 @@
+"""Assemble a synthetic survey: terrain -> true motion -> pings and sensors, all seeded."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from bathyslam.config import SimulationConfig
+from bathyslam.sim.mbes import simulate_pings
+from bathyslam.sim.sensors import simulate_depth, simulate_dvl, simulate_imu
+from bathyslam.sim.terrain import Terrain, make_terrain
+from bathyslam.sim.trajectory import Motion, route_bounds, simulate_motion
+from bathyslam.survey import Survey
+
+
+@dataclass(frozen=True)
+class SimulationResult:
+    """The survey plus what only a simulator knows (the seabed and the continuous motion)."""
+
+    survey: Survey
+    terrain: Terrain
+    motion: Motion
+
+
+def scaled(cfg: SimulationConfig) -> SimulationConfig:
+    """Apply `scale` (an area factor): more and longer lines, same density and speed."""
+    if cfg.scale == 1.0:
+        return cfg
+    k = math.sqrt(cfg.scale)
+    traj = cfg.trajectory.model_copy(update={
+        "n_lines": max(1, round(cfg.trajectory.n_lines * k)),
+        "line_length_m": cfg.trajectory.line_length_m * k,
+    })
+    return cfg.model_copy(update={"trajectory": traj})
+
+
+def simulate(cfg: SimulationConfig, seed: int, name: str = "synthetic") -> SimulationResult:
+    """Simulate a full survey with ground truth; the same (cfg, seed) gives the same arrays."""
+    cfg = scaled(cfg)
+    rng_terrain, rng_motion, rng_mbes, rng_imu, rng_dvl, rng_depth = (
+        np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(6))
+    terrain = make_terrain(cfg.terrain, route_bounds(cfg.trajectory), rng_terrain)
+    motion = simulate_motion(cfg.trajectory, terrain.height, rng_motion, cfg.sensors.imu_rate_hz)
+    ping_time_s = np.arange(int(motion.t_end_s * cfg.mbes.ping_rate_hz)) / cfg.mbes.ping_rate_hz
+    soundings, offsets, stats = simulate_pings(cfg.mbes, motion, terrain, ping_time_s, rng_mbes)
+    survey = Survey(
+        ping_time_s=ping_time_s,
+        soundings=soundings,
+        ping_offsets=offsets,
+        imu=simulate_imu(cfg.sensors, motion, rng_imu),
+        dvl=simulate_dvl(cfg.sensors, motion, rng_dvl),
+        depth=simulate_depth(cfg.sensors, motion, rng_depth),
+        true_poses=motion.poses(ping_time_s),
+        meta={"name": name, "source": "bathyslam simulator", "seed": seed,
+              "simulation": cfg.model_dump(mode="json"), "mbes_stats": stats},
+    )
+    return SimulationResult(survey=survey, terrain=terrain, motion=motion)

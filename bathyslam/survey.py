@@ -1,0 +1,127 @@
+"""The in-memory survey: pings with ragged soundings, navigation inputs, poses.
+
+Soundings of all pings live in one flat float64 (N, 3) array in the vehicle frame
+(x forward, y left, z up); ping k owns rows `ping_offsets[k]:ping_offsets[k+1]`.
+Poses are (P, 4, 4) `T_world_vehicle` arrays in ENU. Optional parts are None.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from bathyslam.errors import SurveyFormatError
+
+
+@dataclass(frozen=True)
+class ImuData:
+    """IMU samples: specific force (m/s^2, +g up at rest), angular rate (rad/s), field (uT)."""
+
+    t_s: np.ndarray  # (M,)
+    accel_mps2: np.ndarray  # (M, 3) body frame
+    gyro_rps: np.ndarray  # (M, 3) body frame
+    mag_ut: np.ndarray  # (M, 3) body frame
+
+
+@dataclass(frozen=True)
+class DvlData:
+    """DVL body-frame velocity; `valid` is False where bottom lock was lost."""
+
+    t_s: np.ndarray  # (K,)
+    velocity_mps: np.ndarray  # (K, 3) body frame, NaN where not valid
+    valid: np.ndarray  # (K,) bool
+
+
+@dataclass(frozen=True)
+class DepthData:
+    """Depth sensor readings as world z (m, negative below the surface)."""
+
+    t_s: np.ndarray  # (J,)
+    z_m: np.ndarray  # (J,)
+
+
+@dataclass(frozen=True)
+class Survey:
+    """One survey: what every reader returns and every stage consumes."""
+
+    ping_time_s: np.ndarray  # (P,) float64, strictly increasing
+    soundings: np.ndarray  # (N, 3) float64, vehicle frame
+    ping_offsets: np.ndarray  # (P + 1,) int64, offsets into soundings
+    imu: ImuData | None = None
+    dvl: DvlData | None = None
+    depth: DepthData | None = None
+    provided_poses: np.ndarray | None = None  # (P, 4, 4) navigation carried by the file
+    true_poses: np.ndarray | None = None  # (P, 4, 4) ground truth, when known
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+    @property
+    def n_pings(self) -> int:
+        return int(self.ping_time_s.shape[0])
+
+    @property
+    def n_soundings(self) -> int:
+        return int(self.soundings.shape[0])
+
+    def ping_soundings(self, k: int) -> np.ndarray:
+        """Vehicle-frame soundings of ping k, a view (M, 3)."""
+        return self.soundings[self.ping_offsets[k] : self.ping_offsets[k + 1]]
+
+    def beams_per_ping(self) -> np.ndarray:
+        """Number of soundings in each ping, (P,)."""
+        return np.diff(self.ping_offsets)
+
+    def ping_index(self) -> np.ndarray:
+        """Ping index of every sounding, (N,)."""
+        return np.repeat(np.arange(self.n_pings), self.beams_per_ping())
+
+    def world_soundings(self, poses: np.ndarray, chunk_pings: int = 4096) -> np.ndarray:
+        """Soundings georeferenced with per-ping poses (P, 4, 4) -> world (N, 3).
+
+        Works in blocks of pings so memory stays near the size of the output.
+        """
+        out = np.empty_like(self.soundings)
+        counts = self.beams_per_ping()
+        for start in range(0, self.n_pings, chunk_pings):
+            stop = min(start + chunk_pings, self.n_pings)
+            a, b = self.ping_offsets[start], self.ping_offsets[stop]
+            idx = np.repeat(np.arange(stop - start), counts[start:stop])
+            block = poses[start:stop]
+            out[a:b] = np.einsum("nij,nj->ni", block[idx, :3, :3], self.soundings[a:b])
+            out[a:b] += block[idx, :3, 3]
+        return out
+
+
+def _fail(name: str, problem: str) -> None:
+    raise SurveyFormatError(f"survey {name}: {problem}")
+
+
+def validate(s: Survey) -> None:
+    """Check shapes, offsets and finiteness; raise SurveyFormatError on the first problem."""
+    name = s.meta.get("name", "<survey>")
+    p = s.ping_time_s.shape[0] if s.ping_time_s.ndim == 1 else -1
+    if p < 0:
+        _fail(name, "ping_time_s must be 1-D")
+    if s.soundings.ndim != 2 or s.soundings.shape[1] != 3:
+        _fail(name, f"soundings must be (N, 3), got {s.soundings.shape}")
+    off = s.ping_offsets
+    if off.shape != (p + 1,):
+        _fail(name, f"ping_offsets must have {p + 1} entries, got {off.shape}")
+    if off[0] != 0 or off[-1] != s.soundings.shape[0] or np.any(np.diff(off) < 0):
+        _fail(name, "ping_offsets must rise from 0 to the number of soundings")
+    if not np.all(np.isfinite(s.ping_time_s)) or np.any(np.diff(s.ping_time_s) <= 0):
+        _fail(name, "ping times must be finite and strictly increasing")
+    if not np.all(np.isfinite(s.soundings)):
+        _fail(name, "soundings contain NaN or inf")
+    for label in ("provided_poses", "true_poses"):
+        poses = getattr(s, label)
+        if poses is None:
+            continue
+        if poses.shape != (p, 4, 4):
+            _fail(name, f"{label} must be ({p}, 4, 4), got {poses.shape}")
+        if not np.all(np.isfinite(poses)):
+            _fail(name, f"{label} contain NaN or inf")

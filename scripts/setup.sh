@@ -1,0 +1,25 @@
+#!/usr/bin/env bash
+# Set up .venv on a fresh machine: create it, install bathyslam with its test deps, and make
+# sure open3d can load its system libraries (installing them with apt-get when we are root).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PYTHON=${PYTHON:-python3}
+[ -x .venv/bin/python ] || "$PYTHON" -m venv .venv
+stamp=.venv/.bathyslam-installed
+if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
+  .venv/bin/python -m pip install --quiet --disable-pip-version-check --upgrade pip
+  .venv/bin/python -m pip install --quiet --disable-pip-version-check -e '.[test]'
+  touch "$stamp"
+fi
+if ! .venv/bin/python -c "import open3d" >/dev/null 2>&1; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    echo "open3d cannot load its system libraries; installing them with apt-get"
+    apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+      libusb-1.0-0 libgl1 libegl1 libx11-6 >/dev/null
+  else
+    echo "error: open3d needs libusb-1.0-0 libgl1 libegl1 libx11-6; install them (as root)" >&2
+    exit 1
+  fi
+  .venv/bin/python -c "import open3d"
+fi

@@ -1,0 +1,87 @@
+"""The command line end to end: simulate, info, run, dump-config, errors as one line."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import yaml
+
+from conftest import TINY
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def bathyslam(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "bathyslam", *args], capture_output=True,
+                          text=True, cwd=cwd)
+
+
+def tiny_yaml(tmp_path: Path, preset: str = "shallow") -> Path:
+    cfg = yaml.safe_load((ROOT / "configs/synthetic_shallow.yaml").read_text())
+    cfg["simulation"].update(TINY[preset])
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+def test_help_and_version():
+    out = bathyslam("--help")
+    assert out.returncode == 0
+    for command in ("run", "simulate", "info", "dump-config"):
+        assert command in out.stdout
+    assert bathyslam("--version").stdout.startswith("bathyslam ")
+
+
+def test_simulate_then_info(tmp_path):
+    cfg = tiny_yaml(tmp_path)
+    out = bathyslam("simulate", str(cfg), "-o", str(tmp_path / "sim"))
+    assert out.returncode == 0, out.stderr
+    assert (tmp_path / "sim" / "survey.npz").exists()
+    info = bathyslam("info", str(tmp_path / "sim"), "--json")
+    assert info.returncode == 0, info.stderr
+    summary = json.loads(info.stdout)
+    assert summary["pings"] > 100 and summary["soundings"] > 10_000
+    assert summary["ground_truth"] is True
+    assert set(summary["sensors"]) == {"imu", "dvl", "depth"}
+    assert 2 <= summary["depth_range_m"][0] < summary["depth_range_m"][1] <= 20  # spikes included
+    table = bathyslam("info", str(tmp_path / "sim"))
+    for word in ("pings", "soundings", "duration", "track length", "extent", "depth range",
+                 "sensors", "ground truth"):
+        assert word in table.stdout
+
+
+def test_run_writes_report_and_names_missing_stages(tmp_path):
+    cfg = tiny_yaml(tmp_path)
+    out = bathyslam("run", str(cfg), "-o", str(tmp_path / "run"), "--no-viz")
+    assert out.returncode == 0, out.stderr
+    report = json.loads((tmp_path / "run" / "report.json").read_text())
+    assert report["stages"]["survey"]["status"] == "done"
+    assert "not yet available" in out.stdout
+    assert (tmp_path / "run" / "config.yaml").exists()
+
+
+def test_run_without_output_uses_runs_folder(tmp_path):
+    cfg = tiny_yaml(tmp_path)
+    out = bathyslam("run", str(cfg), "--no-viz", "--set", f"output.root={tmp_path / 'runs'}")
+    assert out.returncode == 0, out.stderr
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    assert run_dir.name.startswith("tiny-")
+
+
+def test_bad_input_is_one_line_and_exit_2(tmp_path):
+    for args in (["info", str(tmp_path / "missing.npz")],
+                 ["run", str(tmp_path / "missing.yaml")],
+                 ["run", str(ROOT / "configs/antarctica.yaml")],
+                 ["simulate", str(ROOT / "configs/synthetic.yaml"), "-o", str(tmp_path),
+                  "--set", "simulation.mbes.swath_deg=200"]):
+        out = bathyslam(*args)
+        assert out.returncode == 2, args
+        assert len(out.stderr.strip().splitlines()) == 1, out.stderr
+        assert "Traceback" not in out.stderr
+    corrupt = tmp_path / "corrupt.npz"
+    corrupt.write_bytes(b"PK\x03\x04 not really a zip")
+    out = bathyslam("info", str(corrupt))
+    assert out.returncode == 2 and "corrupt.npz" in out.stderr

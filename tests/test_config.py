@@ -1,0 +1,100 @@
+"""Config loading: shipped configs validate; bad keys, types and values fail in one line."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from bathyslam.config import apply_overrides, dump_config, load_config
+from bathyslam.errors import ConfigError
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIGS = sorted((ROOT / "configs").glob("*.yaml"))
+
+
+def test_every_shipped_config_loads():
+    names = {p.stem for p in CONFIGS}
+    assert {"synthetic", "synthetic_shallow", "antarctica"} <= names
+    assert len([n for n in names if n.startswith("seaward_")]) == 4
+    for path in CONFIGS:
+        cfg = load_config(path)
+        d = cfg.submaps.crop_half_size_m
+        assert d == (10.0 if "shallow" in path.stem or "seaward" in path.stem else 100.0)
+
+
+def test_presets_fill_values_and_explicit_values_win():
+    cfg = load_config(ROOT / "configs/synthetic.yaml", ["simulation.mbes.n_beams=64"])
+    assert cfg.simulation.mbes.n_beams == 64
+    assert cfg.simulation.mbes.swath_deg == 120.0
+    assert cfg.simulation.trajectory.vehicle == "auv"
+    shallow = load_config(ROOT / "configs/synthetic_shallow.yaml")
+    assert shallow.simulation.trajectory.vehicle == "surface"
+    assert shallow.simulation.mbes.n_beams == 128
+
+
+def test_sensor_quality_presets_differ():
+    good = load_config(ROOT / "configs/synthetic.yaml", ["simulation.sensors.quality=good"])
+    poor = load_config(ROOT / "configs/synthetic.yaml", ["simulation.sensors.quality=poor"])
+    assert good.simulation.sensors.dvl_scale_error < poor.simulation.sensors.dvl_scale_error
+    assert good.simulation.sensors.mag_bias_ut < poor.simulation.sensors.mag_bias_ut
+
+
+def test_dumped_config_reloads_identically(tmp_path):
+    cfg = load_config(ROOT / "configs/synthetic_shallow.yaml")
+    path = tmp_path / "dumped.yaml"
+    path.write_text(dump_config(cfg))
+    assert load_config(path).model_dump() == cfg.model_dump()
+
+
+@pytest.mark.parametrize("override, fragment", [
+    ("simulation.mbes.n_beamz=3", "simulation.mbes.n_beamz: unknown key"),
+    ("simulation.mbes.n_beams=many", "simulation.mbes.n_beams: Input should be a valid integer"),
+    ("simulation.mbes.n_beams=-3", "simulation.mbes.n_beams: Input should be greater than"),
+    ("simulation.preset=abyss", "simulation.preset"),
+    ("dataset.format=xtf", "dataset.format"),
+    ("submaps.crop_half_size_m=0", "submaps.crop_half_size_m"),
+    ("nosection.key=1", "nosection: unknown key"),
+])
+def test_bad_values_name_file_and_key(override, fragment):
+    with pytest.raises(ConfigError) as err:
+        load_config(ROOT / "configs/synthetic.yaml", [override])
+    msg = str(err.value)
+    assert msg.startswith(str(ROOT / "configs/synthetic.yaml"))
+    assert fragment in msg
+    assert "\n" not in msg
+
+
+def test_missing_and_unparsable_files(tmp_path):
+    with pytest.raises(ConfigError, match="config file not found"):
+        load_config(tmp_path / "none.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("seed: [1, 2\n")
+    with pytest.raises(ConfigError, match="not valid YAML at line"):
+        load_config(bad)
+    scalar = tmp_path / "scalar.yaml"
+    scalar.write_text("42\n")
+    with pytest.raises(ConfigError, match="mapping"):
+        load_config(scalar)
+
+
+def test_override_parsing():
+    data = apply_overrides({"a": {"b": 1}}, ["a.b=2.5", "a.c=[1, 2]", "d.e=text"])
+    assert data == {"a": {"b": 2.5, "c": [1, 2]}, "d": {"e": "text"}}
+    with pytest.raises(ConfigError, match="expected section.key=value"):
+        apply_overrides({}, ["novalue"])
+    with pytest.raises(ConfigError, match="is not a section"):
+        apply_overrides({"a": 1}, ["a.b=2"])
+
+
+def test_cli_reports_config_errors_in_one_line_with_exit_2():
+    proc = subprocess.run(
+        [sys.executable, "-m", "bathyslam", "run", str(ROOT / "configs/synthetic.yaml"),
+         "--set", "simulation.trajectory.speed_mps=fast"],
+        capture_output=True, text=True, cwd=ROOT)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "simulation.trajectory.speed_mps" in lines[0]
+    assert "Traceback" not in proc.stderr

@@ -1,0 +1,155 @@
+"""The simulator: deterministic, exact ray casting, consistent sensors, varied seabed."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from bathyslam.geometry import matrix_to_euler, track_length, wrap_angle
+from bathyslam.io.native import write_survey
+from bathyslam.sim.simulate import simulate
+from bathyslam.sim.trajectory import GRAVITY_MPS2
+from conftest import tiny_config
+
+NOISE_FREE = {"gyro_noise_dps": 0.0, "gyro_bias_dps": 0.0, "accel_noise_mps2": 0.0,
+              "accel_bias_mps2": 0.0, "mag_noise_ut": 0.0, "mag_bias_ut": 0.0,
+              "dvl_noise_mps": 0.0, "dvl_scale_error": 0.0, "dvl_dropout_per_hour": 0.0,
+              "depth_noise_m": 0.0, "depth_bias_m": 0.0}
+
+
+def test_same_seed_same_bytes_other_seed_other_survey(tmp_path):
+    cfg = tiny_config("shallow")
+    a = write_survey(simulate(cfg.simulation, 5).survey, tmp_path / "a")
+    b = write_survey(simulate(cfg.simulation, 5).survey, tmp_path / "b")
+    c = write_survey(simulate(cfg.simulation, 6).survey, tmp_path / "c")
+    assert a.read_bytes() == b.read_bytes()
+    assert a.read_bytes() != c.read_bytes()
+
+
+@pytest.mark.parametrize("preset", ["deep", "shallow"])
+def test_noise_free_soundings_lie_on_the_terrain(tiny_clean, preset):
+    result = tiny_clean[preset]
+    s = result.survey
+    world = s.world_soundings(s.true_poses)
+    err = world[:, 2] - result.terrain.height(world[:, 0], world[:, 1])
+    assert s.n_soundings > 1000
+    assert np.abs(err).max() < 1e-3
+    # every beam of every ping returned, fan across track in the vehicle frame
+    assert s.n_soundings == s.n_pings * result.survey.meta["simulation"]["mbes"]["n_beams"]
+    assert np.all(s.soundings[:, 2] < 0)
+    assert np.abs(s.soundings[:, 0]).max() < 1e-9
+
+
+def test_artefacts_move_soundings_off_the_terrain(tiny_deep):
+    s = tiny_deep.survey
+    world = s.world_soundings(s.true_poses)
+    err = world[:, 2] - tiny_deep.terrain.height(world[:, 0], world[:, 1])
+    assert np.abs(err).max() > 1.0  # spikes
+    stats = s.meta["mbes_stats"]
+    assert stats["dropouts"] > 0 and stats["outliers"] > 0
+
+
+@pytest.fixture(scope="module")
+def noise_free():
+    cfg = tiny_config("deep", sensors=NOISE_FREE)
+    return simulate(cfg.simulation, cfg.seed)
+
+
+def test_gyro_integrates_to_true_attitude(noise_free):
+    imu, motion = noise_free.survey.imu, noise_free.motion
+    R = Rotation.from_matrix(motion.rotation(imu.t_s[:1]))
+    dt = np.diff(imu.t_s)
+    w_mid = 0.5 * (imu.gyro_rps[1:] + imu.gyro_rps[:-1])
+    steps = Rotation.from_rotvec(w_mid * dt[:, None])
+    # compose sequentially in blocks of 1 for exactness (cheap: tiny survey)
+    Rs = [R]
+    for k in range(len(steps)):
+        Rs.append(Rs[-1] * steps[k])
+    est = Rotation.concatenate(Rs).as_matrix()
+    truth = motion.rotation(imu.t_s)
+    err = np.degrees(np.linalg.norm(
+        Rotation.from_matrix(np.swapaxes(truth, 1, 2) @ est).as_rotvec(), axis=1))
+    assert err.max() < 0.05
+
+
+def test_accelerometer_and_dvl_integrate_to_true_motion(noise_free):
+    s, motion = noise_free.survey, noise_free.motion
+    imu = s.imu
+    # accelerometer: world acceleration = R f + g, integrates to the true velocity
+    a_world = np.einsum("nij,nj->ni", motion.rotation(imu.t_s), imu.accel_mps2)
+    a_world[:, 2] -= GRAVITY_MPS2
+    dt = np.diff(imu.t_s)[:, None]
+    v = motion.velocity(imu.t_s[:1]) + np.vstack(
+        [np.zeros(3), np.cumsum(0.5 * (a_world[1:] + a_world[:-1]) * dt, axis=0)])
+    assert np.abs(v - motion.velocity(imu.t_s)).max() < 0.01
+    # DVL: body velocity rotated by the true attitude integrates to the true track
+    dvl = s.dvl
+    assert dvl.valid.all()
+    v_world = np.einsum("nij,nj->ni", motion.rotation(dvl.t_s), dvl.velocity_mps)
+    dt = np.diff(dvl.t_s)[:, None]
+    p = motion.position(dvl.t_s[:1]) + np.vstack(
+        [np.zeros(3), np.cumsum(0.5 * (v_world[1:] + v_world[:-1]) * dt, axis=0)])
+    truth = motion.position(dvl.t_s)
+    length = track_length(truth)
+    assert np.linalg.norm(p - truth, axis=1).max() < 1e-3 * length
+    # depth sensor and magnetometer
+    assert np.allclose(s.depth.z_m, motion.z(s.depth.t_s))
+    assert np.allclose(np.linalg.norm(imu.mag_ut, axis=1), 50.0)
+
+
+def test_true_poses_match_the_motion(noise_free):
+    s, motion = noise_free.survey, noise_free.motion
+    assert np.allclose(s.true_poses, motion.poses(s.ping_time_s))
+    R = s.true_poses[:, :3, :3]
+    assert np.allclose(R @ np.swapaxes(R, 1, 2), np.eye(3), atol=1e-12)
+
+
+def test_trajectory_has_lines_cross_lines_and_turns():
+    cfg = tiny_config("deep", trajectory={"cross_line_headings_deg": [90.0, 45.0]})
+    result = simulate(cfg.simulation, 1)
+    _, _, yaw = matrix_to_euler(result.survey.true_poses[:, :3, :3])
+    rate = np.abs(np.gradient(np.unwrap(yaw), result.survey.ping_time_s))
+    straight = yaw[rate < 1e-3]
+    course = np.degrees(wrap_angle(2 * straight)) / 2  # direction-free, in (-90, 90]
+    for heading in (0.0, 90.0, 45.0):
+        near = np.abs(wrap_angle(np.radians(2 * (course - heading)))) < np.radians(4)
+        assert near.mean() > 0.05, heading
+    assert (rate > 0.01).mean() > 0.05  # turns between the lines
+    speed = np.linalg.norm(np.diff(result.survey.true_poses[:, :3, 3], axis=0), axis=1)
+    assert speed.std() > 0.01  # speed varies
+
+
+@pytest.mark.parametrize("preset", ["deep", "shallow"])
+def test_seabed_differs_from_place_to_place(preset):
+    cfg = tiny_config(preset)
+    terrain = simulate(cfg.simulation, 2).terrain
+    h = terrain.heights
+    win = int((100.0 if preset == "deep" else 10.0) / terrain.resolution_m)
+    rough = []
+    for i in range(0, h.shape[0] - win, win):
+        for j in range(0, h.shape[1] - win, win):
+            patch = h[i:i + win, j:j + win]
+            yy, xx = np.mgrid[:win, :win]
+            A = np.c_[xx.ravel(), yy.ravel(), np.ones(win * win)]
+            resid = patch.ravel() - A @ np.linalg.lstsq(A, patch.ravel(), rcond=None)[0]
+            rough.append(resid.std())
+    rough = np.array(rough)
+    assert len(rough) >= 12
+    assert np.percentile(rough, 90) > 2.0 * np.percentile(rough, 10)
+
+
+def test_depth_ranges_match_the_presets(tiny_clean):
+    deep = tiny_clean["deep"].terrain.heights
+    shallow = tiny_clean["shallow"].terrain.heights
+    assert -300 <= deep.min() and deep.max() <= -150
+    assert -15 <= shallow.min() and shallow.max() <= -3
+
+
+def test_auv_keeps_altitude_and_boat_stays_at_surface(tiny_clean):
+    deep = tiny_clean["deep"]
+    p = deep.survey.true_poses[:, :3, 3]
+    altitude = p[:, 2] - deep.terrain.height(p[:, 0], p[:, 1])
+    assert 30 < altitude.min() and altitude.max() < 90
+    boat = tiny_clean["shallow"].survey.true_poses[:, 2, 3]
+    assert np.abs(boat).max() < 0.5
