@@ -147,6 +147,12 @@ def run(config: Path = typer.Argument(..., help="run config (YAML)"),
     for name in report["not_yet_available"]:
         table.add_row(name, "[yellow]not yet available in this version[/]", "-")
     console.print(table)
+    nav = report["stages"].get("navigation", {})
+    if "max_drift_pct" in nav:
+        console.print(f"dead reckoning ({nav['mode']}): final error {nav['final_error_m']:.2f} m "
+                      f"({nav['final_drift_pct']:.2f} % of {nav['distance_m'] / 1000:.2f} km), "
+                      f"max drift {nav['max_drift_pct']:.2f} %, heading error mean "
+                      f"{nav['heading_error_mean_deg']:.2f} deg")
     console.print(_summary_table(report["survey"]))
     console.print(f"outputs in {run_dir}")
 

@@ -163,6 +163,34 @@ class SimulationConfig(StrictModel):
         return data
 
 
+class NavigationConfig(StrictModel):
+    """Dead reckoning (paper III-A): Madgwick attitude + Kalman position, or provided poses."""
+
+    mode: Literal["auto", "filter", "provided"] = Field(
+        "auto", description="auto: filter IMU/DVL/depth when present, else provided poses")
+    madgwick_gain: float = Field(0.033, gt=0, le=1, description="Madgwick beta (MARG)")
+    attitude_rate_hz: float = Field(10.0, gt=0, description="IMU block-averaged to this rate")
+    magnetic_declination_deg: float = Field(0.0, ge=-180, le=180,
+                                            description="true minus magnetic north")
+    velocity_walk_mps_per_sqrt_s: float = Field(
+        0.02, gt=0, description="random walk of body velocity between DVL fixes")
+    dvl_sigma_mps: float = Field(0.01, gt=0, description="DVL velocity noise per axis")
+    depth_sigma_m: float = Field(0.1, gt=0, description="depth sensor noise")
+    depth_bias_sigma_m: float = Field(0.1, ge=0, description="depth sensor offset, 1 sigma")
+    initial_position_sigma_m: float = Field(0.5, gt=0, description="start fix uncertainty")
+    roll_pitch_sigma_deg: float = Field(0.3, gt=0, description="attitude filter tilt error")
+    heading_bias_sigma_deg: float = Field(
+        1.0, ge=0, description="constant compass error (rotates the DR track about its start)")
+    compass_deviation_sigma_deg: float = Field(
+        1.0, ge=0, description="heading error that varies with heading (hard iron), 1 sigma")
+    heading_walk_deg2_per_km: float = Field(
+        0.02, ge=0, description="variance growth of the slowly varying heading error")
+    dvl_scale_sigma: float = Field(0.01, ge=0, description="DVL scale factor uncertainty")
+    provided_sigma_frac: float = Field(
+        0.01, gt=0, description="provided poses: horizontal sigma per metre travelled")
+    provided_sigma_z_m: float = Field(0.5, gt=0, description="provided poses: vertical sigma")
+
+
 class SubmapConfig(StrictModel):
     """Keyframes and their submaps (paper III-B)."""
 
@@ -186,6 +214,7 @@ class BathySlamConfig(StrictModel):
     seed: int = Field(0, ge=0, description="seed of every random choice")
     dataset: DatasetConfig = DatasetConfig()
     simulation: SimulationConfig | None = None
+    navigation: NavigationConfig = NavigationConfig()
     submaps: SubmapConfig
     output: OutputConfig = OutputConfig()
 

@@ -12,9 +12,12 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from bathyslam.config import BathySlamConfig, dump_config
+from bathyslam.evaluation.drift import drift_metrics
 from bathyslam.io import open_survey
+from bathyslam.navigation import dead_reckon
 from bathyslam.outputs import write_json, write_text
 from bathyslam.summary import survey_summary
+from bathyslam.trajectory_io import write_tum
 
 PLANNED_STAGES = ("survey", "navigation", "submaps", "detection", "verification", "graph",
                   "mapping", "visualisation")
@@ -50,6 +53,16 @@ def run(config: BathySlamConfig, run_dir: Path, visualise: bool = True) -> dict[
         survey = open_survey(config)
         summary = survey_summary(survey)
         entry.update(pings=survey.n_pings, soundings=survey.n_soundings)
+        if survey.true_poses is not None:
+            write_tum(run_dir / "trajectory_truth.tum", survey.ping_time_s, survey.true_poses)
+
+    # navigation: dead-reckoned pose and covariance per ping
+    with log.stage("navigation") as entry:
+        dr = dead_reckon(survey, config.navigation)
+        write_tum(run_dir / "trajectory_dr.tum", survey.ping_time_s, dr.poses)
+        entry.update(mode=dr.mode, distance_m=round(float(dr.distance_m[-1]), 2))
+        if survey.true_poses is not None:
+            entry.update(drift_metrics(dr.poses, survey.true_poses, dr.distance_m))
 
     report = {
         "config": config.name,

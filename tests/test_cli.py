@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+import pytest
 import yaml
 
 from conftest import TINY
@@ -61,6 +63,17 @@ def test_run_writes_report_and_names_missing_stages(tmp_path):
     assert report["stages"]["survey"]["status"] == "done"
     assert "not yet available" in out.stdout
     assert (tmp_path / "run" / "config.yaml").exists()
+    # dead reckoning and truth as TUM, one line per ping at the ping's own time stamp
+    from bathyslam.trajectory_io import read_tum
+
+    t_dr, dr = read_tum(tmp_path / "run" / "trajectory_dr.tum")
+    t_gt, gt = read_tum(tmp_path / "run" / "trajectory_truth.tum")
+    assert len(t_dr) == report["survey"]["pings"] and np.array_equal(t_dr, t_gt)
+    nav = report["stages"]["navigation"]
+    assert nav["status"] == "done" and nav["mode"] == "filter"
+    assert 0 < nav["max_drift_pct"] < 5
+    assert np.linalg.norm(dr[:, :3, 3] - gt[:, :3, 3], axis=1).max() == pytest.approx(
+        nav["max_error_m"], rel=1e-3, abs=1e-3)
 
 
 def test_run_without_output_uses_runs_folder(tmp_path):

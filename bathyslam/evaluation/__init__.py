@@ -1,0 +1,1 @@
+"""Evaluation against ground truth: trajectory drift and errors (later: loops, maps)."""
