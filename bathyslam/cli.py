@@ -6,8 +6,10 @@ The CLI only parses arguments and prints; the work lives in the stage modules. A
 
 from __future__ import annotations
 
+import logging
 import sys
 from datetime import datetime
+from enum import Enum
 from pathlib import Path
 from typing import List, Optional
 
@@ -46,11 +48,19 @@ def _load(config: Path, overrides: Optional[List[str]]):
     return load_config(config, overrides or [])
 
 
+class SimFormat(str, Enum):
+    bathyslam = "bathyslam"
+    auvlib = "auvlib"
+
+
 @app.command()
 def simulate(config: Path = typer.Argument(..., help="config with a `simulation` section"),
              output: Path = typer.Option(..., "-o", "--output", help="folder to write into"),
+             fmt: SimFormat = typer.Option(SimFormat.bathyslam, "--format",
+                                           help="bathyslam (own format) or auvlib (.cereal "
+                                                "with DR navigation, truth beside it)"),
              overrides: Optional[List[str]] = SetOption) -> None:
-    """Simulate a survey with ground truth and write it in bathyslam's own format."""
+    """Simulate a survey with ground truth and write it."""
     from bathyslam.io.native import write_survey
     from bathyslam.sim.simulate import simulate as run_simulation
 
@@ -58,10 +68,16 @@ def simulate(config: Path = typer.Argument(..., help="config with a `simulation`
     if cfg.simulation is None:
         raise BathyslamError(f"{config}: no `simulation` section to simulate from")
     with console.status("simulating survey (terrain, trajectory, MBES, sensors)..."):
-        result = run_simulation(cfg.simulation, cfg.seed, name=cfg.name)
-    path = write_survey(result.survey, output)
-    console.print(f"wrote {path} ({result.survey.n_pings} pings, "
-                  f"{result.survey.n_soundings} soundings)")
+        survey = run_simulation(cfg.simulation, cfg.seed, name=cfg.name).survey
+    if fmt is SimFormat.auvlib:
+        from bathyslam.sim.export import export_auvlib
+
+        with console.status("dead reckoning and writing .cereal ..."):
+            path, truth = export_auvlib(survey, cfg.navigation, output, cfg.name)
+        console.print(f"ground truth in {truth}")
+    else:
+        path = write_survey(survey, output)
+    console.print(f"wrote {path} ({survey.n_pings} pings, {survey.n_soundings} soundings)")
 
 
 def _summary_table(summary: dict) -> Table:
@@ -136,8 +152,14 @@ def run(config: Path = typer.Argument(..., help="run config (YAML)"),
 
     cfg = _load(config, overrides)
     run_dir = output or cfg.output.root / f"{cfg.name}-{datetime.now():%Y%m%d-%H%M%S}"
-    with console.status(f"running {cfg.name} into {run_dir} ..."):
-        report = run_pipeline(cfg, Path(run_dir), visualise=not no_viz)
+    with console.status(f"running {cfg.name} into {run_dir} ...") as status:
+        def notify(stage: str, entry: dict | None) -> None:
+            if entry is None:
+                status.update(f"{stage} ...")
+            else:
+                console.log(f"{stage} done in {entry['seconds']:.1f} s")
+
+        report = run_pipeline(cfg, Path(run_dir), visualise=not no_viz, notify=notify)
     table = Table(title=f"bathyslam run {cfg.name}")
     table.add_column("stage")
     table.add_column("status")
@@ -168,6 +190,10 @@ def dump_config_cmd(config: Path = typer.Argument(..., help="config to resolve")
 
 def main() -> None:
     """Entry point: run the app, turning input errors into one line and exit code 2."""
+    from rich.logging import RichHandler
+
+    logging.basicConfig(level=logging.WARNING, format="%(message)s",
+                        handlers=[RichHandler(console=err_console, show_path=False)])
     try:
         code = app(standalone_mode=False)
     except BathyslamError as err:

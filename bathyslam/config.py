@@ -32,6 +32,10 @@ class DatasetConfig(StrictModel):
         "synthetic", description="reader to use; 'synthetic' simulates from `simulation`"
     )
     path: Path | None = Field(None, description="survey file or folder (not for synthetic)")
+    truth: Path | None = Field(
+        None, description="optional ground truth: a bathyslam survey with the same ping times")
+    frame: Literal["vehicle", "world"] = Field(
+        "vehicle", description="frame of the soundings of a `table` survey")
 
 
 class TerrainConfig(StrictModel):

@@ -54,3 +54,15 @@ def wrap_angle(a: np.ndarray) -> np.ndarray:
 def track_length(positions: np.ndarray) -> float:
     """Length of a polyline (P, 3) in metres."""
     return float(np.linalg.norm(np.diff(positions, axis=0), axis=1).sum()) if len(positions) else 0.0
+
+
+def world_to_vehicle_inplace(points: np.ndarray, poses: np.ndarray, offsets: np.ndarray,
+                              chunk_pings: int = 1024) -> None:
+    """p_vehicle = R^T (p_world - t), per ping, in blocks to bound temporary memory."""
+    counts = np.diff(offsets)
+    for s in range(0, len(poses), chunk_pings):
+        e = min(s + chunk_pings, len(poses))
+        a, b = offsets[s], offsets[e]
+        idx = np.repeat(np.arange(e - s), counts[s:e])
+        local = points[a:b] - poses[s:e, :3, 3][idx]
+        points[a:b] = np.einsum("nji,nj->ni", poses[s:e, :3, :3][idx], local)

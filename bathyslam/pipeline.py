@@ -9,7 +9,7 @@ from __future__ import annotations
 import time
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 from bathyslam.config import BathySlamConfig, dump_config
 from bathyslam.evaluation.drift import drift_metrics
@@ -24,29 +24,36 @@ PLANNED_STAGES = ("survey", "navigation", "submaps", "detection", "verification"
 
 
 class StageLog:
-    """Times each stage and records what it produced."""
+    """Times each stage, records what it produced and tells `notify` as stages start/end."""
 
-    def __init__(self) -> None:
+    def __init__(self, notify: Callable[[str, dict | None], None] | None = None) -> None:
         self.stages: dict[str, dict[str, Any]] = {}
+        self.notify = notify or (lambda name, entry: None)
 
     @contextmanager
     def stage(self, name: str) -> Iterator[dict[str, Any]]:
         entry: dict[str, Any] = {"status": "running"}
         self.stages[name] = entry
+        self.notify(name, None)
         start = time.perf_counter()
         yield entry
         entry["seconds"] = round(time.perf_counter() - start, 3)
         entry["status"] = "done"
+        self.notify(name, entry)
 
     def unavailable(self) -> list[str]:
         return [s for s in PLANNED_STAGES if s not in self.stages]
 
 
-def run(config: BathySlamConfig, run_dir: Path, visualise: bool = True) -> dict[str, Any]:
-    """Run every available stage on the configured survey, writing into `run_dir`."""
+def run(config: BathySlamConfig, run_dir: Path, visualise: bool = True,
+        notify: Callable[[str, dict | None], None] | None = None) -> dict[str, Any]:
+    """Run every available stage on the configured survey, writing into `run_dir`.
+
+    `notify(stage, entry)` is called when a stage starts (entry None) and ends.
+    """
     run_dir.mkdir(parents=True, exist_ok=True)
     write_text(run_dir / "config.yaml", dump_config(config))
-    log = StageLog()
+    log = StageLog(notify)
 
     # survey: read or simulate
     with log.stage("survey") as entry:

@@ -115,8 +115,9 @@ def validate(s: Survey) -> None:
         _fail(name, "ping_offsets must rise from 0 to the number of soundings")
     if not np.all(np.isfinite(s.ping_time_s)) or np.any(np.diff(s.ping_time_s) <= 0):
         _fail(name, "ping times must be finite and strictly increasing")
-    if not np.all(np.isfinite(s.soundings)):
-        _fail(name, "soundings contain NaN or inf")
+    for a in range(0, s.soundings.shape[0], 1 << 22):  # in blocks: no N x 3 temporary
+        if not np.isfinite(s.soundings[a:a + (1 << 22)]).all():
+            _fail(name, "soundings contain NaN or inf")
     for label in ("provided_poses", "true_poses"):
         poses = getattr(s, label)
         if poses is None:

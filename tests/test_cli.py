@@ -11,6 +11,8 @@ import numpy as np
 import pytest
 import yaml
 
+from bathyslam.trajectory_io import read_tum
+
 from conftest import TINY
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -64,8 +66,6 @@ def test_run_writes_report_and_names_missing_stages(tmp_path):
     assert "not yet available" in out.stdout
     assert (tmp_path / "run" / "config.yaml").exists()
     # dead reckoning and truth as TUM, one line per ping at the ping's own time stamp
-    from bathyslam.trajectory_io import read_tum
-
     t_dr, dr = read_tum(tmp_path / "run" / "trajectory_dr.tum")
     t_gt, gt = read_tum(tmp_path / "run" / "trajectory_truth.tum")
     assert len(t_dr) == report["survey"]["pings"] and np.array_equal(t_dr, t_gt)
@@ -98,3 +98,42 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path):
     corrupt.write_bytes(b"PK\x03\x04 not really a zip")
     out = bathyslam("info", str(corrupt))
     assert out.returncode == 2 and "corrupt.npz" in out.stderr
+
+
+def test_simulate_as_cereal_and_run_the_antarctica_config(tmp_path):
+    cfg = tiny_yaml(tmp_path, preset="deep")
+    text = cfg.read_text().replace("preset: shallow", "preset: deep")
+    cfg.write_text(text)
+    out = bathyslam("simulate", str(cfg), "-o", str(tmp_path / "sim"), "--format", "auvlib")
+    assert out.returncode == 0, out.stderr
+    cereal = tmp_path / "sim" / "tiny.cereal"
+    info = json.loads(bathyslam("info", str(cereal), "--json").stdout)
+    assert info["provided_navigation"] and not info["ground_truth"]
+    assert info["start_time_s"] > 1.5e9  # POSIX time stamps, as in real files
+    run = bathyslam("run", str(ROOT / "configs/antarctica.yaml"), "-o", str(tmp_path / "run"),
+                    "--no-viz", "--set", f"dataset.path={cereal}",
+                    "--set", f"dataset.truth={tmp_path / 'sim' / 'truth'}")
+    assert run.returncode == 0, run.stderr
+    report = json.loads((tmp_path / "run" / "report.json").read_text())
+    nav = report["stages"]["navigation"]
+    assert nav["mode"] == "provided" and report["survey"]["ground_truth"]
+    # the file's navigation is the simulator's dead reckoning: it drifted from the truth
+    assert 0.0 < nav["max_drift_pct"] < 5.0
+    t_dr, _ = read_tum(tmp_path / "run" / "trajectory_dr.tum")
+    assert t_dr[0] == pytest.approx(info["start_time_s"], abs=1e-6)
+
+
+def test_info_on_table_and_seaward_folders(tmp_path):
+    out = subprocess.run([sys.executable, str(ROOT / "examples/table_survey.py"),
+                          str(tmp_path / "table")], capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    assert "12,800" in out.stdout
+    from bathyslam.io import open_path
+    from bathyslam.io.seaward import write_seaward
+
+    s = open_path(tmp_path / "table")
+    write_seaward(tmp_path / "site", s, s.provided_poses)
+    info = json.loads(bathyslam("info", str(tmp_path / "site"), "--json").stdout)
+    assert info["pings"] == 200 and info["soundings"] == 12_800
+    broken = bathyslam("info", str(tmp_path / "nothing_here.cereal"))
+    assert broken.returncode == 2 and "file not found" in broken.stderr

@@ -6,8 +6,11 @@ the format from the path alone (used by `info`). Reader modules are imported laz
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Callable
+
+import numpy as np
 
 from bathyslam.config import BathySlamConfig
 from bathyslam.errors import BathyslamError
@@ -20,7 +23,26 @@ def _read_native(path: Path) -> Survey:
     return read_survey(path)
 
 
-READERS: dict[str, Callable[[Path], Survey]] = {"bathyslam": _read_native}
+def _read_auvlib(path: Path) -> Survey:
+    from bathyslam.io.auvlib import read_auvlib
+
+    return read_auvlib(path)
+
+
+def _read_seaward(path: Path) -> Survey:
+    from bathyslam.io.seaward import read_seaward
+
+    return read_seaward(path)
+
+
+def _read_table(path: Path, frame: str = "vehicle") -> Survey:
+    from bathyslam.io.table import read_table
+
+    return read_table(path, frame)
+
+
+READERS: dict[str, Callable[..., Survey]] = {"bathyslam": _read_native, "auvlib": _read_auvlib,
+                                             "seaward": _read_seaward, "table": _read_table}
 
 
 def detect_format(path: Path) -> str:
@@ -39,12 +61,24 @@ def detect_format(path: Path) -> str:
     raise BathyslamError(f"{path}: cannot tell the survey format; set dataset.format")
 
 
-def read_path(path: Path, fmt: str) -> Survey:
-    """Read a survey file of a known format."""
-    reader = READERS.get(fmt)
-    if reader is None:
-        raise BathyslamError(f"{path}: no reader for format '{fmt}' is available in this version")
-    return reader(Path(path))
+def read_path(path: Path, fmt: str, **options) -> Survey:
+    """Read a survey file of a known format (options go to readers that take them)."""
+    return READERS[fmt](Path(path), **options)
+
+
+def attach_truth(survey: Survey, truth_path: Path) -> Survey:
+    """Add the true poses of a bathyslam-format truth survey, matched by ping time."""
+    from bathyslam.io.native import read_survey
+
+    truth = read_survey(truth_path)
+    if truth.true_poses is None:
+        raise BathyslamError(f"{truth_path}: has no true poses")
+    k = np.clip(np.searchsorted(truth.ping_time_s, survey.ping_time_s), 0, truth.n_pings - 1)
+    matched = np.abs(truth.ping_time_s[k] - survey.ping_time_s) < 5e-4
+    if not matched.all():
+        raise BathyslamError(f"{truth_path}: no true pose for ping time "
+                             f"{survey.ping_time_s[np.argmax(~matched)]:.3f} s")
+    return replace(survey, true_poses=truth.true_poses[k])
 
 
 def open_path(path: str | Path) -> Survey:
@@ -62,4 +96,6 @@ def open_survey(config: BathySlamConfig) -> Survey:
     if ds.path is None:
         src = config._source or "the config"
         raise BathyslamError(f"{src}: dataset.path is not set (edit it or pass --set dataset.path=...)")
-    return read_path(ds.path, ds.format)
+    options = {"frame": ds.frame} if ds.format == "table" else {}
+    survey = read_path(ds.path, ds.format, **options)
+    return attach_truth(survey, ds.truth) if ds.truth is not None else survey

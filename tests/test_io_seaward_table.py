@@ -1,0 +1,108 @@
+"""Seaward site folders and tabular surveys: round trips and clear errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bathyslam.errors import SurveyFormatError
+from bathyslam.io import detect_format, open_path
+from bathyslam.io.seaward import read_seaward, write_seaward
+from bathyslam.io.table import read_table, write_table
+from bathyslam.survey import Survey
+
+
+@pytest.fixture(scope="module")
+def short(tiny_clean):
+    """The first 40 pings of the clean shallow survey."""
+    s = tiny_clean["shallow"].survey
+    n = 40
+    end = s.ping_offsets[n]
+    return Survey(ping_time_s=s.ping_time_s[:n] + 1.6e9, soundings=s.soundings[:end],
+                  ping_offsets=s.ping_offsets[:n + 1], true_poses=s.true_poses[:n],
+                  meta={"name": "short"})
+
+
+def test_seaward_round_trip(short, tmp_path):
+    folder = write_seaward(tmp_path / "site", short, short.true_poses)
+    assert detect_format(folder) == "seaward"
+    s = read_seaward(folder)
+    assert np.allclose(s.ping_time_s, short.ping_time_s, atol=1e-6)
+    assert np.array_equal(s.ping_offsets, short.ping_offsets)
+    assert np.allclose(s.soundings, short.soundings, atol=1e-6)  # ASCII PCD precision
+    assert np.allclose(s.provided_poses, short.true_poses, atol=1e-6)
+
+
+def test_seaward_interpolates_and_drops_pings_outside_odometry(short, tmp_path):
+    folder = write_seaward(tmp_path / "site", short, short.true_poses)
+    lines = (folder / "odom.csv").read_text().splitlines()
+    # keep every other odometry row and drop the last five: pings get interpolated poses
+    kept = [lines[0]] + lines[1:-5:2]
+    (folder / "odom.csv").write_text("\n".join(kept) + "\n")
+    s = read_seaward(folder)
+    assert s.meta["dropped"]["outside_odometry"] == 5
+    assert s.n_pings == 35
+    err = np.linalg.norm(s.provided_poses[:, :3, 3] - short.true_poses[:35, :3, 3], axis=1)
+    assert err.max() < 0.05  # linear interpolation over 0.4 s of boat motion
+
+
+def test_seaward_errors(short, tmp_path):
+    folder = write_seaward(tmp_path / "site", short, short.true_poses)
+    odom = (folder / "odom.csv").read_text().splitlines()
+    shifted = [odom[0]] + [",".join([str(int(r.split(",")[0]) + 10**12)] + r.split(",")[1:2]
+                                    + [str(int(r.split(",")[2]) + 10**12)] + r.split(",")[3:])
+                           for r in odom[1:]]
+    (folder / "odom.csv").write_text("\n".join(shifted) + "\n")
+    with pytest.raises(SurveyFormatError, match="no ping lies within the odometry"):
+        read_seaward(folder)
+    (folder / "odom.csv").write_text("a,b\n1,2\n")
+    with pytest.raises(SurveyFormatError, match="missing column"):
+        read_seaward(folder)
+    (folder / "odom.csv").write_text("\n".join([odom[0], odom[1], "1,2,x"]) + "\n")
+    with pytest.raises(SurveyFormatError, match="line 3"):
+        read_seaward(folder)
+    with pytest.raises(SurveyFormatError, match="not a folder"):
+        read_seaward(tmp_path / "nowhere")
+
+
+@pytest.mark.parametrize("fmt", ["csv", "parquet"])
+def test_table_round_trip(short, tmp_path, fmt):
+    folder = write_table(tmp_path / fmt, short, short.true_poses, fmt=fmt)
+    assert detect_format(folder) == "table"
+    s = read_table(folder)
+    assert np.array_equal(s.ping_time_s, short.ping_time_s)
+    assert np.array_equal(s.ping_offsets, short.ping_offsets)
+    assert np.array_equal(s.soundings, short.soundings)
+    assert np.allclose(s.provided_poses, short.true_poses, atol=1e-12)
+    assert open_path(folder).n_soundings == short.n_soundings
+
+
+def test_table_world_frame_and_time_keys(short, tmp_path):
+    folder = tmp_path / "world"
+    write_table(folder, short, short.true_poses)
+    world = short.world_soundings(short.true_poses)
+    t = short.ping_time_s[short.ping_index()]
+    np.savetxt(folder / "soundings.csv", np.column_stack([t, world]), delimiter=",",
+               header="t_s,x_m,y_m,z_m", comments="", fmt="%.17g")
+    s = read_table(folder, frame="world")
+    assert np.allclose(s.soundings, short.soundings, atol=1e-9)
+
+
+def test_table_errors(short, tmp_path):
+    folder = write_table(tmp_path / "t", short, short.true_poses)
+    nav = (folder / "navigation.csv").read_text()
+    (folder / "navigation.csv").write_text(nav.replace("heading_rad", "yaw"))
+    with pytest.raises(SurveyFormatError, match="missing column.*heading_rad"):
+        read_table(folder)
+    lines = nav.splitlines()
+    lines[3] = ",".join(["nan"] + lines[3].split(",")[1:])
+    (folder / "navigation.csv").write_text("\n".join(lines) + "\n")
+    with pytest.raises(SurveyFormatError, match="row 3: t_s is NaN"):
+        read_table(folder)
+    (folder / "navigation.csv").write_text(nav)
+    (folder / "soundings.csv").write_text("ping,x_m,y_m,z_m\n999,1,2,3\n")
+    with pytest.raises(SurveyFormatError, match="'ping' must index"):
+        read_table(folder)
+    (folder / "soundings.csv").unlink()
+    with pytest.raises(SurveyFormatError, match="no soundings.csv"):
+        read_table(folder)
