@@ -152,6 +152,13 @@ def run(config: Path = typer.Argument(..., help="run config (YAML)"),
 
     cfg = _load(config, overrides)
     run_dir = output or cfg.output.root / f"{cfg.name}-{datetime.now():%Y%m%d-%H%M%S}"
+    report = _with_status(cfg, run_dir, lambda notify: run_pipeline(
+        cfg, Path(run_dir), visualise=not no_viz, notify=notify))
+    _print_run(cfg, report, run_dir)
+
+
+def _with_status(cfg, run_dir: Path, work):
+    """Run `work(notify)` under a live status line that follows the stages."""
     with console.status(f"running {cfg.name} into {run_dir} ...") as status:
         def notify(stage: str, entry: dict | None) -> None:
             if entry is None:
@@ -159,7 +166,11 @@ def run(config: Path = typer.Argument(..., help="run config (YAML)"),
             else:
                 console.log(f"{stage} done in {entry['seconds']:.1f} s")
 
-        report = run_pipeline(cfg, Path(run_dir), visualise=not no_viz, notify=notify)
+        return work(notify)
+
+
+def _print_run(cfg, report: dict, run_dir: Path) -> None:
+    """The end-of-run tables: stages and timings, DR drift, detection results, survey."""
     table = Table(title=f"bathyslam run {cfg.name}")
     table.add_column("stage")
     table.add_column("status")
@@ -175,8 +186,32 @@ def run(config: Path = typer.Argument(..., help="run config (YAML)"),
                       f"({nav['final_drift_pct']:.2f} % of {nav['distance_m'] / 1000:.2f} km), "
                       f"max drift {nav['max_drift_pct']:.2f} %, heading error mean "
                       f"{nav['heading_error_mean_deg']:.2f} deg")
+    det = report["stages"].get("detection", {})
+    if det:
+        console.print(f"detection: {det['pairs_scored']:,} pairs scored, {det['loops']:,} loops "
+                      f"(Gamma > {cfg.pcss.score_threshold})")
+        for key in ("paper_protocol", "position_free_protocol", "candidates"):
+            if key in det and "ap" in det[key]:
+                e = det[key]
+                console.print(f"  {key.replace('_', ' ')}: AP {e['ap']:.3f} over "
+                              f"{e['positives']} positive / {e['negatives']} negative pairs")
     console.print(_summary_table(report["survey"]))
     console.print(f"outputs in {run_dir}")
+
+
+@app.command()
+def loops(config: Path = typer.Argument(..., help="run config (YAML)"),
+          output: Optional[Path] = typer.Option(None, "-o", "--output",
+                                                help="run folder [default: runs/<config>-loops-<time>]"),
+          overrides: Optional[List[str]] = SetOption) -> None:
+    """Survey -> DR -> keyframes -> PCSS detection: loops.csv, PR curve and AP (with truth)."""
+    from bathyslam.pipeline import run as run_pipeline
+
+    cfg = _load(config, overrides)
+    run_dir = output or cfg.output.root / f"{cfg.name}-loops-{datetime.now():%Y%m%d-%H%M%S}"
+    report = _with_status(cfg, run_dir, lambda notify: run_pipeline(
+        cfg, Path(run_dir), visualise=False, notify=notify, stop_after="detection"))
+    _print_run(cfg, report, run_dir)
 
 
 @app.command("dump-config")

@@ -204,6 +204,29 @@ class SubmapConfig(StrictModel):
     crop_frame: Literal["world", "vehicle"] = "world"
     crop_half_size_m: float = Field(gt=0, description="d: 100 m deep sea, 10 m rivers/lakes")
     n_points: int = Field(8192, ge=16, description="points sampled per submap (ref. 8192)")
+    min_points: int = Field(1024, ge=16, description="keyframes with fewer cropped points are skipped")
+
+
+class PcssConfig(StrictModel):
+    """The paper's detector (III-C, III-D): feature maps, similarity, candidate search."""
+
+    neighbours: int = Field(100, ge=3, description="M nearest neighbours incl. the point (ref. 100)")
+    curvature: Literal["surface_variation", "quadric"] = Field(
+        "surface_variation", description="authors' code: surface_variation; paper Eq. (4): quadric")
+    pairing: Literal["nearest", "all_pairs"] = Field(
+        "nearest", description="authors' code: nearest (DR frame); paper Eq. (10): all_pairs")
+    score_threshold: float = Field(2.95, description="gamma: a loop if Gamma > gamma (ref. 2.95)")
+    exclude_recent_pings: int = Field(1000, ge=0, description="skip candidates this close in time")
+    gating: bool = Field(True, description="skip pairs whose DR distance is implausible")
+    gate_sigmas: float = Field(3.0, gt=0, description="DR uncertainty allowed by the gate")
+    retrieval_top_k: int = Field(0, ge=0, description="descriptor retrieval top-k (0 = score all)")
+    epsilon: float = Field(2.220446049250313e-16, gt=0, description="S's denominator guard")
+
+
+class ComputeConfig(StrictModel):
+    """How per-keyframe work is spread over cores (results do not depend on it)."""
+
+    workers: int = Field(0, ge=0, description="processes for per-keyframe work; 0 = all cores")
 
 
 class OutputConfig(StrictModel):
@@ -220,6 +243,8 @@ class BathySlamConfig(StrictModel):
     simulation: SimulationConfig | None = None
     navigation: NavigationConfig = NavigationConfig()
     submaps: SubmapConfig
+    pcss: PcssConfig = PcssConfig()
+    compute: ComputeConfig = ComputeConfig()
     output: OutputConfig = OutputConfig()
 
     _source: Path | None = PrivateAttr(None)

@@ -6,16 +6,26 @@ not provide yet are listed as such in the report and on the terminal.
 
 from __future__ import annotations
 
+import csv
+import os
 import time
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
+import numpy as np
+from scipy.spatial import cKDTree
+
 from bathyslam.config import BathySlamConfig, dump_config
+from bathyslam.evaluation.loops import balanced_pairs, evaluate, pair_labels, plot_pr
 from bathyslam.evaluation.drift import drift_metrics
 from bathyslam.io import open_survey
 from bathyslam.navigation import dead_reckon
-from bathyslam.outputs import write_json, write_text
+from bathyslam.outputs import atomic_path, write_json, write_text
+from bathyslam.pcss.detector import FeatureCache, KeyframeDatabase, detect
+from bathyslam.pcss.features import MAP_NAMES, FeatureMaps
+from bathyslam.pcss.similarity import nearest_similarity
+from bathyslam.submaps import build_keyframes
 from bathyslam.summary import survey_summary
 from bathyslam.trajectory_io import write_tum
 
@@ -46,14 +56,17 @@ class StageLog:
 
 
 def run(config: BathySlamConfig, run_dir: Path, visualise: bool = True,
-        notify: Callable[[str, dict | None], None] | None = None) -> dict[str, Any]:
+        notify: Callable[[str, dict | None], None] | None = None,
+        stop_after: str | None = None) -> dict[str, Any]:
     """Run every available stage on the configured survey, writing into `run_dir`.
 
-    `notify(stage, entry)` is called when a stage starts (entry None) and ends.
+    `notify(stage, entry)` is called when a stage starts (entry None) and ends;
+    `stop_after` names the last stage to run (e.g. "detection" for `loops`).
     """
     run_dir.mkdir(parents=True, exist_ok=True)
     write_text(run_dir / "config.yaml", dump_config(config))
     log = StageLog(notify)
+    planned = PLANNED_STAGES[:PLANNED_STAGES.index(stop_after) + 1] if stop_after else PLANNED_STAGES
 
     # survey: read or simulate
     with log.stage("survey") as entry:
@@ -71,13 +84,108 @@ def run(config: BathySlamConfig, run_dir: Path, visualise: bool = True,
         if survey.true_poses is not None:
             entry.update(drift_metrics(dr.poses, survey.true_poses, dr.distance_m))
 
+    # submaps: keyframes every spacing_m, +-n pings accumulated, cropped and sampled
+    with log.stage("submaps") as entry:
+        keyframes, skipped = build_keyframes(survey, dr.poses, dr.distance_m, config.submaps,
+                                             config.seed)
+        entry.update(keyframes=len(keyframes), skipped_too_few_points=skipped)
+
+    # detection: PCSS features once per keyframe, candidates, Gamma, evaluation
+    with log.stage("detection") as entry:
+        entry.update(detect_and_evaluate(config, run_dir, survey, dr, keyframes, log.notify))
+
     report = {
         "config": config.name,
         "run_dir": str(run_dir),
         "survey": summary,
         "stages": log.stages,
-        "not_yet_available": log.unavailable(),
+        "not_yet_available": [s for s in log.unavailable() if s in planned],
         "visualisation_requested": visualise,
     }
     write_json(run_dir / "report.json", report)
     return report
+
+
+def detect_and_evaluate(config: BathySlamConfig, run_dir: Path, survey, dr, keyframes,
+                        notify: Callable[[str, dict | None], None]) -> dict[str, Any]:
+    """Run the detector, write loops.csv and, with ground truth, evaluate (PR, AP, plot)."""
+    cfg, d = config.pcss, config.submaps.crop_half_size_m
+    cache = FeatureCache(cfg, run_dir / "cache" / "features")
+    notify(f"detection: feature maps of {len(keyframes)} keyframes", None)
+    t0 = time.perf_counter()
+    features = cache.many([kf.points for kf in keyframes], config.compute.workers or os.cpu_count() or 1)
+    feature_s = time.perf_counter() - t0
+    pings = [kf.ping for kf in keyframes]
+
+    def gate_sigma(i: int, j: int) -> float:
+        C = dr.relative_covariance(pings[i], pings[j])
+        return float(np.sqrt(C[3, 3] + C[4, 4]))
+
+    db, pairs = detect(keyframes, features, cfg, gate_sigma, d,
+                       progress=lambda k, n: notify(f"detection: keyframe {k}/{n}", None))
+    truth_xy = (survey.true_poses[pings, :2, 3] if survey.true_poses is not None and keyframes
+                else None)
+    write_loops_csv(run_dir / "loops.csv", pairs, keyframes, truth_xy, d)
+    out: dict[str, Any] = {"pairs_scored": len(pairs), "loops": int(sum(p.is_loop for p in pairs)),
+                           "feature_seconds": round(feature_s, 3)}
+    if truth_xy is None or not pairs:
+        return out
+    scores = np.array([p.similarity.gamma for p in pairs])
+    true_dist = np.array([np.linalg.norm(truth_xy[p.query] - truth_xy[p.match]) for p in pairs])
+    labels = pair_labels(true_dist, d)
+    out["candidates"] = evaluate(scores, labels, cfg.score_threshold)
+    # the paper's protocol (balanced pairs) and its position-free variant
+    rng = np.random.default_rng([config.seed, 8])
+    proto, proto_labels = balanced_pairs(truth_xy, np.array(pings), d, cfg.exclude_recent_pings, rng)
+    curves = {"detector candidates": (scores, labels)}
+    if len(proto):
+        s_paper = np.array([db.score(int(i), int(j)).gamma for i, j in proto])
+        s_free = position_free_scores(db, proto, cfg)
+        out["paper_protocol"] = evaluate(s_paper, proto_labels, cfg.score_threshold)
+        out["position_free_protocol"] = evaluate(s_free, proto_labels, cfg.score_threshold)
+        curves = {"paper protocol": (s_paper, proto_labels),
+                  "position-free protocol": (s_free, proto_labels), **curves}
+    plot_pr(curves, run_dir / "pr_curve.png",
+            f"PCSS {cfg.pairing}, {cfg.curvature} ({config.name})")
+    return out
+
+
+def position_free_scores(db: KeyframeDatabase, pairs: np.ndarray, cfg) -> np.ndarray:
+    """Gamma of each pair with both crops shifted so their keyframes sit at x = y = 0."""
+    if cfg.pairing == "all_pairs":  # pose-independent already
+        return np.array([db.score(int(i), int(j)).gamma for i, j in pairs])
+    centred: dict[int, tuple[FeatureMaps, cKDTree]] = {}
+
+    def get(k: int):
+        if k not in centred:
+            shift = np.r_[db.keyframes[k].position[:2], 0.0]
+            fm = FeatureMaps(points=db.features[k].points - shift, maps=db.features[k].maps)
+            centred[k] = (fm, cKDTree(fm.points))
+        return centred[k]
+
+    out = []
+    for i, j in pairs:
+        (fa, ta), (fb, tb) = get(int(i)), get(int(j))
+        out.append(nearest_similarity(fa, fb, ta, tb, cfg.epsilon).sum())
+    return np.array(out)
+
+
+def write_loops_csv(path: Path, pairs, keyframes, truth_xy, half_size_m: float) -> Path:
+    """One row per scored pair: ids, pings, Gamma, the six S, distances, label, decision."""
+    header = ["query_kf", "match_kf", "query_ping", "match_ping", "gamma", *MAP_NAMES,
+              "dr_distance_m", "true_distance_m", "label", "decision"]
+    rows = []
+    for p in pairs:
+        true_d = (float(np.linalg.norm(truth_xy[p.query] - truth_xy[p.match]))
+                  if truth_xy is not None else float("nan"))
+        label = {1: "positive", 0: "negative", -1: "ignored"}[
+            int(pair_labels(np.array([true_d]), half_size_m)[0])] if truth_xy is not None else ""
+        rows.append([p.query, p.match, keyframes[p.query].ping, keyframes[p.match].ping,
+                     f"{p.similarity.gamma:.6f}", *(f"{v:.6f}" for v in p.similarity.S),
+                     f"{p.dr_distance_m:.3f}", f"{true_d:.3f}", label,
+                     "loop" if p.is_loop else "no loop"])
+    with atomic_path(path) as tmp, open(tmp, "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(header)
+        writer.writerows(rows)
+    return path

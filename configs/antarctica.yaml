@@ -8,5 +8,5 @@ dataset:
   format: auvlib
   path: null                # FILL IN: path to antarctica_2019.cereal
 submaps:
-  keyframe_spacing_m: 20.0
+  keyframe_spacing_m: 50.0
   crop_half_size_m: 100.0   # d = 100 m for the deep sea

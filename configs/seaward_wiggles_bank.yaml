@@ -8,5 +8,5 @@ dataset:
   format: seaward
   path: null                # FILL IN: folder holding odom.csv and pcds/
 submaps:
-  keyframe_spacing_m: 2.0
+  keyframe_spacing_m: 5.0
   crop_half_size_m: 10.0    # d = 10 m for rivers and lakes

@@ -9,5 +9,5 @@ simulation:
   sensors:
     quality: poor        # low-cost navigation: drift large enough that loop closure matters
 submaps:
-  keyframe_spacing_m: 20.0
+  keyframe_spacing_m: 50.0
   crop_half_size_m: 100.0   # d, the paper's deep-sea value

@@ -8,5 +8,5 @@ simulation:
   sensors:
     quality: poor
 submaps:
-  keyframe_spacing_m: 2.0
+  keyframe_spacing_m: 5.0
   crop_half_size_m: 10.0    # d, the paper's river/lake value

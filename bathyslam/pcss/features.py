@@ -1,0 +1,91 @@
+"""The paper's six feature maps (III-C), batched in numpy over all points of a submap.
+
+For each point p and its M nearest neighbours (p itself included, reference M = 100):
+- geometry quantity: distances from p to its M - 1 neighbours;
+- normal quantity: 1 - 2 arccos(|n . n_i|) / pi for the M - 1 neighbours (sign-free, as the
+  authors' code; normals from a PCA plane fit of the neighbourhood);
+- curvature quantity: the curvature of all M points, either `surface_variation`
+  (lambda_min / sum(lambda), the authors' code) or `quadric` (the paper's Eq. (4), from a
+  least-squares fit of z = a x^2 + b y^2 + c xy + d x + e y + f in the local PCA frame).
+Each map is the per-point mean and variance (ddof = 1) of one quantity:
+G_mu, G_var, N_mu, N_var, C_mu, C_var.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+MAP_NAMES = ("G_mu", "G_var", "N_mu", "N_var", "C_mu", "C_var")
+
+
+@dataclass(frozen=True)
+class FeatureMaps:
+    """Six feature maps of one cloud: `maps[:, k]` belongs to MAP_NAMES[k]."""
+
+    points: np.ndarray  # (n, 3)
+    maps: np.ndarray  # (n, 6)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.maps[:, MAP_NAMES.index(name)]
+
+
+def neighbourhood_pca(neighbourhoods: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Eigenvalues (n, 3) ascending and eigenvectors (n, 3, 3) (columns) of each
+    neighbourhood's covariance (ddof = 0); neighbourhoods is (n, M, 3)."""
+    centred = neighbourhoods - neighbourhoods.mean(axis=1, keepdims=True)
+    cov = np.einsum("nmi,nmj->nij", centred, centred) / neighbourhoods.shape[1]
+    return np.linalg.eigh(cov)
+
+
+def quadric_curvature(points: np.ndarray, neighbourhoods: np.ndarray,
+                      eigvecs: np.ndarray) -> np.ndarray:
+    """Paper Eq. (4): rho = ((1+d^2)a + (1+e^2)b - 4abc) / (1+d^2+e^2)^(3/2) per point,
+    with z = a x^2 + b y^2 + c xy + d x + e y + f fitted in the PCA frame (z = normal).
+
+    The normal is turned to point up; the formula as printed (its abc term) still depends on
+    the signs of the tangent axes, so unlike surface variation it is not rotation invariant.
+    """
+    # orient the frame: normal up (seabed seen from above), tangents right-handed about it
+    frame = eigvecs * np.where(eigvecs[:, 2:3, 0] < 0, -1.0, 1.0)[:, :, None]
+    frame[:, :, 1] = np.cross(frame[:, :, 0], frame[:, :, 2])
+    local = np.einsum("nmi,nij->nmj", neighbourhoods - points[:, None, :], frame)
+    x, y, z = local[..., 2], local[..., 1], local[..., 0]  # largest two spread, normal last
+    A = np.stack([x * x, y * y, x * y, x, y, np.ones_like(x)], axis=-1)
+    AtA = np.einsum("nmi,nmj->nij", A, A)
+    Atz = np.einsum("nmi,nm->ni", A, z)
+    scale = np.trace(AtA, axis1=1, axis2=2)[:, None, None] * 1e-12
+    coef = np.linalg.solve(AtA + scale * np.eye(6), Atz[..., None])[..., 0]
+    a, b, c, d, e = coef[:, 0], coef[:, 1], coef[:, 2], coef[:, 3], coef[:, 4]
+    return ((1 + d * d) * a + (1 + e * e) * b - 4 * a * b * c) / (1 + d * d + e * e) ** 1.5
+
+
+def _mean_var(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return q.mean(axis=1), q.var(axis=1, ddof=1)
+
+
+def feature_maps(points: np.ndarray, neighbours: int = 100,
+                 curvature: str = "surface_variation") -> FeatureMaps:
+    """The six feature maps of a cloud (n, 3); one kNN query, everything else batched."""
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must be (N, 3), got {points.shape}")
+    k = min(neighbours, len(points))
+    if k < 3:
+        raise ValueError(f"need at least 3 points for feature maps, got {len(points)}")
+    dist, idx = cKDTree(points).query(points, k=k)
+    nb = points[idx]
+    eigval, eigvec = neighbourhood_pca(nb)
+    normals = eigvec[:, :, 0]
+    if curvature == "surface_variation":
+        curv = eigval[:, 0] / np.maximum(eigval.sum(axis=1), 1e-300)
+    elif curvature == "quadric":
+        curv = quadric_curvature(points, nb, eigvec)
+    else:
+        raise ValueError(f"unknown curvature estimator {curvature!r}")
+    cos = np.abs(np.einsum("nj,nmj->nm", normals, normals[idx[:, 1:]]))
+    normal_q = 1.0 - 2.0 * np.arccos(np.clip(cos, 0.0, 1.0)) / np.pi
+    maps = np.column_stack([*_mean_var(dist[:, 1:]), *_mean_var(normal_q), *_mean_var(curv[idx])])
+    return FeatureMaps(points=points, maps=maps)

@@ -1,0 +1,123 @@
+"""Similarity of two feature-mapped clouds (paper III-D): per-map S and their sum Gamma.
+
+Point similarity s(a, b) = 1 - |a - b| / (max(|a|, |b|) + eps). Two pairings:
+- `nearest` (the authors' code): every point of B is paired with its nearest point of A in
+  a common frame (the DR world frame), S_BA = mean s over B, likewise S_AB, S = min of both;
+- `all_pairs` (the paper's Eq. (10)): S = mean of s over all |A| x |B| pairs, independent of
+  any pose. Exact in O(n log n): for a, b of the same sign s = (m + eps) / (M + eps), for
+  opposite signs s = (eps - m) / (M + eps), with m, M the smaller and larger of |a|, |b|;
+  so with each map split by sign and sorted, prefix sums of x and 1/(x + eps) give the mean.
+Gamma = sum of the six S (0..6); a loop if Gamma > gamma.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from bathyslam.pcss.features import MAP_NAMES, FeatureMaps
+
+EPS = 2.220446049250313e-16
+
+
+@dataclass(frozen=True)
+class Similarity:
+    """Gamma and the six per-map similarities S (in MAP_NAMES order)."""
+
+    gamma: float
+    S: np.ndarray  # (6,)
+
+    def __getitem__(self, name: str) -> float:
+        return float(self.S[MAP_NAMES.index(name)])
+
+
+def point_similarity(a: np.ndarray, b: np.ndarray, eps: float = EPS) -> np.ndarray:
+    """Elementwise s(a, b) = 1 - |a - b| / (max(|a|, |b|) + eps)."""
+    return 1.0 - np.abs(a - b) / (np.maximum(np.abs(a), np.abs(b)) + eps)
+
+
+def nearest_similarity(fa: FeatureMaps, fb: FeatureMaps, tree_a: cKDTree | None = None,
+                       tree_b: cKDTree | None = None, eps: float = EPS) -> np.ndarray:
+    """Per-map S with nearest-neighbour pairing in the clouds' common frame, (6,)."""
+    tree_a = tree_a or cKDTree(fa.points)
+    tree_b = tree_b or cKDTree(fb.points)
+    _, id_ba = tree_a.query(fb.points, k=1)
+    _, id_ab = tree_b.query(fa.points, k=1)
+    s_ba = point_similarity(fb.maps, fa.maps[id_ba], eps).mean(axis=0)
+    s_ab = point_similarity(fa.maps, fb.maps[id_ab], eps).mean(axis=0)
+    return np.minimum(s_ab, s_ba)
+
+
+@dataclass(frozen=True)
+class SortedMap:
+    """One feature map split by sign, absolute values sorted, with prefix sums."""
+
+    values: tuple  # per sign (non-negative, negative): sorted |x|
+    prefix: tuple  # per sign: (prefix sums of |x| from 0, suffix sums of 1/(|x| + eps) to 0)
+    n: int
+
+
+def sort_map(x: np.ndarray, eps: float = EPS) -> SortedMap:
+    """Precompute what `all_pairs_mean` needs from one cloud's map (done once per keyframe)."""
+    values, prefix = [], []
+    for part in (x[x >= 0], -x[x < 0]):
+        v = np.sort(part)
+        values.append(v)
+        # suffix sums for 1/(x + eps): tiny |x| give huge terms, which a prefix-sum
+        # difference would cancel catastrophically
+        prefix.append((np.concatenate([[0.0], np.cumsum(v)]),
+                       np.concatenate([np.cumsum((1.0 / (v + eps))[::-1])[::-1], [0.0]])))
+    return SortedMap(values=tuple(values), prefix=tuple(prefix), n=len(x))
+
+
+def _pair_sum(u: np.ndarray, v: np.ndarray, pv: tuple, same: bool, eps: float) -> float:
+    """Sum of s over all pairs of |a| values u and |b| values v (sorted, prefix sums pv)."""
+    if not len(u) or not len(v):
+        return 0.0
+    cum_x, inv_suffix = pv
+    k = np.searchsorted(v, u, side="left")  # v[:k] < u <= v[k:]
+    n_low = k
+    sum_low = cum_x[k]  # sum of v below u
+    inv_high = inv_suffix[k]  # sum of 1/(v + eps) at or above u
+    if same:  # (m + eps) / (M + eps)
+        total = (u + eps) * inv_high + (sum_low + n_low * eps) / (u + eps)
+    else:  # (eps - m) / (M + eps)
+        total = (eps - u) * inv_high + (n_low * eps - sum_low) / (u + eps)
+    return float(total.sum())
+
+
+def all_pairs_mean(a: SortedMap, b: SortedMap, eps: float = EPS) -> float:
+    """Exact mean of s(a_i, b_j) over all pairs, from two `sort_map` results."""
+    total = 0.0
+    for sa in (0, 1):
+        for sb in (0, 1):
+            total += _pair_sum(a.values[sa], b.values[sb], b.prefix[sb], sa == sb, eps)
+    return total / (a.n * b.n)
+
+
+def all_pairs_similarity(sorted_a: list[SortedMap], sorted_b: list[SortedMap],
+                         eps: float = EPS) -> np.ndarray:
+    """Per-map S with the paper's all-pairs mean, (6,)."""
+    return np.array([all_pairs_mean(a, b, eps) for a, b in zip(sorted_a, sorted_b)])
+
+
+def similarity(cloud_a: np.ndarray, cloud_b: np.ndarray, config=None) -> Similarity:
+    """Gamma and per-map S of two (N, 3) clouds in a common frame.
+
+    `config` is a `bathyslam.config.PcssConfig` (defaults: the paper's settings, M = 100,
+    surface variation, nearest pairing).
+    """
+    from bathyslam.config import PcssConfig
+    from bathyslam.pcss.features import feature_maps
+
+    cfg = config or PcssConfig()
+    fa = feature_maps(cloud_a, cfg.neighbours, cfg.curvature)
+    fb = feature_maps(cloud_b, cfg.neighbours, cfg.curvature)
+    if cfg.pairing == "nearest":
+        S = nearest_similarity(fa, fb, eps=cfg.epsilon)
+    else:
+        S = all_pairs_similarity([sort_map(c, cfg.epsilon) for c in fa.maps.T],
+                                 [sort_map(c, cfg.epsilon) for c in fb.maps.T], cfg.epsilon)
+    return Similarity(gamma=float(S.sum()), S=S)

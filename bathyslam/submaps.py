@@ -1,0 +1,87 @@
+"""Keyframes and their submaps (paper III-B): accumulate +-n pings, crop, de-duplicate, sample.
+
+Pings are accumulated with the dead-reckoned poses (relative poses to the keyframe, then
+back to the DR world frame, which is the same as georeferencing each ping with its own DR
+pose). The crop is a square of half-size d around the keyframe, axis-aligned in the world
+(default: revisits at other headings crop the same ground) or in the vehicle's heading, or
+a cylinder of radius d (the paper's ablation).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from bathyslam.config import SubmapConfig
+from bathyslam.survey import Survey
+
+
+@dataclass(frozen=True)
+class Keyframe:
+    """One keyframe: its ping, DR pose and the sampled submap in the DR world frame."""
+
+    id: int
+    ping: int
+    pose: np.ndarray  # (4, 4) DR T_world_vehicle at the keyframe ping
+    points: np.ndarray  # (n, 3) sampled cropped points, DR world frame
+    n_cropped: int  # points in the full crop before sampling
+
+    @property
+    def position(self) -> np.ndarray:
+        return self.pose[:3, 3]
+
+
+def keyframe_pings(distance_m: np.ndarray, spacing_m: float) -> np.ndarray:
+    """Ping indices where the travelled distance first reaches each multiple of spacing."""
+    marks = np.arange(0.0, distance_m[-1] + 1e-9, spacing_m)
+    return np.unique(np.searchsorted(distance_m, marks))
+
+
+def crop(points: np.ndarray, pose: np.ndarray, cfg: SubmapConfig) -> np.ndarray:
+    """Points (N, 3) of the DR world frame inside the keyframe's crop, without duplicates."""
+    d = cfg.crop_half_size_m
+    rel = points[:, :2] - pose[:2, 3]
+    if cfg.crop_frame == "vehicle":
+        c, s = pose[0, 0], pose[1, 0]
+        norm = np.hypot(c, s)
+        rel = np.column_stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]]) / norm
+    if cfg.crop == "cylinder":
+        keep = np.einsum("ij,ij->i", rel, rel) <= d * d
+    else:
+        keep = np.all(np.abs(rel) <= d, axis=1)
+    return unique_rows(points[keep])
+
+
+def unique_rows(points: np.ndarray) -> np.ndarray:
+    """Rows of (N, 3) without exact duplicates, in lexicographic order (x, then y, then z)."""
+    if len(points) < 2:
+        return points.copy()
+    order = np.lexsort((points[:, 2], points[:, 1], points[:, 0]))
+    p = points[order]
+    keep = np.r_[True, np.any(p[1:] != p[:-1], axis=1)]
+    return p[keep]
+
+
+def build_keyframes(survey: Survey, poses: np.ndarray, distance_m: np.ndarray,
+                    cfg: SubmapConfig, seed: int) -> tuple[list[Keyframe], int]:
+    """Keyframes with sampled submaps from DR poses; returns (keyframes, skipped count)."""
+    world = survey.world_soundings(poses)
+    off = survey.ping_offsets
+    n = cfg.half_window_pings
+    keyframes, skipped = [], 0
+    for ping in keyframe_pings(distance_m, cfg.keyframe_spacing_m):
+        lo, hi = max(ping - n, 0), min(ping + n + 1, survey.n_pings)
+        cropped = crop(world[off[lo]:off[hi]], poses[ping], cfg)
+        if len(cropped) < cfg.min_points:
+            skipped += 1
+            continue
+        kf_id = len(keyframes)
+        if len(cropped) > cfg.n_points:
+            rng = np.random.default_rng([seed, int(ping)])
+            cropped_sample = cropped[np.sort(rng.choice(len(cropped), cfg.n_points, replace=False))]
+        else:
+            cropped_sample = cropped
+        keyframes.append(Keyframe(id=kf_id, ping=int(ping), pose=poses[ping].copy(),
+                                  points=cropped_sample, n_cropped=len(cropped)))
+    return keyframes, skipped

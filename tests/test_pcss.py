@@ -1,0 +1,163 @@
+"""PCSS kernels against slow brute-force versions; similarity properties; the detector."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from bathyslam.config import PcssConfig
+from bathyslam.pcss import feature_maps, similarity
+from bathyslam.pcss.detector import KeyframeDatabase, descriptor, detect
+from bathyslam.pcss.similarity import (all_pairs_mean, nearest_similarity, point_similarity,
+                                       sort_map)
+from bathyslam.submaps import Keyframe
+
+
+def terrain_cloud(n: int, seed: int, size: float = 40.0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(-size / 2, size / 2, (n, 2))
+    z = np.sin(xy[:, 0] / 4) + 0.5 * np.cos(xy[:, 1] / 3) + 0.05 * xy[:, 0] + rng.normal(0, 0.02, n)
+    return np.column_stack([xy, z])
+
+
+def brute_feature_maps(points: np.ndarray, M: int, curvature: str) -> np.ndarray:
+    """Per-point loops, straight from the definitions (slow, for small clouds)."""
+    n = len(points)
+    d_all = np.linalg.norm(points[:, None] - points[None], axis=2)
+    nbrs = [np.argsort(d_all[i], kind="stable")[:M] for i in range(n)]
+    normals, curv = np.zeros((n, 3)), np.zeros(n)
+    for i in range(n):
+        nb = points[nbrs[i]]
+        C = np.cov(nb.T, ddof=0)
+        w, V = np.linalg.eigh(C)
+        normals[i] = V[:, 0]
+        if curvature == "surface_variation":
+            curv[i] = w[0] / w.sum()
+        else:
+            F = V * (-1.0 if V[2, 0] < 0 else 1.0)  # normal up, right-handed tangents
+            F[:, 1] = np.cross(F[:, 0], F[:, 2])
+            loc = (nb - points[i]) @ F
+            x, y, z = loc[:, 2], loc[:, 1], loc[:, 0]
+            A = np.column_stack([x * x, y * y, x * y, x, y, np.ones_like(x)])
+            a, b, c, d, e, _ = np.linalg.lstsq(A, z, rcond=None)[0]
+            curv[i] = ((1 + d * d) * a + (1 + e * e) * b - 4 * a * b * c) / (1 + d * d + e * e) ** 1.5
+    out = np.zeros((n, 6))
+    for i in range(n):
+        g = [d_all[i, j] for j in nbrs[i][1:]]
+        nq = [1 - 2 * np.arccos(min(abs(normals[i] @ normals[j]), 1.0)) / np.pi for j in nbrs[i][1:]]
+        cq = [curv[j] for j in nbrs[i]]
+        out[i] = [np.mean(g), np.var(g, ddof=1), np.mean(nq), np.var(nq, ddof=1),
+                  np.mean(cq), np.var(cq, ddof=1)]
+    return out
+
+
+@pytest.mark.parametrize("curvature", ["surface_variation", "quadric"])
+def test_feature_maps_match_brute_force(curvature):
+    pts = terrain_cloud(150, 1)
+    fast = feature_maps(pts, neighbours=12, curvature=curvature).maps
+    slow = brute_feature_maps(pts, 12, curvature)
+    assert np.allclose(fast, slow, rtol=1e-6, atol=1e-9)
+
+
+def test_feature_maps_are_translation_invariant_and_surface_variation_rotation_invariant():
+    pts = terrain_cloud(400, 2)
+    shift = np.array([120.0, -45.0, -200.0])
+    R = Rotation.from_euler("z", 37, degrees=True).as_matrix()
+    for curvature in ("surface_variation", "quadric"):
+        a = feature_maps(pts, 20, curvature).maps
+        assert np.allclose(a, feature_maps(pts + shift, 20, curvature).maps, rtol=1e-6, atol=1e-8)
+    a = feature_maps(pts, 20).maps
+    assert np.allclose(a, feature_maps(pts @ R.T + shift, 20).maps, rtol=1e-6, atol=1e-8)
+
+
+def test_bad_clouds_are_rejected():
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        feature_maps(np.zeros((10, 2)))
+    with pytest.raises(ValueError, match="at least 3"):
+        feature_maps(np.zeros((2, 3)))
+
+
+@settings(max_examples=80, deadline=None)
+@given(a=st.lists(st.floats(-5, 5, allow_nan=False), min_size=1, max_size=30),
+       b=st.lists(st.floats(-5, 5, allow_nan=False), min_size=1, max_size=30))
+def test_all_pairs_mean_equals_brute_force(a, b):
+    x, y = np.array(a), np.array(b)
+    brute = point_similarity(x[:, None], y[None, :]).mean()
+    fast = all_pairs_mean(sort_map(x), sort_map(y))
+    assert fast == pytest.approx(brute, rel=1e-9, abs=1e-9)
+
+
+def test_nearest_similarity_matches_brute_force():
+    rng = np.random.default_rng(3)
+    fa = feature_maps(terrain_cloud(300, 4), 15)
+    fb = feature_maps(terrain_cloud(250, 5), 15)
+    S = nearest_similarity(fa, fb)
+    def one_way(src, dst):
+        out = np.zeros(6)
+        for p, m in zip(src.points, src.maps):
+            j = np.argmin(np.linalg.norm(dst.points - p, axis=1))
+            out += 1 - np.abs(m - dst.maps[j]) / (np.maximum(np.abs(m), np.abs(dst.maps[j])) + 2.220446049250313e-16)
+        return out / len(src.points)
+    assert np.allclose(S, np.minimum(one_way(fa, fb), one_way(fb, fa)), atol=1e-12)
+    del rng
+
+
+def test_similarity_api_same_place_scores_higher():
+    a = terrain_cloud(2000, 6)
+    same = a + np.random.default_rng(7).normal(0, 0.01, a.shape)
+    other = terrain_cloud(2000, 8, size=40.0)
+    other[:, 2] = 3 * np.sin(other[:, 1] / 2)  # another kind of seabed
+    cfg = PcssConfig(neighbours=30)
+    s_same, s_other = similarity(a, same, cfg), similarity(a, other, cfg)
+    assert s_same.gamma > s_other.gamma
+    assert s_same.gamma == pytest.approx(s_same.S.sum())
+    assert 0 <= s_same["N_mu"] <= 1
+    ap = similarity(a, same, PcssConfig(neighbours=30, pairing="all_pairs"))
+    assert ap.gamma <= 6.0
+
+
+def _keyframes(n: int, spacing: float = 10.0) -> list[Keyframe]:
+    out = []
+    for k in range(n):
+        pose = np.eye(4)
+        pose[0, 3] = spacing * (k % 10)
+        out.append(Keyframe(id=k, ping=100 * k, pose=pose,
+                            points=terrain_cloud(300, 100 + k) + [pose[0, 3], 0, 0], n_cropped=300))
+    return out
+
+
+def test_detector_excludes_recent_and_gates_by_distance():
+    kfs = _keyframes(20)
+    feats = [feature_maps(k.points, 10) for k in kfs]
+    cfg = PcssConfig(neighbours=10, exclude_recent_pings=500, gate_sigmas=1.0)
+    _, pairs = detect(kfs, feats, cfg, gate_sigma_m=lambda i, j: 1.0, half_size_m=5.0)
+    for p in pairs:
+        assert kfs[p.query].ping - kfs[p.match].ping >= 500
+        assert p.dr_distance_m <= np.sqrt(2) * 5.0 + 1.0
+        assert p.is_loop == (p.similarity.gamma > cfg.score_threshold)
+    assert pairs  # keyframes 10 apart revisit the same x
+    ungated = detect(kfs, feats, cfg.model_copy(update={"gating": False}), lambda i, j: 1.0, 5.0)[1]
+    assert len(ungated) > len(pairs)
+
+
+def test_retrieval_returns_the_nearest_descriptors_and_the_exact_score():
+    kfs = _keyframes(60)
+    feats = [feature_maps(k.points, 10) for k in kfs]
+    cfg = PcssConfig(neighbours=10, exclude_recent_pings=0, gating=False)
+    db = KeyframeDatabase(cfg)
+    for k, f in zip(kfs, feats):
+        db.add(k, f)
+    q = 59
+    eligible = np.arange(59)
+    top = db.retrieve(q, eligible, 5)
+    dist = np.linalg.norm((np.array([descriptor(f.maps) for f in feats[:59]])
+                           - descriptor(feats[q].maps)) / db._scale, axis=1)
+    assert set(top) == set(np.argsort(dist)[:5])
+    full = detect(kfs, feats, cfg, lambda i, j: 0.0, 5.0)[1]
+    top_k = detect(kfs, feats, cfg.model_copy(update={"retrieval_top_k": 5}), lambda i, j: 0.0, 5.0)[1]
+    assert len(top_k) < len(full)
+    exact = {(p.query, p.match): p.similarity.gamma for p in full}
+    assert all(exact[(p.query, p.match)] == p.similarity.gamma for p in top_k)

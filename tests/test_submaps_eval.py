@@ -1,0 +1,110 @@
+"""Keyframes/submaps and the loop evaluation (PR, AP, balanced protocol)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bathyslam.config import SubmapConfig
+from bathyslam.evaluation.loops import average_precision, balanced_pairs, evaluate, pair_labels
+from bathyslam.submaps import build_keyframes, crop, keyframe_pings, unique_rows
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_keyframe_pings_follow_travelled_distance():
+    distance = np.cumsum(np.r_[0, np.full(99, 2.0)])  # 2 m per ping
+    assert keyframe_pings(distance, 10.0).tolist() == list(range(0, 100, 5))
+
+
+def test_crops_square_cylinder_vehicle_and_duplicates():
+    rng = np.random.default_rng(0)
+    pts = np.column_stack([rng.uniform(-20, 20, (4000, 2)), rng.normal(0, 1, 4000)])
+    pts = np.vstack([pts, pts[:10]])  # duplicates
+    pose = np.eye(4)
+    sq = crop(pts, pose, SubmapConfig(keyframe_spacing_m=1, crop_half_size_m=10))
+    assert np.all(np.abs(sq[:, :2]) <= 10) and len(sq) == len(unique_rows(sq))
+    cyl = crop(pts, pose, SubmapConfig(keyframe_spacing_m=1, crop_half_size_m=10, crop="cylinder"))
+    assert np.all(np.hypot(cyl[:, 0], cyl[:, 1]) <= 10) and len(cyl) < len(sq)
+    c, s = np.cos(0.5), np.sin(0.5)
+    pose[:2, :2] = [[c, -s], [s, c]]
+    veh = crop(pts, pose, SubmapConfig(keyframe_spacing_m=1, crop_half_size_m=10, crop_frame="vehicle"))
+    local = veh[:, :2] @ pose[:2, :2]
+    assert np.all(np.abs(local) <= 10 + 1e-9)
+    assert not np.all(np.abs(veh[:, :2]) <= 10)
+
+
+def test_build_keyframes_is_seeded_and_skips_thin_crops(tiny_deep):
+    s = tiny_deep.survey
+    poses = s.true_poses
+    dist = np.r_[0, np.cumsum(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1))]
+    cfg = SubmapConfig(keyframe_spacing_m=100, crop_half_size_m=100, n_points=2048)
+    a, skipped = build_keyframes(s, poses, dist, cfg, seed=1)
+    b, _ = build_keyframes(s, poses, dist, cfg, seed=1)
+    c, _ = build_keyframes(s, poses, dist, cfg, seed=2)
+    assert len(a) > 5 and skipped == 0
+    assert all(np.array_equal(x.points, y.points) for x, y in zip(a, b))
+    assert not np.array_equal(a[3].points, c[3].points)
+    assert all(len(k.points) == 2048 and k.n_cropped > 2048 for k in a)
+    strict = SubmapConfig(keyframe_spacing_m=100, crop_half_size_m=100, min_points=10**7)
+    assert build_keyframes(s, poses, dist, strict, seed=1) == ([], len(a))
+
+
+def test_average_precision_matches_brute_force():
+    rng = np.random.default_rng(4)
+    scores = rng.normal(size=300).round(1)  # ties included
+    labels = (rng.random(300) < 0.4).astype(int)
+    order = np.argsort(-scores)
+    # brute force: precision at each distinct threshold, weighted by the recall step
+    ap, prev_r = 0.0, 0.0
+    for t in sorted(set(scores), reverse=True):
+        pred = scores >= t
+        tp = (pred & (labels == 1)).sum()
+        p, r = tp / pred.sum(), tp / labels.sum()
+        ap += (r - prev_r) * p
+        prev_r = r
+    assert average_precision(scores, labels) == pytest.approx(ap)
+    assert average_precision(np.r_[2.0, 1.0], np.r_[1, 0]) == 1.0
+    del order
+
+
+def test_labels_protocol_and_evaluate():
+    assert pair_labels(np.array([10, 49, 50, 200, 201]), 100.0).tolist() == [1, 1, -1, -1, 0]
+    xy = np.column_stack([np.r_[np.arange(50) * 10.0, np.arange(50) * 10.0],
+                          np.r_[np.zeros(50), np.full(50, 5.0)]])
+    pings = np.arange(100) * 100
+    pairs, labels = balanced_pairs(xy, pings, 20.0, 1000, np.random.default_rng(0))
+    assert (labels == 1).sum() == (labels == 0).sum() > 10
+    d = np.linalg.norm(xy[pairs[:, 0]] - xy[pairs[:, 1]], axis=1)
+    assert np.all(d[labels == 1] < 10) and np.all(d[labels == 0] > 40)
+    assert np.all(pings[pairs[:, 1]] - pings[pairs[:, 0]] >= 1000)
+    e = evaluate(np.r_[3.0, 2.0, 1.0, 0.5], np.r_[1, 0, 1, 0], 1.5)
+    assert e["precision_at_threshold"] == 0.5 and e["recall_at_threshold"] == 0.5
+
+
+def test_loops_command_writes_csv_plot_and_ap(tmp_path):
+    # a small survey and fewer points, so it runs in seconds
+    out = subprocess.run(
+        [sys.executable, "-m", "bathyslam", "loops", str(ROOT / "configs/synthetic.yaml"),
+         "-o", str(tmp_path / "run"),
+         "--set", "simulation.trajectory.n_lines=3", "--set", "simulation.trajectory.line_length_m=400",
+         "--set", "simulation.trajectory.cross_line_headings_deg=[90]",
+         "--set", "simulation.terrain.margin_m=120", "--set", "submaps.n_points=1024",
+         "--set", "submaps.min_points=256", "--set", "pcss.neighbours=20",
+         "--set", "pcss.exclude_recent_pings=300", "--set", "compute.workers=1"],
+        capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    run = tmp_path / "run"
+    rows = (run / "loops.csv").read_text().splitlines()
+    assert rows[0].startswith("query_kf,match_kf,query_ping,match_ping,gamma,G_mu")
+    assert len(rows) > 10
+    assert (run / "pr_curve.png").stat().st_size > 1000
+    det = json.loads((run / "report.json").read_text())["stages"]["detection"]
+    assert det["pairs_scored"] == len(rows) - 1
+    assert 0.0 <= det["paper_protocol"]["ap"] <= 1.0
+    assert list((run / "cache" / "features").glob("*.npy"))
