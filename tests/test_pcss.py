@@ -153,8 +153,9 @@ def test_retrieval_returns_the_nearest_descriptors_and_the_exact_score():
     q = 59
     eligible = np.arange(59)
     top = db.retrieve(q, eligible, 5)
-    dist = np.linalg.norm((np.array([descriptor(f.maps) for f in feats[:59]])
-                           - descriptor(feats[q].maps)) / db._scale, axis=1)
+    table = np.array([descriptor(f.maps) for f in feats])
+    scale = table.std(axis=0) + 1e-12
+    dist = np.linalg.norm((table[:59] - table[q]) / scale, axis=1)
     assert set(top) == set(np.argsort(dist)[:5])
     full = detect(kfs, feats, cfg, lambda i, j: 0.0, 5.0)[1]
     top_k = detect(kfs, feats, cfg.model_copy(update={"retrieval_top_k": 5}), lambda i, j: 0.0, 5.0)[1]

@@ -84,6 +84,49 @@ class FeatureCache:
         return fm
 
 
+class DescriptorIndex:
+    """KD-tree over keyframe descriptors for top-k retrieval, rebuilt as it grows by 25 %
+    (so the cost per query stays logarithmic); entries added since the last rebuild are
+    ranked exactly."""
+
+    def __init__(self) -> None:
+        self.descriptors: list[np.ndarray] = []
+        self._tree: cKDTree | None = None
+        self._indexed = 0
+        self._scale: np.ndarray | None = None
+
+    def add(self, desc: np.ndarray) -> None:
+        self.descriptors.append(desc)
+
+    def query(self, desc: np.ndarray, eligible: np.ndarray, k: int) -> np.ndarray:
+        """The k eligible entries whose descriptors are nearest to `desc`, nearest first."""
+        if len(eligible) <= k:
+            return eligible
+        n = len(self.descriptors)
+        if self._tree is None or n > 1.25 * self._indexed + 16:
+            table = np.array(self.descriptors)
+            self._scale = table.std(axis=0) + 1e-12
+            self._tree = cKDTree(table / self._scale)
+            self._indexed = n
+        allowed = np.zeros(n, dtype=bool)
+        allowed[eligible] = True
+        q = desc / self._scale
+        found: list[int] = []
+        want = min(4 * k, self._indexed)
+        while want:
+            _, idx = self._tree.query(q, k=want)
+            found = [int(i) for i in np.atleast_1d(idx) if i < self._indexed and allowed[i]]
+            if len(found) >= k or want >= self._indexed:
+                break
+            want = min(4 * want, self._indexed)
+        tail = np.arange(self._indexed, n)
+        found += [int(i) for i in tail[allowed[tail]]]
+        if not found:
+            return eligible[:0]
+        dist = np.linalg.norm(np.array([self.descriptors[i] for i in found]) / self._scale - q, axis=1)
+        return np.array(found)[np.argsort(dist, kind="stable")[:k]]
+
+
 class KeyframeDatabase:
     """Stored keyframes with what pair scoring needs, computed once per keyframe."""
 
@@ -91,12 +134,9 @@ class KeyframeDatabase:
         self.cfg = cfg
         self.keyframes: list[Keyframe] = []
         self.features: list[FeatureMaps] = []
+        self.index = DescriptorIndex()
         self._trees: list[cKDTree] = []
         self._sorted: list[list[SortedMap]] = []
-        self._desc: list[np.ndarray] = []
-        self._index: cKDTree | None = None
-        self._indexed = 0
-        self._scale: np.ndarray | None = None
 
     def add(self, kf: Keyframe, fm: FeatureMaps) -> None:
         self.keyframes.append(kf)
@@ -105,7 +145,7 @@ class KeyframeDatabase:
             self._trees.append(cKDTree(fm.points))
         else:
             self._sorted.append([sort_map(c, self.cfg.epsilon) for c in fm.maps.T])
-        self._desc.append(descriptor(fm.maps))
+        self.index.add(descriptor(fm.maps))
 
     def score(self, i: int, j: int) -> Similarity:
         """Gamma and per-map S of stored keyframes i and j with the configured pairing."""
@@ -117,36 +157,8 @@ class KeyframeDatabase:
         return Similarity(gamma=float(S.sum()), S=S)
 
     def retrieve(self, q: int, eligible: np.ndarray, k: int) -> np.ndarray:
-        """The k eligible keyframes whose descriptors are nearest to keyframe q's."""
-        if len(eligible) <= k:
-            return eligible
-        n = len(self._desc) - 1  # the query itself is the newest entry
-        if self._index is None or n > 1.25 * self._indexed + 16:
-            table = np.array(self._desc[:n])
-            self._scale = table.std(axis=0) + 1e-12
-            self._index = cKDTree(table / self._scale)
-            self._indexed = n
-        allowed = np.zeros(n, dtype=bool)
-        allowed[eligible] = True
-        query = self._desc[q] / self._scale
-        found: list[int] = []
-        want = min(4 * k, self._indexed)
-        while want:
-            _, idx = self._index.query(query, k=want)
-            idx = np.atleast_1d(idx)
-            found = [int(i) for i in idx if i < self._indexed and allowed[i]]
-            if len(found) >= k or want >= self._indexed:
-                break
-            want = min(4 * want, self._indexed)
-        tail = np.arange(self._indexed, n)
-        tail = tail[allowed[tail]]
-        if tail.size:  # keyframes added since the last rebuild: rank them exactly
-            d = np.linalg.norm(np.array([self._desc[i] for i in tail]) / self._scale - query, axis=1)
-            found = found + [int(i) for i in tail[np.argsort(d)]]
-        if not found:
-            return eligible[:0]
-        dist = np.linalg.norm(np.array([self._desc[i] for i in found]) / self._scale - query, axis=1)
-        return np.array(found)[np.argsort(dist, kind="stable")[:k]]
+        """The k eligible (earlier) keyframes whose descriptors are nearest to keyframe q's."""
+        return self.index.query(self.index.descriptors[q], eligible, k)
 
 
 def eligible_candidates(db: KeyframeDatabase, q: int, gate_sigma_m: Callable[[int, int], float],

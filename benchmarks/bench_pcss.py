@@ -1,0 +1,95 @@
+"""PCSS kernel timing on 2 cores: features per keyframe, Gamma per pair, database search.
+
+    .venv/bin/python benchmarks/bench_pcss.py [--repeat 5]
+
+Submaps are real keyframes of the deep demo survey (8192 points, M = 100). The database
+search times one query against 1,000 and 10,000 stored keyframes (real keyframes cycled,
+as many distinct pings) with exact scoring of every candidate and with retrieval top-10.
+Writes benchmarks/results/pcss_timing.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bathyslam.config import load_config
+from bathyslam.navigation import dead_reckon
+from bathyslam.pcss.detector import DescriptorIndex, KeyframeDatabase
+from bathyslam.pcss.features import feature_maps
+from bathyslam.sim.simulate import simulate
+from bathyslam.submaps import build_keyframes
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def median_time(fn, repeat: int) -> float:
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeat", type=int, default=5)
+    args = parser.parse_args()
+    cfg = load_config(ROOT / "configs/synthetic.yaml")
+    survey = simulate(cfg.simulation, cfg.seed).survey
+    dr = dead_reckon(survey, cfg.navigation)
+    kfs, _ = build_keyframes(survey, dr.poses, dr.distance_m, cfg.submaps, cfg.seed)
+    real = kfs[:50]
+    rows = ["| what | median | target |", "| --- | ---: | ---: |"]
+    for curvature in ("surface_variation", "quadric"):
+        t = median_time(lambda: feature_maps(real[0].points, 100, curvature), args.repeat)
+        rows.append(f"| features per keyframe, {curvature} (8192 points, M = 100, 1 process) | "
+                    f"{1000 * t:.0f} ms | < 500 ms |")
+        print(rows[-1], flush=True)
+    feats = [feature_maps(k.points, 100) for k in real]
+    for pairing, target in (("nearest", "< 20 ms"), ("all_pairs", "< 2 ms")):
+        db = KeyframeDatabase(cfg.pcss.model_copy(update={"pairing": pairing}))
+        for k, f in zip(real, feats):
+            db.add(k, f)
+        t = median_time(lambda: [db.score(i, i + 1) for i in range(20)], args.repeat) / 20
+        rows.append(f"| Gamma per pair, {pairing} (per-keyframe data cached) | "
+                    f"{1000 * t:.2f} ms | {target} |")
+        print(rows[-1], flush=True)
+    # database search for one query: candidate selection, optional descriptor retrieval,
+    # then exact Gamma of every remaining candidate. Stored keyframes cycle the real ones, so
+    # each scored pair costs what a real one does while memory stays small.
+    db = KeyframeDatabase(cfg.pcss.model_copy(update={"pairing": "all_pairs"}))
+    for k, f in zip(real, feats):
+        db.add(k, f)
+    descs = np.array(db.index.descriptors)
+    rng = np.random.default_rng(0)
+    for size in (1_000, 10_000):
+        index = DescriptorIndex()
+        for n in range(size):
+            index.add(descs[n % len(real)] * (1 + 0.01 * rng.standard_normal(descs.shape[1])))
+        query = descs[0]
+        eligible = np.arange(size)
+        index.query(query, eligible, 10)  # a running detector has its index built already
+        for top_k in (0, 10):
+            def search():
+                ids = index.query(query, eligible, top_k) if top_k else eligible
+                return [db.score(int(i) % len(real), 0) for i in ids]
+
+            t = median_time(search, max(1, args.repeat // 2) if not top_k else args.repeat)
+            what = f"retrieval top-{top_k}" if top_k else "exact, every candidate"
+            rows.append(f"| search {size:,} keyframes, {what} (all_pairs) | {t:.3f} s | "
+                        f"{'sublinear' if top_k else '-'} |")
+            print(rows[-1], flush=True)
+    text = "\n".join(rows) + "\n"
+    (ROOT / "benchmarks/results/pcss_timing.md").write_text(
+        "# PCSS timing (2 cores)\n\n`.venv/bin/python benchmarks/bench_pcss.py`\n\n" + text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,69 @@
+"""PCSS accuracy on the built-in surveys: AP for {nearest, all_pairs} x {surface_variation,
+quadric} under the paper's protocol and the position-free protocol.
+
+    .venv/bin/python benchmarks/bench_pcss_accuracy.py [--spacing-deep 20] [--spacing-shallow 2.5]
+
+Keyframes are denser than the demo's so that each protocol has >= 100 positive pairs.
+Writes benchmarks/results/pcss_accuracy.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+import numpy as np
+
+from bathyslam.config import load_config
+from bathyslam.evaluation.loops import average_precision, balanced_pairs
+from bathyslam.navigation import dead_reckon
+from bathyslam.pcss.detector import FeatureCache, KeyframeDatabase
+from bathyslam.pipeline import position_free_scores
+from bathyslam.sim.simulate import simulate
+from bathyslam.submaps import build_keyframes
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--spacing-deep", type=float, default=20.0)
+    parser.add_argument("--spacing-shallow", type=float, default=2.5)
+    args = parser.parse_args()
+    rows = ["| survey | pairing | curvature | positives / negatives | AP paper protocol | AP position-free |",
+            "| --- | --- | --- | ---: | ---: | ---: |"]
+    for name, path, spacing in (("deep", "configs/synthetic.yaml", args.spacing_deep),
+                                ("shallow", "configs/synthetic_shallow.yaml", args.spacing_shallow)):
+        cfg = load_config(ROOT / path, [f"submaps.keyframe_spacing_m={spacing}"])
+        survey = simulate(cfg.simulation, cfg.seed).survey
+        dr = dead_reckon(survey, cfg.navigation)
+        kfs, _ = build_keyframes(survey, dr.poses, dr.distance_m, cfg.submaps, cfg.seed)
+        pings = np.array([k.ping for k in kfs])
+        truth_xy = survey.true_poses[pings, :2, 3]
+        pairs, labels = balanced_pairs(truth_xy, pings, cfg.submaps.crop_half_size_m,
+                                       cfg.pcss.exclude_recent_pings,
+                                       np.random.default_rng([cfg.seed, 8]), max_per_class=400)
+        for curvature in ("surface_variation", "quadric"):
+            pcss = cfg.pcss.model_copy(update={"curvature": curvature})
+            feats = FeatureCache(pcss).many([k.points for k in kfs], os.cpu_count() or 1)
+            for pairing in ("nearest", "all_pairs"):
+                p = pcss.model_copy(update={"pairing": pairing})
+                db = KeyframeDatabase(p)
+                for k, f in zip(kfs, feats):
+                    db.add(k, f)
+                paper = np.array([db.score(int(i), int(j)).gamma for i, j in pairs])
+                free = position_free_scores(db, pairs, p)
+                rows.append(f"| {name} | {pairing} | {curvature} | {int(labels.sum())} / "
+                            f"{int((labels == 0).sum())} | {average_precision(paper, labels):.3f} | "
+                            f"{average_precision(free, labels):.3f} |")
+                print(rows[-1], flush=True)
+    text = "\n".join(rows) + "\n"
+    (ROOT / "benchmarks/results/pcss_accuracy.md").write_text(
+        "# PCSS accuracy on the built-in surveys\n\n`.venv/bin/python "
+        "benchmarks/bench_pcss_accuracy.py`\n\n" + text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
