@@ -6,7 +6,7 @@ Point similarity s(a, b) = 1 - |a - b| / (max(|a|, |b|) + eps). Two pairings:
 - `all_pairs` (the paper's Eq. (10)): S = mean of s over all |A| x |B| pairs, independent of
   any pose. Exact in O(n log n): for a, b of the same sign s = (m + eps) / (M + eps), for
   opposite signs s = (eps - m) / (M + eps), with m, M the smaller and larger of |a|, |b|;
-  so with each map split by sign and sorted, prefix sums of x and 1/(x + eps) give the mean.
+  so with each map split by sign and sorted, running sums of x and 1/(x + eps) give the mean.
 Gamma = sum of the six S (0..6); a loop if Gamma > gamma.
 """
 
@@ -52,48 +52,50 @@ def nearest_similarity(fa: FeatureMaps, fb: FeatureMaps, tree_a: cKDTree | None 
 
 @dataclass(frozen=True)
 class SortedMap:
-    """One feature map split by sign, absolute values sorted, with prefix sums."""
+    """One feature map split by sign (non-negative, negative): per part the sorted absolute
+    values v, 1 / (v + eps), prefix sums of v and suffix sums of 1 / (v + eps)."""
 
-    values: tuple  # per sign (non-negative, negative): sorted |x|
-    prefix: tuple  # per sign: (prefix sums of |x| from 0, suffix sums of 1/(|x| + eps) to 0)
+    values: tuple
+    inverse: tuple
+    prefix: tuple  # cumulative sums of v, with a leading 0
+    suffix: tuple  # sums of 1/(v + eps) from each index to the end, with a trailing 0
     n: int
 
 
 def sort_map(x: np.ndarray, eps: float = EPS) -> SortedMap:
-    """Precompute what `all_pairs_mean` needs from one cloud's map (done once per keyframe)."""
-    values, prefix = [], []
-    for part in (x[x >= 0], -x[x < 0]):
-        v = np.sort(part)
-        values.append(v)
-        # suffix sums for 1/(x + eps): tiny |x| give huge terms, which a prefix-sum
-        # difference would cancel catastrophically
-        prefix.append((np.concatenate([[0.0], np.cumsum(v)]),
-                       np.concatenate([np.cumsum((1.0 / (v + eps))[::-1])[::-1], [0.0]])))
-    return SortedMap(values=tuple(values), prefix=tuple(prefix), n=len(x))
+    """Precompute what `all_pairs_mean` needs from one cloud's map (done once per keyframe).
 
-
-def _pair_sum(u: np.ndarray, v: np.ndarray, pv: tuple, same: bool, eps: float) -> float:
-    """Sum of s over all pairs of |a| values u and |b| values v (sorted, prefix sums pv)."""
-    if not len(u) or not len(v):
-        return 0.0
-    cum_x, inv_suffix = pv
-    k = np.searchsorted(v, u, side="left")  # v[:k] < u <= v[k:]
-    n_low = k
-    sum_low = cum_x[k]  # sum of v below u
-    inv_high = inv_suffix[k]  # sum of 1/(v + eps) at or above u
-    if same:  # (m + eps) / (M + eps)
-        total = (u + eps) * inv_high + (sum_low + n_low * eps) / (u + eps)
-    else:  # (eps - m) / (M + eps)
-        total = (eps - u) * inv_high + (n_low * eps - sum_low) / (u + eps)
-    return float(total.sum())
+    Suffix (not prefix) sums for 1/(v + eps): near-zero v give huge terms, which a
+    prefix-sum difference would cancel catastrophically."""
+    parts = [np.sort(part) for part in (x[x >= 0], -x[x < 0])]
+    inverse = [1.0 / (v + eps) for v in parts]
+    return SortedMap(
+        values=tuple(parts), inverse=tuple(inverse),
+        prefix=tuple(np.concatenate([[0.0], np.cumsum(v)]) for v in parts),
+        suffix=tuple(np.concatenate([np.cumsum(w[::-1])[::-1], [0.0]]) for w in inverse),
+        n=len(x))
 
 
 def all_pairs_mean(a: SortedMap, b: SortedMap, eps: float = EPS) -> float:
-    """Exact mean of s(a_i, b_j) over all pairs, from two `sort_map` results."""
+    """Exact mean of s(a_i, b_j) over all pairs, from two `sort_map` results.
+
+    For |a| = u and the |b| values v (sorted), with k = #(v < u): pairs with v >= u
+    contribute (+-u + eps) / (v + eps) and pairs with v < u contribute (+-v + eps) / (u + eps),
+    + for equal signs and - for opposite ones."""
     total = 0.0
     for sa in (0, 1):
+        u, inv_u = a.values[sa], a.inverse[sa]
+        if not len(u):
+            continue
         for sb in (0, 1):
-            total += _pair_sum(a.values[sa], b.values[sb], b.prefix[sb], sa == sb, eps)
+            v = b.values[sb]
+            if not len(v):
+                continue
+            k = np.searchsorted(v, u, side="left")
+            high, low = b.suffix[sb][k], b.prefix[sb][k]
+            sign = 1.0 if sa == sb else -1.0
+            total += (sign * np.dot(u, high) + eps * high.sum()
+                      + np.dot(sign * low + eps * k, inv_u))
     return total / (a.n * b.n)
 
 
