@@ -40,12 +40,6 @@ def make_poses(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return T
 
 
-def invert_poses(T: np.ndarray) -> np.ndarray:
-    """Inverse of rigid transforms (..., 4, 4)."""
-    R = np.swapaxes(T[..., :3, :3], -1, -2)
-    return make_poses(R, -np.einsum("...ij,...j->...i", R, T[..., :3, 3]))
-
-
 def wrap_angle(a: np.ndarray) -> np.ndarray:
     """Wrap angles to (-pi, pi]."""
     return np.pi - np.mod(np.pi - a, 2 * np.pi)

@@ -270,6 +270,9 @@ def deviation_levers(poses: np.ndarray) -> np.ndarray:
 
 def dead_reckon(survey: Survey, cfg: NavigationConfig) -> DeadReckoning:
     """Dead-reckoned pose, covariance and distance for every ping of the survey."""
+    if survey.n_pings < 2:
+        raise BathyslamError(f"survey {survey.meta.get('name', '')!r} has {survey.n_pings} "
+                             "ping(s): dead reckoning needs at least 2")
     has_sensors = survey.imu is not None and survey.dvl is not None
     mode = cfg.mode
     if mode == "auto":

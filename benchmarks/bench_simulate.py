@@ -9,11 +9,9 @@ benchmarks/results/simulate.md. Target: the Antarctica-sized survey in under 3 m
 from __future__ import annotations
 
 import argparse
-import resource
 import statistics
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]

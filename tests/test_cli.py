@@ -137,3 +137,14 @@ def test_info_on_table_and_seaward_folders(tmp_path):
     assert info["pings"] == 200 and info["soundings"] == 12_800
     broken = bathyslam("info", str(tmp_path / "nothing_here.cereal"))
     assert broken.returncode == 2 and "file not found" in broken.stderr
+
+
+def test_a_survey_without_pings_is_a_clear_error(tmp_path):
+    from bathyslam.io.auvlib import write_auvlib
+
+    path = write_auvlib(tmp_path / "empty.cereal", np.zeros(0), np.zeros((0, 4, 4)),
+                        np.zeros((0, 3)), np.zeros(1, dtype=np.int64))
+    out = bathyslam("run", str(ROOT / "configs/antarctica.yaml"), "-o", str(tmp_path / "run"),
+                    "--set", f"dataset.path={path}")
+    assert out.returncode == 2 and "needs at least 2" in out.stderr
+    assert "Traceback" not in out.stderr
