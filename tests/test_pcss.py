@@ -162,3 +162,12 @@ def test_retrieval_returns_the_nearest_descriptors_and_the_exact_score():
     assert len(top_k) < len(full)
     exact = {(p.query, p.match): p.similarity.gamma for p in full}
     assert all(exact[(p.query, p.match)] == p.similarity.gamma for p in top_k)
+
+
+@settings(max_examples=60, deadline=None)
+@given(a=st.lists(st.integers(-3, 3), min_size=1, max_size=40),
+       b=st.lists(st.integers(-3, 3), min_size=1, max_size=40))
+def test_all_pairs_mean_is_exact_with_ties_and_zeros(a, b):
+    x, y = np.array(a, dtype=float) / 2, np.array(b, dtype=float) / 2
+    brute = point_similarity(x[:, None], y[None, :]).mean()
+    assert all_pairs_mean(sort_map(x), sort_map(y)) == pytest.approx(brute, rel=1e-12, abs=1e-12)

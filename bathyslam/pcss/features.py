@@ -36,7 +36,7 @@ def neighbourhood_pca(neighbourhoods: np.ndarray) -> tuple[np.ndarray, np.ndarra
     """Eigenvalues (n, 3) ascending and eigenvectors (n, 3, 3) (columns) of each
     neighbourhood's covariance (ddof = 0); neighbourhoods is (n, M, 3)."""
     centred = neighbourhoods - neighbourhoods.mean(axis=1, keepdims=True)
-    cov = np.einsum("nmi,nmj->nij", centred, centred) / neighbourhoods.shape[1]
+    cov = (centred.transpose(0, 2, 1) @ centred) / neighbourhoods.shape[1]
     return np.linalg.eigh(cov)
 
 
@@ -51,11 +51,12 @@ def quadric_curvature(points: np.ndarray, neighbourhoods: np.ndarray,
     # orient the frame: normal up (seabed seen from above), tangents right-handed about it
     frame = eigvecs * np.where(eigvecs[:, 2:3, 0] < 0, -1.0, 1.0)[:, :, None]
     frame[:, :, 1] = np.cross(frame[:, :, 0], frame[:, :, 2])
-    local = np.einsum("nmi,nij->nmj", neighbourhoods - points[:, None, :], frame)
+    local = (neighbourhoods - points[:, None, :]) @ frame
     x, y, z = local[..., 2], local[..., 1], local[..., 0]  # largest two spread, normal last
     A = np.stack([x * x, y * y, x * y, x, y, np.ones_like(x)], axis=-1)
-    AtA = np.einsum("nmi,nmj->nij", A, A)
-    Atz = np.einsum("nmi,nm->ni", A, z)
+    At = A.transpose(0, 2, 1)
+    AtA = At @ A
+    Atz = (At @ z[..., None])[..., 0]
     scale = np.trace(AtA, axis1=1, axis2=2)[:, None, None] * 1e-12
     coef = np.linalg.solve(AtA + scale * np.eye(6), Atz[..., None])[..., 0]
     a, b, c, d, e = coef[:, 0], coef[:, 1], coef[:, 2], coef[:, 3], coef[:, 4]

@@ -59,6 +59,7 @@ class SortedMap:
     inverse: tuple
     prefix: tuple  # cumulative sums of v, with a leading 0
     suffix: tuple  # sums of 1/(v + eps) from each index to the end, with a trailing 0
+    ranks: tuple  # 0, 1, ..., len(v) - 1 as floats (for `_count_below`)
     n: int
 
 
@@ -73,7 +74,14 @@ def sort_map(x: np.ndarray, eps: float = EPS) -> SortedMap:
         values=tuple(parts), inverse=tuple(inverse),
         prefix=tuple(np.concatenate([[0.0], np.cumsum(v)]) for v in parts),
         suffix=tuple(np.concatenate([np.cumsum(w[::-1])[::-1], [0.0]]) for w in inverse),
-        n=len(x))
+        ranks=tuple(np.arange(len(v), dtype=np.float64) for v in parts), n=len(x))
+
+
+def _count_below(v: np.ndarray, u: np.ndarray, ranks: np.ndarray) -> np.ndarray:
+    """#(v < u) for every u (both sorted): np.interp walks sorted queries with a guess,
+    about twice as fast as searchsorted. Where u equals some v the count may differ by the
+    tied entries, which changes nothing: at |a| = |b| both branches of s agree."""
+    return np.floor(np.interp(u, v, ranks, left=-1.0, right=len(v) - 1.0)).astype(np.int64) + 1
 
 
 def all_pairs_mean(a: SortedMap, b: SortedMap, eps: float = EPS) -> float:
@@ -91,7 +99,7 @@ def all_pairs_mean(a: SortedMap, b: SortedMap, eps: float = EPS) -> float:
             v = b.values[sb]
             if not len(v):
                 continue
-            k = np.searchsorted(v, u, side="left")
+            k = _count_below(v, u, b.ranks[sb])
             high, low = b.suffix[sb][k], b.prefix[sb][k]
             sign = 1.0 if sa == sb else -1.0
             total += (sign * np.dot(u, high) + eps * high.sum()
