@@ -111,9 +111,9 @@ def detect_and_evaluate(config: BathySlamConfig, run_dir: Path, survey, dr, keyf
     """Run the detector, write loops.csv and, with ground truth, evaluate (PR, AP, plot)."""
     cfg, d = config.pcss, config.submaps.crop_half_size_m
     cache = FeatureCache(cfg, run_dir / "cache" / "features")
-    notify(f"detection: feature maps of {len(keyframes)} keyframes", None)
     t0 = time.perf_counter()
-    features = cache.many([kf.points for kf in keyframes], config.compute.workers or os.cpu_count() or 1)
+    features = cache.many([kf.points for kf in keyframes], config.compute.workers or os.cpu_count() or 1,
+                          progress=lambda k, n: notify(f"detection: feature maps {k}/{n}", None))
     feature_s = time.perf_counter() - t0
     pings = [kf.ping for kf in keyframes]
 
