@@ -224,9 +224,13 @@ class PcssConfig(StrictModel):
 
 
 class ComputeConfig(StrictModel):
-    """How per-keyframe work is spread over cores (results do not depend on it)."""
+    """Where per-keyframe work runs (results do not depend on it)."""
 
+    executor: Literal["serial", "processes", "dask"] = Field(
+        "processes", description="serial, a local process pool, or a dask.distributed cluster")
     workers: int = Field(0, ge=0, description="processes for per-keyframe work; 0 = all cores")
+    scheduler: str | None = Field(None, description="dask scheduler address, e.g. tcp://host:8786")
+    connect_timeout_s: float = Field(10.0, gt=0, description="how long to wait for the scheduler")
 
 
 class OutputConfig(StrictModel):

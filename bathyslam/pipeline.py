@@ -7,7 +7,6 @@ not provide yet are listed as such in the report and on the terminal.
 from __future__ import annotations
 
 import csv
-import os
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -16,6 +15,7 @@ from typing import Any, Callable, Iterator
 import numpy as np
 from scipy.spatial import cKDTree
 
+from bathyslam.compute import executor
 from bathyslam.config import BathySlamConfig, dump_config
 from bathyslam.evaluation.loops import balanced_pairs, evaluate, pair_labels, plot_pr
 from bathyslam.evaluation.drift import drift_metrics
@@ -112,8 +112,9 @@ def detect_and_evaluate(config: BathySlamConfig, run_dir: Path, survey, dr, keyf
     cfg, d = config.pcss, config.submaps.crop_half_size_m
     cache = FeatureCache(cfg, run_dir / "cache" / "features")
     t0 = time.perf_counter()
-    features = cache.many([kf.points for kf in keyframes], config.compute.workers or os.cpu_count() or 1,
-                          progress=lambda k, n: notify(f"detection: feature maps {k}/{n}", None))
+    with executor(config.compute) as pool:
+        features = pool.map(cache, [kf.points for kf in keyframes],
+                            progress=lambda k, n: notify(f"detection: feature maps {k}/{n}", None))
     feature_s = time.perf_counter() - t0
     pings = [kf.ping for kf in keyframes]
 

@@ -10,12 +10,12 @@ Writes benchmarks/results/pcss_accuracy.md.
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
 import numpy as np
 
-from bathyslam.config import load_config
+from bathyslam.compute import executor
+from bathyslam.config import ComputeConfig, load_config
 from bathyslam.evaluation.loops import average_precision, balanced_pairs
 from bathyslam.navigation import dead_reckon
 from bathyslam.pcss.detector import FeatureCache, KeyframeDatabase
@@ -46,7 +46,8 @@ def main() -> None:
                                        np.random.default_rng([cfg.seed, 8]), max_per_class=400)
         for curvature in ("surface_variation", "quadric"):
             pcss = cfg.pcss.model_copy(update={"curvature": curvature})
-            feats = FeatureCache(pcss).many([k.points for k in kfs], os.cpu_count() or 1)
+            with executor(ComputeConfig()) as pool:
+                feats = pool.map(FeatureCache(pcss), [k.points for k in kfs])
             for pairing in ("nearest", "all_pairs"):
                 p = pcss.model_copy(update={"pairing": pairing})
                 db = KeyframeDatabase(p)

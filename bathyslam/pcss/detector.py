@@ -58,26 +58,6 @@ class FeatureCache:
         h.update(f"{self.cfg.neighbours}:{self.cfg.curvature}:v1".encode())
         return h.hexdigest()
 
-    def many(self, clouds: list[np.ndarray], workers: int = 1,
-             progress: Callable[[int, int], None] | None = None) -> list[FeatureMaps]:
-        """Feature maps of many clouds, computed in `workers` processes (same results);
-        `progress(done, total)` is called as they arrive."""
-        report = progress or (lambda done, total: None)
-        if workers <= 1 or len(clouds) < 2:
-            out = []
-            for c in clouds:
-                out.append(self(c))
-                report(len(out), len(clouds))
-            return out
-        from concurrent.futures import ProcessPoolExecutor
-
-        out = []
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            for fm in pool.map(self, clouds, chunksize=max(1, len(clouds) // (16 * workers))):
-                out.append(fm)
-                report(len(out), len(clouds))
-        return out
-
     def __call__(self, points: np.ndarray) -> FeatureMaps:
         path = self.folder / f"{self.key(points)}.npy" if self.folder is not None else None
         if path is not None and path.exists():

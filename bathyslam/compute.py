@@ -1,0 +1,95 @@
+"""One executor interface for per-keyframe work: serial, local processes, or a Dask cluster.
+
+`executor(cfg)` yields an object with `map(fn, items, progress=None) -> list` that returns
+results in input order, so every backend gives exactly the serial results. `dask` connects
+to an existing dask.distributed scheduler (`compute.scheduler`); no home-made job queue.
+"""
+
+from __future__ import annotations
+
+import os
+from contextlib import contextmanager
+from typing import Any, Callable, Iterator, Sequence
+
+from bathyslam.config import ComputeConfig
+from bathyslam.errors import BathyslamError
+
+Progress = Callable[[int, int], None]
+
+
+class SerialExecutor:
+    """Runs everything in this process."""
+
+    def map(self, fn: Callable, items: Sequence, progress: Progress | None = None) -> list:
+        out = []
+        for item in items:
+            out.append(fn(item))
+            if progress:
+                progress(len(out), len(items))
+        return out
+
+
+class ProcessExecutor:
+    """A local process pool (one process per core by default)."""
+
+    def __init__(self, pool) -> None:
+        self.pool = pool
+
+    def map(self, fn: Callable, items: Sequence, progress: Progress | None = None) -> list:
+        out = []
+        chunk = max(1, len(items) // (16 * (self.pool._max_workers or 1)))
+        for result in self.pool.map(fn, items, chunksize=chunk):
+            out.append(result)
+            if progress:
+                progress(len(out), len(items))
+        return out
+
+
+class DaskExecutor:
+    """Tasks on a dask.distributed cluster, gathered back in input order."""
+
+    def __init__(self, client) -> None:
+        self.client = client
+
+    def map(self, fn: Callable, items: Sequence, progress: Progress | None = None) -> list:
+        from distributed import as_completed
+
+        futures = self.client.map(fn, list(items), pure=False)
+        for done, _ in enumerate(as_completed(futures), start=1):
+            if progress:
+                progress(done, len(futures))
+        return self.client.gather(futures)
+
+
+@contextmanager
+def executor(cfg: ComputeConfig) -> Iterator[Any]:
+    """The configured executor, shut down (or disconnected) on exit."""
+    if cfg.executor == "serial" or (cfg.executor == "processes" and _workers(cfg) <= 1):
+        yield SerialExecutor()
+    elif cfg.executor == "processes":
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=_workers(cfg)) as pool:
+            yield ProcessExecutor(pool)
+    else:
+        try:
+            from distributed import Client
+        except ImportError:
+            raise BathyslamError("compute.executor=dask needs dask.distributed: "
+                                 "pip install 'bathyslam[dask]'") from None
+        if not cfg.scheduler:
+            raise BathyslamError("compute.executor=dask needs compute.scheduler "
+                                 "(the address of a running dask scheduler)")
+        try:
+            client = Client(cfg.scheduler, timeout=cfg.connect_timeout_s)
+        except OSError as err:
+            raise BathyslamError(f"cannot reach the dask scheduler at {cfg.scheduler} "
+                                 f"({err})") from None
+        try:
+            yield DaskExecutor(client)
+        finally:
+            client.close()
+
+
+def _workers(cfg: ComputeConfig) -> int:
+    return cfg.workers or os.cpu_count() or 1
