@@ -20,7 +20,7 @@ import numpy as np
 from bathyslam.config import load_config
 from bathyslam.navigation import dead_reckon
 from bathyslam.pcss.detector import DescriptorIndex, KeyframeDatabase
-from bathyslam.pcss.features import feature_maps
+from bathyslam.pcss.features import compute_maps
 from bathyslam.sim.simulate import simulate
 from bathyslam.submaps import build_keyframes
 
@@ -47,11 +47,11 @@ def main() -> None:
     real = kfs[:50]
     rows = ["| what | median | target |", "| --- | ---: | ---: |"]
     for curvature in ("surface_variation", "quadric"):
-        t = median_time(lambda: feature_maps(real[0].points, 100, curvature), args.repeat)
+        t = median_time(lambda: compute_maps(real[0].points, 100, curvature), args.repeat)
         rows.append(f"| features per keyframe, {curvature} (8192 points, M = 100, 1 process) | "
                     f"{1000 * t:.0f} ms | < 500 ms |")
         print(rows[-1], flush=True)
-    feats = [feature_maps(k.points, 100) for k in real]
+    feats = [compute_maps(k.points, 100) for k in real]
     for pairing, target in (("nearest", "< 20 ms"), ("all_pairs", "< 2 ms")):
         db = KeyframeDatabase(cfg.pcss.model_copy(update={"pairing": pairing}))
         for k, f in zip(real, feats):

@@ -10,6 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from bathyslam.config import PcssConfig
 from bathyslam.pcss import feature_maps, similarity
+from bathyslam.pcss.features import compute_maps
 from bathyslam.pcss.detector import KeyframeDatabase, descriptor, detect
 from bathyslam.pcss.similarity import (all_pairs_mean, nearest_similarity, point_similarity,
                                        sort_map)
@@ -57,7 +58,7 @@ def brute_feature_maps(points: np.ndarray, M: int, curvature: str) -> np.ndarray
 @pytest.mark.parametrize("curvature", ["surface_variation", "quadric"])
 def test_feature_maps_match_brute_force(curvature):
     pts = terrain_cloud(150, 1)
-    fast = feature_maps(pts, neighbours=12, curvature=curvature).maps
+    fast = compute_maps(pts, neighbours=12, curvature=curvature).maps
     slow = brute_feature_maps(pts, 12, curvature)
     assert np.allclose(fast, slow, rtol=1e-6, atol=1e-9)
 
@@ -67,17 +68,17 @@ def test_feature_maps_are_translation_invariant_and_surface_variation_rotation_i
     shift = np.array([120.0, -45.0, -200.0])
     R = Rotation.from_euler("z", 37, degrees=True).as_matrix()
     for curvature in ("surface_variation", "quadric"):
-        a = feature_maps(pts, 20, curvature).maps
-        assert np.allclose(a, feature_maps(pts + shift, 20, curvature).maps, rtol=1e-6, atol=1e-8)
-    a = feature_maps(pts, 20).maps
-    assert np.allclose(a, feature_maps(pts @ R.T + shift, 20).maps, rtol=1e-6, atol=1e-8)
+        a = compute_maps(pts, 20, curvature).maps
+        assert np.allclose(a, compute_maps(pts + shift, 20, curvature).maps, rtol=1e-6, atol=1e-8)
+    a = compute_maps(pts, 20).maps
+    assert np.allclose(a, compute_maps(pts @ R.T + shift, 20).maps, rtol=1e-6, atol=1e-8)
 
 
 def test_bad_clouds_are_rejected():
     with pytest.raises(ValueError, match=r"\(N, 3\)"):
         feature_maps(np.zeros((10, 2)))
     with pytest.raises(ValueError, match="at least 3"):
-        feature_maps(np.zeros((2, 3)))
+        compute_maps(np.zeros((2, 3)))
 
 
 @settings(max_examples=80, deadline=None)
@@ -92,8 +93,8 @@ def test_all_pairs_mean_equals_brute_force(a, b):
 
 def test_nearest_similarity_matches_brute_force():
     rng = np.random.default_rng(3)
-    fa = feature_maps(terrain_cloud(300, 4), 15)
-    fb = feature_maps(terrain_cloud(250, 5), 15)
+    fa = compute_maps(terrain_cloud(300, 4), 15)
+    fb = compute_maps(terrain_cloud(250, 5), 15)
     S = nearest_similarity(fa, fb)
     def one_way(src, dst):
         out = np.zeros(6)
@@ -131,7 +132,7 @@ def _keyframes(n: int, spacing: float = 10.0) -> list[Keyframe]:
 
 def test_detector_excludes_recent_and_gates_by_distance():
     kfs = _keyframes(20)
-    feats = [feature_maps(k.points, 10) for k in kfs]
+    feats = [compute_maps(k.points, 10) for k in kfs]
     cfg = PcssConfig(neighbours=10, exclude_recent_pings=500, gate_sigmas=1.0)
     _, pairs = detect(kfs, feats, cfg, gate_sigma_m=lambda i, j: 1.0, half_size_m=5.0)
     for p in pairs:
@@ -145,7 +146,7 @@ def test_detector_excludes_recent_and_gates_by_distance():
 
 def test_retrieval_returns_the_nearest_descriptors_and_the_exact_score():
     kfs = _keyframes(60)
-    feats = [feature_maps(k.points, 10) for k in kfs]
+    feats = [compute_maps(k.points, 10) for k in kfs]
     cfg = PcssConfig(neighbours=10, exclude_recent_pings=0, gating=False)
     db = KeyframeDatabase(cfg)
     for k, f in zip(kfs, feats):
@@ -171,3 +172,12 @@ def test_all_pairs_mean_is_exact_with_ties_and_zeros(a, b):
     x, y = np.array(a, dtype=float) / 2, np.array(b, dtype=float) / 2
     brute = point_similarity(x[:, None], y[None, :]).mean()
     assert all_pairs_mean(sort_map(x), sort_map(y)) == pytest.approx(brute, rel=1e-12, abs=1e-12)
+
+
+def test_public_feature_maps_uses_the_config():
+    pts = terrain_cloud(300, 9)
+    from bathyslam.pcss import feature_maps as public
+
+    assert np.array_equal(public(pts).maps, compute_maps(pts, 100, "surface_variation").maps)
+    quad = public(pts, PcssConfig(neighbours=20, curvature="quadric"))
+    assert np.array_equal(quad.maps, compute_maps(pts, 20, "quadric").maps)

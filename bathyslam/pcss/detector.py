@@ -67,7 +67,7 @@ class FeatureCache:
                     return FeatureMaps(points=points, maps=maps)
             except (OSError, ValueError):
                 pass  # a damaged cache entry is recomputed
-        fm = feature_maps(points, self.cfg.neighbours, self.cfg.curvature)
+        fm = feature_maps(points, self.cfg)
         if path is not None:
             tmp = path.with_suffix(".tmp.npy")
             np.save(tmp, fm.maps)

@@ -67,7 +67,16 @@ def _mean_var(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return q.mean(axis=1), q.var(axis=1, ddof=1)
 
 
-def feature_maps(points: np.ndarray, neighbours: int = 100,
+def feature_maps(points: np.ndarray, config=None) -> FeatureMaps:
+    """The six feature maps of an (N, 3) cloud with a `PcssConfig` (default: the paper's
+    settings, M = 100 and surface variation)."""
+    from bathyslam.config import PcssConfig
+
+    cfg = config or PcssConfig()
+    return compute_maps(points, cfg.neighbours, cfg.curvature)
+
+
+def compute_maps(points: np.ndarray, neighbours: int = 100,
                  curvature: str = "surface_variation") -> FeatureMaps:
     """The six feature maps of a cloud (n, 3); one kNN query, everything else batched."""
     points = np.asarray(points, dtype=np.float64)

@@ -123,8 +123,7 @@ def similarity(cloud_a: np.ndarray, cloud_b: np.ndarray, config=None) -> Similar
     from bathyslam.pcss.features import feature_maps
 
     cfg = config or PcssConfig()
-    fa = feature_maps(cloud_a, cfg.neighbours, cfg.curvature)
-    fb = feature_maps(cloud_b, cfg.neighbours, cfg.curvature)
+    fa, fb = feature_maps(cloud_a, cfg), feature_maps(cloud_b, cfg)
     if cfg.pairing == "nearest":
         S = nearest_similarity(fa, fb, eps=cfg.epsilon)
     else:
