@@ -6,25 +6,22 @@ not provide yet are listed as such in the report and on the terminal.
 
 from __future__ import annotations
 
-import csv
 import time
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from bathyslam.compute import executor
 from bathyslam.config import BathySlamConfig, dump_config
-from bathyslam.evaluation.loops import balanced_pairs, evaluate, pair_labels, plot_pr
+from bathyslam.evaluation.loops import (balanced_pairs, evaluate, pair_labels, plot_pr,
+                                        position_free_scores)
 from bathyslam.evaluation.drift import drift_metrics
 from bathyslam.io import open_survey
 from bathyslam.navigation import dead_reckon
-from bathyslam.outputs import atomic_path, write_json, write_text
-from bathyslam.pcss.detector import FeatureCache, KeyframeDatabase, detect
-from bathyslam.pcss.features import MAP_NAMES, FeatureMaps
-from bathyslam.pcss.similarity import nearest_similarity
+from bathyslam.outputs import write_json, write_text
+from bathyslam.pcss.detector import FeatureCache, detect, write_loops_csv
 from bathyslam.submaps import build_keyframes
 from bathyslam.summary import survey_summary
 from bathyslam.trajectory_io import write_tum
@@ -124,16 +121,17 @@ def detect_and_evaluate(config: BathySlamConfig, run_dir: Path, survey, dr, keyf
 
     db, pairs = detect(keyframes, features, cfg, gate_sigma, d,
                        progress=lambda k, n: notify(f"detection: keyframe {k}/{n}", None))
-    truth_xy = (survey.true_poses[pings, :2, 3] if survey.true_poses is not None and keyframes
-                else None)
-    write_loops_csv(run_dir / "loops.csv", pairs, keyframes, truth_xy, d)
     out: dict[str, Any] = {"pairs_scored": len(pairs), "loops": int(sum(p.is_loop for p in pairs)),
                            "feature_seconds": round(feature_s, 3)}
-    if truth_xy is None or not pairs:
+    if survey.true_poses is None or not pairs:
+        write_loops_csv(run_dir / "loops.csv", pairs, keyframes)
         return out
-    scores = np.array([p.similarity.gamma for p in pairs])
-    true_dist = np.array([np.linalg.norm(truth_xy[p.query] - truth_xy[p.match]) for p in pairs])
+    truth_xy = survey.true_poses[pings, :2, 3]
+    q, m = np.array([[p.query, p.match] for p in pairs]).T
+    true_dist = np.linalg.norm(truth_xy[q] - truth_xy[m], axis=1)
     labels = pair_labels(true_dist, d)
+    write_loops_csv(run_dir / "loops.csv", pairs, keyframes, true_dist, labels)
+    scores = np.array([p.similarity.gamma for p in pairs])
     out["candidates"] = evaluate(scores, labels, cfg.score_threshold)
     # the paper's protocol (balanced pairs) and its position-free variant
     rng = np.random.default_rng([config.seed, 8])
@@ -149,44 +147,3 @@ def detect_and_evaluate(config: BathySlamConfig, run_dir: Path, survey, dr, keyf
     plot_pr(curves, run_dir / "pr_curve.png",
             f"PCSS {cfg.pairing}, {cfg.curvature} ({config.name})")
     return out
-
-
-def position_free_scores(db: KeyframeDatabase, pairs: np.ndarray, cfg) -> np.ndarray:
-    """Gamma of each pair with both crops shifted so their keyframes sit at x = y = 0."""
-    if cfg.pairing == "all_pairs":  # pose-independent already
-        return np.array([db.score(int(i), int(j)).gamma for i, j in pairs])
-    centred: dict[int, tuple[FeatureMaps, cKDTree]] = {}
-
-    def get(k: int):
-        if k not in centred:
-            shift = np.r_[db.keyframes[k].position[:2], 0.0]
-            fm = FeatureMaps(points=db.features[k].points - shift, maps=db.features[k].maps)
-            centred[k] = (fm, cKDTree(fm.points))
-        return centred[k]
-
-    out = []
-    for i, j in pairs:
-        (fa, ta), (fb, tb) = get(int(i)), get(int(j))
-        out.append(nearest_similarity(fa, fb, ta, tb, cfg.epsilon).sum())
-    return np.array(out)
-
-
-def write_loops_csv(path: Path, pairs, keyframes, truth_xy, half_size_m: float) -> Path:
-    """One row per scored pair: ids, pings, Gamma, the six S, distances, label, decision."""
-    header = ["query_kf", "match_kf", "query_ping", "match_ping", "gamma", *MAP_NAMES,
-              "dr_distance_m", "true_distance_m", "label", "decision"]
-    rows = []
-    for p in pairs:
-        true_d = (float(np.linalg.norm(truth_xy[p.query] - truth_xy[p.match]))
-                  if truth_xy is not None else float("nan"))
-        label = {1: "positive", 0: "negative", -1: "ignored"}[
-            int(pair_labels(np.array([true_d]), half_size_m)[0])] if truth_xy is not None else ""
-        rows.append([p.query, p.match, keyframes[p.query].ping, keyframes[p.match].ping,
-                     f"{p.similarity.gamma:.6f}", *(f"{v:.6f}" for v in p.similarity.S),
-                     f"{p.dr_distance_m:.3f}", f"{true_d:.3f}", label,
-                     "loop" if p.is_loop else "no loop"])
-    with atomic_path(path) as tmp, open(tmp, "w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(header)
-        writer.writerows(rows)
-    return path

@@ -9,6 +9,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
+
+from bathyslam.pcss.detector import KeyframeDatabase
+from bathyslam.pcss.features import FeatureMaps
+from bathyslam.pcss.similarity import nearest_similarity
 
 POSITIVE_FRACTION_OF_D = 0.5
 NEGATIVE_MULTIPLE_OF_D = 2.0
@@ -106,3 +111,23 @@ def plot_pr(curves: dict[str, tuple[np.ndarray, np.ndarray]], path: Path, title:
         fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path
+
+
+def position_free_scores(db: KeyframeDatabase, pairs: np.ndarray, cfg) -> np.ndarray:
+    """Gamma of each pair with both crops shifted so their keyframes sit at x = y = 0."""
+    if cfg.pairing == "all_pairs":  # pose-independent already
+        return np.array([db.score(int(i), int(j)).gamma for i, j in pairs])
+    centred: dict[int, tuple[FeatureMaps, cKDTree]] = {}
+
+    def get(k: int):
+        if k not in centred:
+            shift = np.r_[db.keyframes[k].position[:2], 0.0]
+            fm = FeatureMaps(points=db.features[k].points - shift, maps=db.features[k].maps)
+            centred[k] = (fm, cKDTree(fm.points))
+        return centred[k]
+
+    out = []
+    for i, j in pairs:
+        (fa, ta), (fb, tb) = get(int(i)), get(int(j))
+        out.append(nearest_similarity(fa, fb, ta, tb, cfg.epsilon).sum())
+    return np.array(out)
