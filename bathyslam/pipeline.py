@@ -113,11 +113,10 @@ def detect_and_evaluate(config: BathySlamConfig, run_dir: Path, survey, dr, keyf
         features = pool.map(cache, [kf.points for kf in keyframes],
                             progress=lambda k, n: notify(f"detection: feature maps {k}/{n}", None))
     feature_s = time.perf_counter() - t0
-    pings = [kf.ping for kf in keyframes]
+    pings = np.array([kf.ping for kf in keyframes], dtype=np.int64)
 
-    def gate_sigma(i: int, j: int) -> float:
-        C = dr.relative_covariance(pings[i], pings[j])
-        return float(np.sqrt(C[3, 3] + C[4, 4]))
+    def gate_sigma(ids: np.ndarray, q: int) -> np.ndarray:
+        return dr.relative_horizontal_sigma(pings[ids], int(pings[q]))
 
     db, pairs = detect(keyframes, features, cfg, gate_sigma, d,
                        progress=lambda k, n: notify(f"detection: keyframe {k}/{n}", None))

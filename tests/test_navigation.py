@@ -70,6 +70,15 @@ def test_relative_covariance_grows_with_separation_and_is_not_constant():
     assert np.all(np.linalg.eigvalsh(cov) > 0)
 
 
+def test_vectorised_gate_sigma_matches_the_full_covariance():
+    cfg, s = _survey()
+    dr = dead_reckon(s, cfg.navigation)
+    i = np.array([0, 50, 200, 399])
+    fast = dr.relative_horizontal_sigma(i, 400)
+    full = [np.sqrt(np.trace(dr._world_covariance(int(k), 400)[3:5, 3:5])) for k in i]
+    assert np.allclose(fast, full, rtol=1e-6)
+
+
 def test_dvl_dropout_is_bridged_with_growing_uncertainty():
     cfg, s = _survey()
     dvl = s.dvl

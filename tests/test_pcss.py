@@ -134,13 +134,13 @@ def test_detector_excludes_recent_and_gates_by_distance():
     kfs = _keyframes(20)
     feats = [compute_maps(k.points, 10) for k in kfs]
     cfg = PcssConfig(neighbours=10, exclude_recent_pings=500, gate_sigmas=1.0)
-    _, pairs = detect(kfs, feats, cfg, gate_sigma_m=lambda i, j: 1.0, half_size_m=5.0)
+    _, pairs = detect(kfs, feats, cfg, gate_sigma_m=lambda ids, q: np.ones(len(ids)), half_size_m=5.0)
     for p in pairs:
         assert kfs[p.query].ping - kfs[p.match].ping >= 500
         assert p.dr_distance_m <= np.sqrt(2) * 5.0 + 1.0
         assert p.is_loop == (p.similarity.gamma > cfg.score_threshold)
     assert pairs  # keyframes 10 apart revisit the same x
-    ungated = detect(kfs, feats, cfg.model_copy(update={"gating": False}), lambda i, j: 1.0, 5.0)[1]
+    ungated = detect(kfs, feats, cfg.model_copy(update={"gating": False}), lambda ids, q: np.ones(len(ids)), 5.0)[1]
     assert len(ungated) > len(pairs)
 
 
@@ -158,8 +158,8 @@ def test_retrieval_returns_the_nearest_descriptors_and_the_exact_score():
     scale = table.std(axis=0) + 1e-12
     dist = np.linalg.norm((table[:59] - table[q]) / scale, axis=1)
     assert set(top) == set(np.argsort(dist)[:5])
-    full = detect(kfs, feats, cfg, lambda i, j: 0.0, 5.0)[1]
-    top_k = detect(kfs, feats, cfg.model_copy(update={"retrieval_top_k": 5}), lambda i, j: 0.0, 5.0)[1]
+    full = detect(kfs, feats, cfg, lambda ids, q: np.zeros(len(ids)), 5.0)[1]
+    top_k = detect(kfs, feats, cfg.model_copy(update={"retrieval_top_k": 5}), lambda ids, q: np.zeros(len(ids)), 5.0)[1]
     assert len(top_k) < len(full)
     exact = {(p.query, p.match): p.similarity.gamma for p in full}
     assert all(exact[(p.query, p.match)] == p.similarity.gamma for p in top_k)

@@ -154,7 +154,8 @@ class KeyframeDatabase:
         return self.index.query(self.index.descriptors[q], eligible, k)
 
 
-def eligible_candidates(db: KeyframeDatabase, q: int, gate_sigma_m: Callable[[int, int], float],
+def eligible_candidates(db: KeyframeDatabase, q: int,
+                        gate_sigma_m: Callable[[np.ndarray, int], np.ndarray],
                         half_size_m: float) -> np.ndarray:
     """Earlier keyframes outside the recent window that pass the DR-distance gate: a DR
     distance within sqrt(2) d (crops that can share ground) plus `gate_sigmas` DR sigmas."""
@@ -165,14 +166,14 @@ def eligible_candidates(db: KeyframeDatabase, q: int, gate_sigma_m: Callable[[in
     if cfg.gating and ids.size:
         pos = np.array([db.keyframes[i].position[:2] for i in ids])
         dist = np.linalg.norm(pos - kq.position[:2], axis=1)
-        limit = np.array([np.sqrt(2) * half_size_m + cfg.gate_sigmas * gate_sigma_m(i, q)
-                          for i in ids])
+        limit = np.sqrt(2) * half_size_m + cfg.gate_sigmas * gate_sigma_m(ids, q)
         ids = ids[dist <= limit]
     return ids
 
 
 def detect(keyframes: list[Keyframe], features: list[FeatureMaps],
-           cfg: PcssConfig, gate_sigma_m: Callable[[int, int], float], half_size_m: float,
+           cfg: PcssConfig, gate_sigma_m: Callable[[np.ndarray, int], np.ndarray],
+           half_size_m: float,
            progress: Callable[[int, int], None] | None = None
            ) -> tuple[KeyframeDatabase, list[ScoredPair]]:
     """Run the detector over keyframes in survey order; every scored pair is returned."""
