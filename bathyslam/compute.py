@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import os
 from contextlib import contextmanager
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any, Callable, Iterable, Iterator, Sequence
 
 from bathyslam.config import ComputeConfig
 from bathyslam.errors import BathyslamError
@@ -17,32 +17,32 @@ from bathyslam.errors import BathyslamError
 Progress = Callable[[int, int], None]
 
 
+def _collect(results: Iterable, total: int, progress: Progress | None) -> list:
+    """Gather results in order, reporting (done, total) after each."""
+    out = []
+    for result in results:
+        out.append(result)
+        if progress:
+            progress(len(out), total)
+    return out
+
+
 class SerialExecutor:
     """Runs everything in this process."""
 
     def map(self, fn: Callable, items: Sequence, progress: Progress | None = None) -> list:
-        out = []
-        for item in items:
-            out.append(fn(item))
-            if progress:
-                progress(len(out), len(items))
-        return out
+        return _collect(map(fn, items), len(items), progress)
 
 
 class ProcessExecutor:
     """A local process pool (one process per core by default)."""
 
-    def __init__(self, pool) -> None:
-        self.pool = pool
+    def __init__(self, pool, workers: int) -> None:
+        self.pool, self.workers = pool, workers
 
     def map(self, fn: Callable, items: Sequence, progress: Progress | None = None) -> list:
-        out = []
-        chunk = max(1, len(items) // (16 * (self.pool._max_workers or 1)))
-        for result in self.pool.map(fn, items, chunksize=chunk):
-            out.append(result)
-            if progress:
-                progress(len(out), len(items))
-        return out
+        chunk = max(1, len(items) // (16 * self.workers))
+        return _collect(self.pool.map(fn, items, chunksize=chunk), len(items), progress)
 
 
 class DaskExecutor:
@@ -70,7 +70,7 @@ def executor(cfg: ComputeConfig) -> Iterator[Any]:
         from concurrent.futures import ProcessPoolExecutor
 
         with ProcessPoolExecutor(max_workers=_workers(cfg)) as pool:
-            yield ProcessExecutor(pool)
+            yield ProcessExecutor(pool, _workers(cfg))
     else:
         try:
             from distributed import Client

@@ -19,6 +19,14 @@ from bathyslam.sim.presets import SENSOR_QUALITY, SURVEY_PRESETS, deep_merge
 Range = tuple[float, float]
 
 
+def _with_preset(data: Any, key: str, default: str, presets: dict) -> Any:
+    """`data` with the values of its named preset filled in underneath (explicit ones win);
+    an unknown preset name is left for validation to report."""
+    if isinstance(data, dict) and data.get(key, default) in presets:
+        return deep_merge(presets[data.get(key, default)], data)
+    return data
+
+
 class StrictModel(BaseModel):
     """Base model: unknown keys are errors, assignments are validated."""
 
@@ -140,18 +148,14 @@ class SensorsConfig(StrictModel):
     @model_validator(mode="before")
     @classmethod
     def _apply_quality(cls, data: Any) -> Any:
-        if isinstance(data, dict):
-            quality = data.get("quality", "poor")
-            if quality in SENSOR_QUALITY:
-                return deep_merge(SENSOR_QUALITY[quality], data)
-        return data
+        return _with_preset(data, "quality", "poor", SENSOR_QUALITY)
 
 
 class SimulationConfig(StrictModel):
     """The built-in survey simulator; `preset` fills every value not given explicitly."""
 
     preset: Literal["deep", "shallow"] = "deep"
-    scale: float = Field(1.0, gt=0, description="area factor; ~17 gives Antarctica size")
+    scale: float = Field(1.0, gt=0, description="area factor; 23 gives an Antarctica-sized survey")
     terrain: TerrainConfig
     trajectory: TrajectoryConfig
     mbes: MbesConfig
@@ -160,11 +164,7 @@ class SimulationConfig(StrictModel):
     @model_validator(mode="before")
     @classmethod
     def _apply_preset(cls, data: Any) -> Any:
-        if isinstance(data, dict):
-            preset = data.get("preset", "deep")
-            if preset in SURVEY_PRESETS:
-                return deep_merge(SURVEY_PRESETS[preset], data)
-        return data
+        return _with_preset(data, "preset", "deep", SURVEY_PRESETS)
 
 
 class NavigationConfig(StrictModel):
