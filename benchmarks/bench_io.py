@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from results_table import save_table
+
 ROOT = Path(__file__).resolve().parents[1]
 CHILD = """
 import resource, sys, time
@@ -83,10 +85,7 @@ def main() -> None:
     header = ("| pings | soundings | file (GB) | write (s) | read, median of "
               f"{args.repeat} (s) | peak RSS (MiB) | soundings float64 (MiB) | RSS / soundings |\n"
               "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n")
-    text = header + row + "\n"
-    (ROOT / "benchmarks/results/io.md").write_text(
-        "# auvlib reader (2 cores)\n\n`.venv/bin/python benchmarks/bench_io.py`\n\n" + text)
-    print(text)
+    save_table("io", "auvlib reader (2 cores)", [header.rstrip(), row])
 
 
 if __name__ == "__main__":

@@ -17,6 +17,8 @@ from bathyslam.evaluation.drift import drift_metrics
 from bathyslam.navigation import dead_reckon, integrate_dvl_gyro
 from bathyslam.sim.simulate import simulate
 
+from results_table import save_table
+
 ROOT = Path(__file__).resolve().parents[1]
 SURVEYS = {"deep": "configs/synthetic.yaml", "shallow": "configs/synthetic_shallow.yaml"}
 
@@ -40,11 +42,7 @@ def main() -> None:
                             f"{m['max_drift_pct']:.3f} | {m['heading_error_mean_deg']:.2f} / "
                             f"{m['heading_error_max_deg']:.2f} | {secs:.1f} |")
                 print(rows[-1], flush=True)
-    text = "\n".join(rows) + "\n"
-    out = ROOT / "benchmarks/results/navigation.md"
-    out.write_text("# Dead-reckoning drift (2 cores)\n\n`.venv/bin/python "
-                   "benchmarks/bench_navigation.py`\n\n" + text)
-    print(text)
+    save_table("navigation", "Dead-reckoning drift (2 cores)", rows)
 
 
 if __name__ == "__main__":

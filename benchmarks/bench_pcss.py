@@ -24,6 +24,8 @@ from bathyslam.pcss.features import compute_maps
 from bathyslam.sim.simulate import simulate
 from bathyslam.submaps import build_keyframes
 
+from results_table import save_table
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -85,10 +87,7 @@ def main() -> None:
             rows.append(f"| search {size:,} keyframes, {what} (all_pairs) | {t:.3f} s | "
                         f"{'sublinear' if top_k else '-'} |")
             print(rows[-1], flush=True)
-    text = "\n".join(rows) + "\n"
-    (ROOT / "benchmarks/results/pcss_timing.md").write_text(
-        "# PCSS timing (2 cores)\n\n`.venv/bin/python benchmarks/bench_pcss.py`\n\n" + text)
-    print(text)
+    save_table("pcss_timing", "PCSS timing (2 cores)", rows)
 
 
 if __name__ == "__main__":

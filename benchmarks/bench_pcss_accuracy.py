@@ -23,6 +23,8 @@ from bathyslam.pipeline import position_free_scores
 from bathyslam.sim.simulate import simulate
 from bathyslam.submaps import build_keyframes
 
+from results_table import save_table
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -59,11 +61,7 @@ def main() -> None:
                             f"{int((labels == 0).sum())} | {average_precision(paper, labels):.3f} | "
                             f"{average_precision(free, labels):.3f} |")
                 print(rows[-1], flush=True)
-    text = "\n".join(rows) + "\n"
-    (ROOT / "benchmarks/results/pcss_accuracy.md").write_text(
-        "# PCSS accuracy on the built-in surveys\n\n`.venv/bin/python "
-        "benchmarks/bench_pcss_accuracy.py`\n\n" + text)
-    print(text)
+    save_table("pcss_accuracy", "PCSS accuracy on the built-in surveys", rows)
 
 
 if __name__ == "__main__":

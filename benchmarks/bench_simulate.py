@@ -14,6 +14,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from results_table import save_table
+
 ROOT = Path(__file__).resolve().parents[1]
 CASES = [
     ("deep demo", "configs/synthetic.yaml", []),
@@ -57,10 +59,7 @@ def main() -> None:
         rss = max(r[3] for r in runs)
         rows.append(f"| {name} | {pings:,} | {soundings:,} | {t:.1f} | {repeat} | {rss:,.0f} |")
         print(rows[-1], flush=True)
-    text = "\n".join(rows) + "\n"
-    (ROOT / "benchmarks/results/simulate.md").write_text(
-        "# Simulator timing (2 cores)\n\n`.venv/bin/python benchmarks/bench_simulate.py`\n\n" + text)
-    print(text)
+    save_table("simulate", "Simulator timing (2 cores)", rows)
 
 
 if __name__ == "__main__":
