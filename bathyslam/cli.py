@@ -1,4 +1,4 @@
-"""Command line: `python -m bathyslam {run,simulate,info,dump-config}`.
+"""Command line: `python -m bathyslam {run,loops,evaluate,simulate,info,dump-config}`.
 
 The CLI only parses arguments and prints; the work lives in the stage modules. Any
 `BathyslamError` (bad config, bad survey file) becomes one line on stderr and exit code 2.
@@ -146,7 +146,9 @@ def run(config: Path = typer.Argument(..., help="run config (YAML)"),
         output: Optional[Path] = typer.Option(None, "-o", "--output",
                                               help="run folder [default: runs/<config>-<time>]"),
         overrides: Optional[List[str]] = SetOption,
-        no_viz: bool = typer.Option(False, "--no-viz", help="skip the rerun recording")) -> None:
+        no_viz: bool = typer.Option(False, "--no-viz", help="skip the rerun recording"),
+        view: bool = typer.Option(False, "--view", help="open the recording in the rerun viewer")
+        ) -> None:
     """Run the SLAM pipeline on a survey and write every output into a run folder."""
     from bathyslam.pipeline import run as run_pipeline
 
@@ -155,6 +157,14 @@ def run(config: Path = typer.Argument(..., help="run config (YAML)"),
     report = _with_status(cfg, run_dir, lambda notify: run_pipeline(
         cfg, Path(run_dir), visualise=not no_viz, notify=notify))
     _print_run(cfg, report, run_dir)
+    if view and not no_viz:
+        from bathyslam.viz import spawn_viewer, viewer_available
+
+        if viewer_available():
+            spawn_viewer(Path(run_dir) / "recording.rrd")
+        else:
+            err_console.print("no display here: open it elsewhere with "
+                              f"`rerun {Path(run_dir) / 'recording.rrd'}`")
 
 
 def _with_status(cfg, run_dir: Path, work):
@@ -170,33 +180,78 @@ def _with_status(cfg, run_dir: Path, work):
 
 
 def _print_run(cfg, report: dict, run_dir: Path) -> None:
-    """The end-of-run tables: stages and timings, DR drift, detection results, survey."""
-    table = Table(title=f"bathyslam run {cfg.name}")
+    """The end-of-run tables: stages and timings, then the results."""
+    table = Table(title=f"bathyslam run {cfg.name}: stages")
     table.add_column("stage")
     table.add_column("status")
     table.add_column("time (s)", justify="right")
     for name, entry in report["stages"].items():
         table.add_row(name, entry["status"], f"{entry.get('seconds', 0):.2f}")
-    for name in report["not_yet_available"]:
-        table.add_row(name, "[yellow]not yet available in this version[/]", "-")
+    for name in report["skipped_stages"]:
+        table.add_row(name, "[yellow]skipped[/]", "-")
     console.print(table)
-    nav = report["stages"].get("navigation", {})
-    if "max_drift_pct" in nav:
-        console.print(f"dead reckoning ({nav['mode']}): final error {nav['final_error_m']:.2f} m "
-                      f"({nav['final_drift_pct']:.2f} % of {nav['distance_m'] / 1000:.2f} km), "
-                      f"max drift {nav['max_drift_pct']:.2f} %, heading error mean "
-                      f"{nav['heading_error_mean_deg']:.2f} deg")
-    det = report["stages"].get("detection", {})
-    if det:
-        console.print(f"detection: {det['pairs_scored']:,} pairs scored, {det['loops']:,} loops "
-                      f"(Gamma > {cfg.pcss.score_threshold})")
-        for key in ("paper_protocol", "position_free_protocol", "candidates"):
-            if key in det and "ap" in det[key]:
-                e = det[key]
-                console.print(f"  {key.replace('_', ' ')}: AP {e['ap']:.3f} over "
-                              f"{e['positives']} positive / {e['negatives']} negative pairs")
+    console.print(_results_table(cfg, report["stages"]))
     console.print(_summary_table(report["survey"]))
     console.print(f"outputs in {run_dir}")
+
+
+def _results_table(cfg, stages: dict) -> Table:
+    """Loops proposed / accepted, ATE and consistency before and after, what DR drifted."""
+    table = Table(title="results")
+    table.add_column("metric")
+    table.add_column("dead reckoning", justify="right")
+    table.add_column("optimised", justify="right")
+    nav, det = stages.get("navigation", {}), stages.get("detection", {})
+    ver, mp = stages.get("verification", {}), stages.get("mapping", {})
+    if "max_drift_pct" in nav:
+        table.add_row("DR max drift (% of distance)", f"{nav['max_drift_pct']:.2f}", "")
+    if det:
+        table.add_row(f"loops proposed (Gamma > {cfg.pcss.score_threshold})",
+                      f"{det['loops']:,} of {det['pairs_scored']:,} pairs", "")
+        for key in ("paper_protocol", "position_free_protocol"):
+            if key in det and "ap" in det[key]:
+                table.add_row(f"detector AP, {key.replace('_', ' ')}", f"{det[key]['ap']:.3f}", "")
+    if ver:
+        row = f"{ver['accepted']:,} of {ver['verified']:,}"
+        if "accepted_error_over_0p1d" in ver:
+            row += (f" (precision {ver['accepted_precision']:.2f}, pose error max "
+                    f"{ver['pose_error_max_m']:.2f} m)")
+        table.add_row("loops accepted by ICP", "", row)
+    if "dr" in mp:
+        table.add_row("ATE RMSE (m)", f"{mp['dr']['ate_rmse_m']:.2f}",
+                      f"{mp['optimised']['ate_rmse_m']:.2f}")
+        table.add_row(f"RPE per {mp['dr']['rpe_delta_m']:.0f} m (m)",
+                      f"{mp['dr']['rpe_trans_rmse_m']:.3f}", f"{mp['optimised']['rpe_trans_rmse_m']:.3f}")
+    if "before" in mp:
+        table.add_row("map consistency error (m)", f"{mp['before']['consistency_mean_m']:.3f}",
+                      f"{mp['after']['consistency_mean_m']:.3f}")
+    return table
+
+
+@app.command()
+def evaluate(run_dir: Path = typer.Argument(..., help="a folder written by `run`")) -> None:
+    """Recompute an existing run's metrics (ATE/RPE, consistency, loop precision)."""
+    from bathyslam.evaluation.run import evaluate_run
+
+    with console.status(f"evaluating {run_dir} ..."):
+        metrics = evaluate_run(run_dir)
+    table = Table(title=f"evaluation of {run_dir}")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for key, value in _flatten(metrics).items():
+        table.add_row(key, f"{value:.4g}" if isinstance(value, float) else str(value))
+    console.print(table)
+    console.print(f"written to {run_dir / 'evaluation.json'}")
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
 
 
 @app.command()

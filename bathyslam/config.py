@@ -223,6 +223,56 @@ class PcssConfig(StrictModel):
     epsilon: float = Field(2.220446049250313e-16, gt=0, description="S's denominator guard")
 
 
+class VerificationConfig(StrictModel):
+    """ICP verification of detected loops; lengths given as fractions scale with d."""
+
+    enabled: bool = Field(True, description="register loops before they enter the graph")
+    max_per_query: int = Field(0, ge=0, description="verify at most this many loops per query "
+                               "keyframe, highest Gamma first (0 = all)")
+    method: Literal["small_gicp", "open3d_gicp", "kiss_icp"] = Field(
+        "small_gicp", description="fine registration back end (small_gicp measured best)")
+    coarse_cell_frac: float = Field(0.02, gt=0, description="height-grid cell of the coarse search / d")
+    min_coarse_ncc: float = Field(0.85, ge=-1, le=1, description="least height-grid NCC to try ICP")
+    voxel_frac: float = Field(0.02, gt=0, description="ICP down-sampling voxel / d")
+    correspondence_schedule: list[float] = Field(
+        [2.0, 0.5], min_length=1, description="ICP max correspondence distance per round / cell")
+    max_iterations: int = Field(30, ge=1, description="ICP iterations per round")
+    threads: int = Field(1, ge=1, description="threads of the ICP back end")
+    min_overlap: float = Field(0.3, gt=0, le=1, description="voxel intersection / smaller cloud")
+    overlap_voxel_frac: float = Field(0.05, gt=0, description="voxel of the overlap measure / d")
+    max_rmse_frac: float = Field(0.004, gt=0, description="point-to-plane RMS limit / d")
+    noise_floor_frac: float = Field(0.001, gt=0, description="least residual sigma / d")
+    covariance_scale: float = Field(300.0, gt=0, description="inflates sigma^2 (JtJ)^-1 for "
+                                    "correlated soundings")
+    degeneracy_ratio: float = Field(0.002, gt=0, lt=1, description="weak if eigenvalue / largest < this")
+    inflate_sigma_m: float = Field(1000.0, gt=0, description="sigma given to weak directions")
+
+
+class GraphConfig(StrictModel):
+    """The gtsam pose graph and its solvers."""
+
+    robust_kernel: Literal["cauchy", "huber", "none"] = Field("cauchy", description="loop kernel")
+    kernel_width: float = Field(1.0, gt=0, description="kernel width in whitened sigmas")
+    batch: Literal["lm", "gnc", "none"] = Field(
+        "lm", description="final batch solve after iSAM2: Levenberg-Marquardt, GNC or none")
+    relinearize_threshold: float = Field(0.01, gt=0, description="iSAM2 relinearisation threshold")
+    prior_sigma_deg: float = Field(0.01, gt=0, description="prior on the first keyframe: rotation")
+    prior_sigma_m: float = Field(0.01, gt=0, description="prior on the first keyframe: position")
+    odometry_sigma_floor_deg: float = Field(0.01, ge=0, description="least odometry rotation sigma")
+    odometry_sigma_floor_m: float = Field(0.01, ge=0, description="least odometry position sigma")
+
+
+class MappingConfig(StrictModel):
+    """The corrected map: survey lines, the consistency grid and the outputs."""
+
+    cell_frac: float = Field(0.05, gt=0, description="consistency / depth grid cell / d")
+    line_turn_deg: float = Field(20.0, gt=0, description="heading change that ends a survey line")
+    line_window_frac: float = Field(0.2, gt=0, description="track either side for that change / d")
+    min_line_frac: float = Field(1.0, ge=0, description="shortest survey line kept / d")
+    write_ply: bool = Field(True, description="write map_before.ply and map_after.ply")
+    recording_points: int = Field(1_000_000, ge=1000, description="points per map in recording.rrd")
+
+
 class ComputeConfig(StrictModel):
     """Where per-keyframe work runs (results do not depend on it)."""
 
@@ -248,6 +298,9 @@ class BathySlamConfig(StrictModel):
     navigation: NavigationConfig = NavigationConfig()
     submaps: SubmapConfig
     pcss: PcssConfig = PcssConfig()
+    verification: VerificationConfig = VerificationConfig()
+    graph: GraphConfig = GraphConfig()
+    mapping: MappingConfig = MappingConfig()
     compute: ComputeConfig = ComputeConfig()
     output: OutputConfig = OutputConfig()
 

@@ -50,6 +50,12 @@ def track_length(positions: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(positions, axis=0), axis=1).sum()) if len(positions) else 0.0
 
 
+def travelled(positions: np.ndarray) -> np.ndarray:
+    """Distance travelled along a polyline (P, 3) up to each vertex (P,), from 0."""
+    steps = np.linalg.norm(np.diff(positions, axis=0), axis=1)
+    return np.concatenate([[0.0], np.cumsum(steps)])
+
+
 def world_to_vehicle_inplace(points: np.ndarray, poses: np.ndarray, offsets: np.ndarray,
                               chunk_pings: int = 1024) -> None:
     """p_vehicle = R^T (p_world - t), per ping, in blocks to bound temporary memory."""
@@ -60,3 +66,50 @@ def world_to_vehicle_inplace(points: np.ndarray, poses: np.ndarray, offsets: np.
         idx = np.repeat(np.arange(e - s), counts[s:e])
         local = points[a:b] - poses[s:e, :3, 3][idx]
         points[a:b] = np.einsum("nji,nj->ni", poses[s:e, :3, :3][idx], local)
+
+
+def _hat(w: np.ndarray) -> np.ndarray:
+    """Skew matrices (..., 3, 3) of vectors (..., 3)."""
+    W = np.zeros(w.shape[:-1] + (3, 3))
+    W[..., 0, 1], W[..., 0, 2], W[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
+    W[..., 1, 0], W[..., 2, 0], W[..., 2, 1] = w[..., 2], -w[..., 1], w[..., 0]
+    return W
+
+
+def _left_jacobian_terms(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(1 - cos t) / t^2 and (t - sin t) / t^3, with their series near t = 0."""
+    small = theta < 1e-4
+    t = np.where(small, 1.0, theta)
+    a = np.where(small, 0.5 - theta**2 / 24, (1 - np.cos(t)) / t**2)
+    b = np.where(small, 1 / 6 - theta**2 / 120, (t - np.sin(t)) / t**3)
+    return a, b
+
+
+def se3_exp(xi: np.ndarray) -> np.ndarray:
+    """Exp of twists (..., 6) = [w, v] (gtsam's order) -> poses (..., 4, 4)."""
+    w, v = xi[..., :3], xi[..., 3:]
+    theta = np.linalg.norm(w, axis=-1)
+    W = _hat(w)
+    a, b = _left_jacobian_terms(theta)
+    small = theta < 1e-4
+    t = np.where(small, 1.0, theta)
+    s = np.where(small, 1 - theta**2 / 6, np.sin(t) / t)
+    W2 = W @ W
+    eye = np.eye(3)
+    R = eye + s[..., None, None] * W + a[..., None, None] * W2
+    V = eye + a[..., None, None] * W + b[..., None, None] * W2
+    return make_poses(R, np.einsum("...ij,...j->...i", V, v))
+
+
+def se3_log(T: np.ndarray) -> np.ndarray:
+    """Log of poses (..., 4, 4) -> twists (..., 6) = [w, v]; rotations below pi."""
+    from scipy.spatial.transform import Rotation
+
+    shape = T.shape[:-2]
+    w = Rotation.from_matrix(T[..., :3, :3].reshape(-1, 3, 3)).as_rotvec().reshape(shape + (3,))
+    theta = np.linalg.norm(w, axis=-1)
+    W = _hat(w)
+    a, b = _left_jacobian_terms(theta)
+    V = np.eye(3) + a[..., None, None] * W + b[..., None, None] * (W @ W)
+    v = np.linalg.solve(V, T[..., :3, 3][..., None])[..., 0]
+    return np.concatenate([w, v], axis=-1)

@@ -22,7 +22,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from bathyslam.config import NavigationConfig
 from bathyslam.errors import BathyslamError
-from bathyslam.geometry import make_poses
+from bathyslam.geometry import make_poses, travelled
 from bathyslam.survey import Survey
 
 # Madgwick's world frame is x = magnetic north, y = west, z = up; ENU = Rz(+90 deg) of it
@@ -310,8 +310,7 @@ def dead_reckon(survey: Survey, cfg: NavigationConfig) -> DeadReckoning:
         poses = survey.provided_poses.copy()
         random_cov = np.zeros((survey.n_pings, 3, 3))
         random_cov[:] = np.diag([0.0, 0.0, cfg.provided_sigma_z_m**2])
-    steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
-    distance = np.concatenate([[0.0], np.cumsum(steps)])
+    distance = travelled(poses[:, :3, 3])
     dr = DeadReckoning(poses=poses, covariances=np.empty(0), distance_m=distance,
                        random_position_cov=random_cov, deviation_levers=deviation_levers(poses),
                        config=cfg, mode=mode)

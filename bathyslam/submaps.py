@@ -63,16 +63,23 @@ def unique_rows(points: np.ndarray) -> np.ndarray:
     return p[keep]
 
 
-def build_keyframes(survey: Survey, poses: np.ndarray, distance_m: np.ndarray,
-                    cfg: SubmapConfig, seed: int) -> tuple[list[Keyframe], int]:
-    """Keyframes with sampled submaps from DR poses; returns (keyframes, skipped count)."""
-    world = survey.world_soundings(poses)
-    off = survey.ping_offsets
+def full_crop(world: np.ndarray, offsets: np.ndarray, ping: int, pose: np.ndarray,
+              cfg: SubmapConfig) -> np.ndarray:
+    """The keyframe's whole crop (before sampling): the +-n pings around `ping`, cropped."""
     n = cfg.half_window_pings
+    lo, hi = max(ping - n, 0), min(ping + n + 1, len(offsets) - 1)
+    return crop(world[offsets[lo]:offsets[hi]], pose, cfg)
+
+
+def build_keyframes(survey: Survey, poses: np.ndarray, distance_m: np.ndarray,
+                    cfg: SubmapConfig, seed: int, world: np.ndarray | None = None
+                    ) -> tuple[list[Keyframe], int]:
+    """Keyframes with sampled submaps from DR poses; returns (keyframes, skipped count).
+    `world` is the soundings georeferenced with `poses`, when the caller has them."""
+    world = survey.world_soundings(poses) if world is None else world
     keyframes, skipped = [], 0
     for ping in keyframe_pings(distance_m, cfg.keyframe_spacing_m):
-        lo, hi = max(ping - n, 0), min(ping + n + 1, survey.n_pings)
-        cropped = crop(world[off[lo]:off[hi]], poses[ping], cfg)
+        cropped = full_crop(world, survey.ping_offsets, int(ping), poses[ping], cfg)
         if len(cropped) < cfg.min_points:
             skipped += 1
             continue

@@ -10,7 +10,6 @@ exactly; a pair is a loop if Gamma > gamma.
 
 from __future__ import annotations
 
-import csv
 import hashlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,8 +19,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from bathyslam.config import PcssConfig
-from bathyslam.outputs import atomic_path
-from bathyslam.pcss.features import MAP_NAMES, FeatureMaps, feature_maps
+from bathyslam.pcss.features import FeatureMaps, feature_maps
 from bathyslam.pcss.similarity import (Similarity, SortedMap, all_pairs_similarity,
                                        nearest_similarity, sort_map)
 from bathyslam.submaps import Keyframe
@@ -192,24 +190,3 @@ def detect(keyframes: list[Keyframe], features: list[FeatureMaps],
         if progress is not None:
             progress(q + 1, len(keyframes))
     return db, pairs
-
-
-def write_loops_csv(path: Path, pairs: list[ScoredPair], keyframes: list[Keyframe],
-                    true_distance_m: np.ndarray | None = None,
-                    labels: np.ndarray | None = None) -> Path:
-    """One row per scored pair: ids, pings, Gamma, the six S, DR and true distance, the
-    evaluation label (1 positive, 0 negative, -1 ignored; empty without truth), decision."""
-    header = ["query_kf", "match_kf", "query_ping", "match_ping", "gamma", *MAP_NAMES,
-              "dr_distance_m", "true_distance_m", "label", "decision"]
-    names = {1: "positive", 0: "negative", -1: "ignored"}
-    with atomic_path(path) as tmp, open(tmp, "w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(header)
-        for n, p in enumerate(pairs):
-            true_d = f"{true_distance_m[n]:.3f}" if true_distance_m is not None else ""
-            label = names[int(labels[n])] if labels is not None else ""
-            writer.writerow([p.query, p.match, keyframes[p.query].ping, keyframes[p.match].ping,
-                             f"{p.similarity.gamma:.6f}", *(f"{v:.6f}" for v in p.similarity.S),
-                             f"{p.dr_distance_m:.3f}", true_d, label,
-                             "loop" if p.is_loop else "no loop"])
-    return path

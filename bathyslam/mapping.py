@@ -1,0 +1,171 @@
+"""The corrected map (DESIGN.md, Pose graph and Evaluation): every ping's pose from the
+keyframe corrections, re-georeferenced soundings, map consistency error and depth images.
+
+A ping between keyframes a and b is carried from each by its DR motion (C_a T_dr, C_b T_dr
+with C_k = T_opt_k T_dr_k^-1) and the two are blended by SE(3) geodesic interpolation at
+the ping's share of the distance from a to b, so the result is continuous and exact at the
+keyframes. The consistency error needs no ground truth: on a grid, for every cell seen by
+two or more survey lines, the spread (standard deviation) of the lines' mean depths.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from bathyslam.config import MappingConfig
+from bathyslam.geometry import se3_exp, se3_log, wrap_angle
+from bathyslam.outputs import atomic_path
+
+
+def correct_poses(dr_poses: np.ndarray, distance_m: np.ndarray, kf_pings: np.ndarray,
+                  kf_optimised: np.ndarray) -> np.ndarray:
+    """Optimised pose of every ping (P, 4, 4) from the keyframes' optimised poses."""
+    C = kf_optimised @ np.linalg.inv(dr_poses[kf_pings])  # (K, 4, 4) left corrections
+    p = np.arange(len(dr_poses))
+    a = np.clip(np.searchsorted(kf_pings, p, side="right") - 1, 0, len(kf_pings) - 1)
+    b = np.minimum(a + 1, len(kf_pings) - 1)
+    span = distance_m[kf_pings[b]] - distance_m[kf_pings[a]]
+    alpha = np.clip((distance_m - distance_m[kf_pings[a]]) / np.where(span > 0, span, 1.0), 0, 1)
+    alpha = np.where(span > 0, alpha, 0.0)
+    A = C[a] @ dr_poses
+    B = C[b] @ dr_poses
+    return A @ se3_exp(alpha[:, None] * se3_log(np.linalg.solve(A, B)))
+
+
+def survey_lines(poses: np.ndarray, distance_m: np.ndarray, cfg: MappingConfig,
+                 half_size_m: float) -> np.ndarray:
+    """Line id per ping (-1 in turns): runs of pings whose heading changes less than
+    `line_turn_deg` over `line_window_frac` d of track either side, at least
+    `min_line_frac` d long."""
+    window, min_len = cfg.line_window_frac * half_size_m, cfg.min_line_frac * half_size_m
+    yaw = np.unwrap(np.arctan2(poses[:, 1, 0], poses[:, 0, 0]))
+    lo = np.searchsorted(distance_m, distance_m - window)
+    hi = np.minimum(np.searchsorted(distance_m, distance_m + window, side="right") - 1,
+                    len(yaw) - 1)
+    straight = np.abs(wrap_angle(yaw[hi] - yaw[lo])) < np.radians(cfg.line_turn_deg)
+    starts = np.flatnonzero(straight & ~np.r_[False, straight[:-1]])
+    ends = np.flatnonzero(straight & ~np.r_[straight[1:], False]) + 1
+    line = np.full(len(poses), -1, dtype=np.int64)
+    n = 0
+    for s, e in zip(starts, ends):
+        if distance_m[e - 1] - distance_m[s] >= min_len:
+            line[s:e] = n
+            n += 1
+    return line
+
+
+@dataclass(frozen=True)
+class Consistency:
+    """Consistency error of a map: per multi-line cell, the spread of the lines' depths."""
+
+    origin: np.ndarray  # (2,) grid origin
+    ny: int  # cells along y (cell id = ix * ny + iy)
+    cell_m: float
+    cells: np.ndarray  # (C,) ids of the cells seen by >= 2 lines
+    spread: np.ndarray  # (C,) std of the lines' mean depths there (m)
+
+    def metrics(self) -> dict:
+        """Mean and RMS spread over the multi-line cells, and how many there are."""
+        empty = len(self.spread) == 0
+        return {"consistency_mean_m": float("nan") if empty else float(self.spread.mean()),
+                "consistency_rms_m": float("nan") if empty else float(np.sqrt(np.mean(self.spread**2))),
+                "cells_multi_line": int(len(self.cells))}
+
+    def image(self, lo: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+        """The per-cell spread on another grid of the same cell size (NaN elsewhere)."""
+        img = np.full(shape, np.nan)
+        xy = self.origin + (np.column_stack([self.cells // self.ny, self.cells % self.ny]) + 0.5) * self.cell_m
+        ij = np.floor((xy - lo) / self.cell_m).astype(np.int64)
+        ok = np.all((ij >= 0) & (ij < shape), axis=1)
+        img[ij[ok, 0], ij[ok, 1]] = self.spread[ok]
+        return img
+
+
+def consistency(world: np.ndarray, ping_line: np.ndarray, offsets: np.ndarray,
+                cell_m: float) -> Consistency:
+    """Map consistency of soundings (N, 3) whose pings carry survey-line ids (-1: none):
+    per cell and line the mean depth; per cell seen by >= 2 lines their standard deviation."""
+    line = np.repeat(ping_line, np.diff(offsets))
+    keep = line >= 0
+    pts, line = world[keep], line[keep]
+    if len(pts) == 0:
+        return Consistency(np.zeros(2), 1, cell_m, np.zeros(0, np.int64), np.zeros(0))
+    origin = pts[:, :2].min(axis=0)
+    ny = int(np.floor((pts[:, 1].max() - origin[1]) / cell_m)) + 1
+    ij = np.floor((pts[:, :2] - origin) / cell_m).astype(np.int64)
+    n_lines = int(line.max()) + 1
+    keys, inv = np.unique((ij[:, 0] * ny + ij[:, 1]) * n_lines + line, return_inverse=True)
+    mean = np.bincount(inv, weights=pts[:, 2]) / np.bincount(inv)
+    cells, cinv, count = np.unique(keys // n_lines, return_inverse=True, return_counts=True)
+    m1 = np.bincount(cinv, weights=mean) / count
+    m2 = np.bincount(cinv, weights=mean**2) / count
+    spread = np.sqrt(np.maximum(m2 - m1**2, 0.0))
+    multi = count >= 2
+    return Consistency(origin, ny, cell_m, cells[multi], spread[multi])
+
+
+def depth_grid(world: np.ndarray, origin: np.ndarray, shape: tuple[int, int],
+               cell_m: float) -> np.ndarray:
+    """Mean depth per cell (NaN where empty) of a fixed grid."""
+    ij = np.floor((world[:, :2] - origin) / cell_m).astype(np.int64)
+    ok = np.all((ij >= 0) & (ij < shape), axis=1)
+    flat = ij[ok, 0] * shape[1] + ij[ok, 1]
+    n = np.bincount(flat, minlength=shape[0] * shape[1])
+    z = np.bincount(flat, weights=world[ok, 2], minlength=shape[0] * shape[1])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return (z / n).reshape(shape)
+
+
+def plot_maps(before: np.ndarray, after: np.ndarray, c_before: Consistency,
+              c_after: Consistency, path: Path, title: str) -> Path:
+    """Depth image and consistency error per cell of the DR and the corrected map (2 x 2)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cell_m = c_before.cell_m
+    lo = np.minimum(before[:, :2].min(axis=0), after[:, :2].min(axis=0))
+    hi = np.maximum(before[:, :2].max(axis=0), after[:, :2].max(axis=0))
+    shape = tuple(int(v) for v in np.floor((hi - lo) / cell_m) + 1)
+    extent = [lo[0], lo[0] + shape[0] * cell_m, lo[1], lo[1] + shape[1] * cell_m]
+    grids = [depth_grid(m, lo, shape, cell_m) for m in (before, after)]
+    vmin, vmax = np.nanpercentile(np.concatenate([g.ravel() for g in grids]), [1, 99])
+    spreads = [c.image(lo, shape) for c in (c_before, c_after)]
+    smax = np.nanpercentile(spreads[0], 98) if np.isfinite(spreads[0]).any() else 1.0
+    fig, axes = plt.subplots(2, 2, figsize=(12, 10), constrained_layout=True)
+    for col, (name, g, sp, st) in enumerate(zip(("dead reckoning", "optimised"), grids, spreads,
+                                               (c_before, c_after))):
+        im = axes[0, col].imshow(g.T, origin="lower", extent=extent, cmap="viridis",
+                                 vmin=vmin, vmax=vmax)
+        axes[0, col].set_title(f"{name}: depth")
+        im2 = axes[1, col].imshow(sp.T, origin="lower", extent=extent, cmap="magma",
+                                  vmin=0, vmax=smax)
+        axes[1, col].set_title(f"{name}: consistency error, mean {st.metrics()['consistency_mean_m']:.3f} m")
+        for ax in axes[:, col]:
+            ax.set_xlabel("east (m)")
+            ax.set_ylabel("north (m)")
+            ax.set_aspect("equal")
+    fig.colorbar(im, ax=axes[0, :], label="z (m)", shrink=0.8)
+    fig.colorbar(im2, ax=axes[1, :], label="std of line depths (m)", shrink=0.8)
+    fig.suptitle(title)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_ply(path: Path, points: np.ndarray) -> Path:
+    """Binary PLY (float64, exact) of the soundings, written atomically via open3d."""
+    import open3d as o3d
+
+    from bathyslam.errors import BathyslamError
+
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    with atomic_path(path) as tmp:
+        if not o3d.io.write_point_cloud(str(tmp), cloud, write_ascii=False):
+            raise BathyslamError(f"{path}: could not write the point cloud")
+    return path

@@ -1,0 +1,304 @@
+"""Loop verification (DESIGN.md, Verification): register two keyframes' full crops, accept
+or reject the loop, and give the loop factor's relative pose and 6x6 covariance.
+
+Coarse: a masked normalised cross-correlation of the two crops' height grids finds the
+horizontal offset dead reckoning got wrong (tens of metres at a crossing, beyond any ICP's
+basin). Fine: GICP (small_gicp, the measured default), open3d GICP or kiss-icp from there.
+Checks and covariance come from one point-to-plane model of the final alignment, whatever
+the back end: overlap, residual RMS, the information matrix and its weak directions (a flat
+seabed leaves x, y and yaw unobservable), which are inflated instead of trusted.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from functools import partial
+from typing import Callable
+
+import numpy as np
+from scipy.signal import fftconvolve
+from scipy.spatial import cKDTree
+
+from bathyslam.config import VerificationConfig
+
+_NORMAL_NEIGHBOURS = 10
+
+
+@dataclass(frozen=True)
+class Verification:
+    """Outcome of registering keyframe j (source) onto keyframe i (target)."""
+
+    accepted: bool
+    reason: str  # "accepted" or why not
+    T: np.ndarray  # (4, 4) measured T_i^-1 T_j (the DR guess if registration never ran)
+    covariance: np.ndarray  # (6, 6) [rot, trans] in frame j, degenerate directions inflated
+    overlap: float  # voxel intersection over the smaller cloud, after alignment
+    fitness: float  # share of source points with a target point within the final distance
+    rmse_m: float  # point-to-plane RMS over those correspondences
+    correction_m: float  # horizontal distance between the measured and the DR translation
+    degenerate: int  # number of inflated directions
+    seconds: float
+
+
+@dataclass(frozen=True)
+class Alignment:
+    """The point-to-plane model of an alignment: fit quality and information matrix."""
+
+    fitness: float
+    rmse_m: float
+    overlap: float
+    information: np.ndarray  # (6, 6) [rot, trans], centred at `centroid`, rotation unscaled
+    centroid: np.ndarray  # (3,) source-frame point the information is expressed at
+    radius_m: float  # RMS distance of the source points from the centroid
+
+
+def transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply a 4x4 rigid transform to (N, 3) points."""
+    return points @ T[:3, :3].T + T[:3, 3]
+
+
+def height_grid(points: np.ndarray, origin: np.ndarray, cell_m: float,
+                shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Mean z per cell of a grid starting at `origin` (x, y), and the covered-cell mask."""
+    ij = np.floor((points[:, :2] - origin) / cell_m).astype(np.int64)
+    ok = np.all((ij >= 0) & (ij < shape), axis=1)
+    flat = ij[ok, 0] * shape[1] + ij[ok, 1]
+    n = np.bincount(flat, minlength=shape[0] * shape[1]).reshape(shape)
+    z = np.bincount(flat, weights=points[ok, 2], minlength=shape[0] * shape[1]).reshape(shape)
+    mask = n > 0
+    return np.where(mask, z / np.maximum(n, 1), 0.0), mask.astype(float)
+
+
+def masked_ncc(ref: np.ndarray, ref_mask: np.ndarray, mov: np.ndarray, mov_mask: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Normalised cross-correlation of two masked grids for every integer shift.
+
+    Element [k, l] is the NCC over the cells both cover when `mov` is moved by
+    (k - (n0 - 1), l - (n1 - 1)) cells, with its overlap count and the mean difference
+    ref - mov there (Padfield's masked NCC, all sums as FFT correlations).
+    """
+    def xcorr(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return fftconvolve(a, b[::-1, ::-1], mode="full")
+
+    f, g = ref * ref_mask, mov * mov_mask
+    n = np.round(xcorr(ref_mask, mov_mask))
+    sf, sg = xcorr(f, mov_mask), xcorr(ref_mask, g)
+    sff, sgg, sfg = xcorr(f * f, mov_mask), xcorr(ref_mask, g * g), xcorr(f, g)
+    safe = np.maximum(n, 1.0)
+    var_f = np.maximum(sff - sf * sf / safe, 0.0)
+    var_g = np.maximum(sgg - sg * sg / safe, 0.0)
+    den = np.sqrt(var_f * var_g)
+    ncc = np.where(den > 1e-12 * np.maximum(sff, 1.0), (sfg - sf * sg / safe) / np.maximum(den, 1e-300), 0.0)
+    return ncc, n, (sf - sg) / safe
+
+
+def coarse_offset(target: np.ndarray, source: np.ndarray, cell_m: float, max_shift_m: float,
+                  min_overlap: float) -> tuple[np.ndarray, float] | None:
+    """World translation (3,) that best overlays `source` on `target` by height-grid NCC,
+    searching horizontal shifts up to `max_shift_m`, and its NCC; None when no shift
+    overlaps enough."""
+    lo = np.minimum(target[:, :2].min(axis=0), source[:, :2].min(axis=0))
+    hi = np.maximum(target[:, :2].max(axis=0), source[:, :2].max(axis=0))
+    shape = tuple(int(v) for v in np.ceil((hi - lo) / cell_m) + 1)
+    ref, ref_mask = height_grid(target, lo, cell_m, shape)
+    mov, mov_mask = height_grid(source, lo, cell_m, shape)
+    ncc, n, dz = masked_ncc(ref, ref_mask, mov, mov_mask)
+    sx, sy = np.meshgrid(np.arange(ncc.shape[0]) - (shape[0] - 1),
+                         np.arange(ncc.shape[1]) - (shape[1] - 1), indexing="ij")
+    need = min_overlap * min(ref_mask.sum(), mov_mask.sum())
+    valid = (np.hypot(sx, sy) * cell_m <= max_shift_m) & (n >= need)
+    if not valid.any():
+        return None
+    k = np.argmax(np.where(valid, ncc, -np.inf))
+    return np.array([sx.flat[k] * cell_m, sy.flat[k] * cell_m, dz.flat[k]]), float(ncc.flat[k])
+
+
+@dataclass(frozen=True)
+class Cloud:
+    """A down-sampled cloud with normals and GICP covariances (small_gicp), and its tree."""
+
+    points: np.ndarray  # (N, 3)
+    normals: np.ndarray  # (N, 3)
+    native: object  # small_gicp.PointCloud
+    tree: object  # small_gicp.KdTree
+
+
+def prepare(points: np.ndarray, voxel_m: float, threads: int) -> Cloud:
+    """Voxel down-sampling plus normal and covariance estimation (10 neighbours)."""
+    import small_gicp
+
+    pc, tree = small_gicp.preprocess_points(points, voxel_m, _NORMAL_NEIGHBOURS, threads)
+    return Cloud(np.asarray(pc.points())[:, :3].copy(), np.asarray(pc.normals())[:, :3].copy(),
+                 pc, tree)
+
+
+def analyse_alignment(target: np.ndarray, target_normals: np.ndarray, source: np.ndarray,
+                      T: np.ndarray, max_distance_m: float, overlap_voxel_m: float) -> Alignment:
+    """Point-to-plane view of `source` aligned by T onto `target` (both down-sampled).
+
+    The Jacobian of residual n . (T exp(xi) p - q) w.r.t. the right perturbation xi = [w, v]
+    is [(p - c) x n_s, n_s] with n_s the target normal in the source frame, taken about the
+    source centroid c so rotation and translation decouple.
+    """
+    moved = transform(T, source)
+    dist, idx = cKDTree(target).query(moved, distance_upper_bound=max_distance_m)
+    ok = np.isfinite(dist)
+    centroid = source.mean(axis=0)
+    radius = float(np.sqrt(np.mean(np.sum((source - centroid) ** 2, axis=1))))
+    a = np.floor(moved / overlap_voxel_m).astype(np.int64)
+    b = np.floor(target / overlap_voxel_m).astype(np.int64)
+    va, vb = np.unique(a, axis=0), np.unique(b, axis=0)
+    common = len(va) + len(vb) - len(np.unique(np.vstack([va, vb]), axis=0))
+    overlap = common / max(min(len(va), len(vb)), 1)
+    if ok.sum() < 6:
+        return Alignment(float(ok.mean()), np.inf, overlap, np.zeros((6, 6)), centroid, radius)
+    n_t = target_normals[idx[ok]]
+    r = np.einsum("ij,ij->i", n_t, moved[ok] - target[idx[ok]])
+    n_s = n_t @ T[:3, :3]  # rows: R^T n
+    J = np.hstack([np.cross(source[ok] - centroid, n_s), n_s])
+    return Alignment(fitness=float(ok.mean()), rmse_m=float(np.sqrt(np.mean(r * r))),
+                     overlap=overlap, information=J.T @ J, centroid=centroid, radius_m=radius)
+
+
+def loop_covariance(al: Alignment, cfg: VerificationConfig, noise_m: float
+                    ) -> tuple[np.ndarray, int]:
+    """6x6 covariance ([rot, trans], frame j) of the registration and the number of
+    degenerate directions, which get variance `inflate_sigma_m`^2 instead of their own.
+
+    sigma^2 (JtJ)^-1 with sigma the residual RMS (floored at the sounding noise), scaled
+    by `covariance_scale` because neighbouring soundings are not independent. Weak
+    directions: eigenvalue / largest < `degeneracy_ratio` once rotations are scaled by
+    the cloud's RMS radius (so all six are in metres).
+    """
+    L = max(al.radius_m, 1e-6)
+    D = np.diag([1 / L] * 3 + [1.0] * 3)
+    Hs = D @ al.information @ D
+    lam, V = np.linalg.eigh(Hs)
+    lam_max = max(lam[-1], 1e-300)
+    weak = lam / lam_max < cfg.degeneracy_ratio
+    sigma2 = max(al.rmse_m, noise_m) ** 2 * cfg.covariance_scale
+    var = np.where(weak, cfg.inflate_sigma_m**2, sigma2 / np.maximum(lam, 1e-300))
+    C_c = D @ (V * var) @ V.T @ D
+    c = al.centroid
+    Ad = np.eye(6)
+    Ad[3:, :3] = np.array([[0, -c[2], c[1]], [c[2], 0, -c[0]], [-c[1], c[0], 0]])
+    C = Ad @ C_c @ Ad.T
+    return 0.5 * (C + C.T), int(weak.sum())
+
+
+def fine_register(target: Cloud, source: Cloud, T_init: np.ndarray, cfg: VerificationConfig,
+                  voxel_m: float, max_distance_m: float) -> np.ndarray:
+    """T_target_source refined by the configured back end from T_init."""
+    if cfg.method == "small_gicp":
+        import small_gicp
+
+        res = small_gicp.align(target.native, source.native, target.tree, T_init,
+                               registration_type="GICP", max_correspondence_distance=max_distance_m,
+                               num_threads=cfg.threads, max_iterations=cfg.max_iterations)
+        return np.asarray(res.T_target_source)
+    if cfg.method == "open3d_gicp":
+        import open3d as o3d
+
+        reg = o3d.pipelines.registration
+
+        def cloud(p: np.ndarray):
+            return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
+
+        res = reg.registration_generalized_icp(
+            cloud(source.points), cloud(target.points), max_distance_m, T_init,
+            reg.TransformationEstimationForGeneralizedICP(),
+            reg.ICPConvergenceCriteria(1e-6, 1e-6, cfg.max_iterations))
+        return np.asarray(res.transformation)
+    from kiss_icp.mapping import VoxelHashMap
+    from kiss_icp.registration import Registration
+
+    vmap = VoxelHashMap(voxel_size=voxel_m, max_distance=1e9, max_points_per_voxel=20)
+    vmap.add_points(target.points)
+    sigma = max_distance_m / 3.0
+    return Registration(max_num_iterations=cfg.max_iterations, convergence_criterion=1e-4,
+                        max_num_threads=cfg.threads).align_points_to_map(
+        source.points, vmap, T_init, 3.0 * sigma, sigma / 3.0)
+
+
+def verify(target_world: np.ndarray, source_world: np.ndarray, pose_i: np.ndarray,
+           pose_j: np.ndarray, max_shift_m: float, cfg: VerificationConfig,
+           half_size_m: float) -> Verification:
+    """Register keyframe j's full crop onto keyframe i's (both in the DR world frame).
+
+    `max_shift_m` bounds the correction to the DR relative pose (the DR gate); lengths
+    not given in metres scale with the crop half-size d.
+    """
+    start = time.perf_counter()
+    T_dr = np.linalg.solve(pose_i, pose_j)
+    cell = cfg.coarse_cell_frac * half_size_m
+    voxel = cfg.voxel_frac * half_size_m
+    none = np.full((6, 6), np.nan)
+
+    def result(accepted, reason, T, cov=none, al=None, degenerate=0):
+        corr = float(np.linalg.norm(T[:2, 3] - T_dr[:2, 3]))
+        return Verification(accepted, reason, T, cov, al.overlap if al else 0.0,
+                            al.fitness if al else 0.0, al.rmse_m if al else np.inf, corr,
+                            degenerate, time.perf_counter() - start)
+
+    coarse = coarse_offset(target_world, source_world, cell, max_shift_m, cfg.min_overlap)
+    if coarse is None:
+        return result(False, "coarse: crops do not overlap", T_dr)
+    shift, ncc = coarse
+    if ncc < cfg.min_coarse_ncc:
+        return result(False, f"coarse: height NCC {ncc:.2f} < {cfg.min_coarse_ncc}", T_dr)
+    inv_i = np.linalg.inv(pose_i)
+    tgt = prepare(transform(inv_i, target_world), voxel, cfg.threads)
+    src = prepare(transform(np.linalg.inv(pose_j), source_world), voxel, cfg.threads)
+    shifted = np.eye(4)
+    shifted[:3, 3] = shift
+    T = inv_i @ shifted @ pose_j
+    for factor in cfg.correspondence_schedule:
+        T = fine_register(tgt, src, T, cfg, voxel, factor * cell)
+    final_distance = cfg.correspondence_schedule[-1] * cell
+    al = analyse_alignment(tgt.points, tgt.normals, src.points, T, final_distance,
+                           cfg.overlap_voxel_frac * half_size_m)
+    if al.overlap < cfg.min_overlap:
+        return result(False, f"icp: overlap {al.overlap:.2f} < {cfg.min_overlap}", T, al=al)
+    max_rmse = cfg.max_rmse_frac * half_size_m
+    if not al.rmse_m <= max_rmse:
+        return result(False, f"icp: residual {al.rmse_m:.3f} m > {max_rmse:.3f} m", T, al=al)
+    corr = float(np.linalg.norm(T[:2, 3] - T_dr[:2, 3]))
+    if corr > max_shift_m + cell:
+        return result(False, f"icp: moved {corr:.1f} m, beyond the DR gate {max_shift_m:.1f} m",
+                      T, al=al)
+    cov, degenerate = loop_covariance(al, cfg, cfg.noise_floor_frac * half_size_m)
+    return result(True, "accepted", T, cov, al, degenerate)
+
+
+def _verify_item(item: tuple, cfg: VerificationConfig, half_size_m: float) -> Verification:
+    """`verify` on one (target crop, source crop, pose_i, pose_j, max shift) tuple."""
+    return verify(*item, cfg=cfg, half_size_m=half_size_m)
+
+
+def verify_loops(pairs: list, keyframes: list, crop_of: Callable[[int], np.ndarray],
+                 max_shift_m: Callable[[int, int], float], cfg: VerificationConfig,
+                 half_size_m: float, pool, progress: Callable[[int, int], None] | None = None,
+                 batch: int = 32) -> dict[int, Verification]:
+    """Verify the pairs whose Gamma passed, at most `max_per_query` per query keyframe
+    (highest Gamma first); returns {pair index: Verification}. Crops are made here, in
+    batches, and registered by `pool` (any `compute.executor`)."""
+    by_query: dict[int, list[int]] = {}
+    for n, p in enumerate(pairs):
+        if p.is_loop:
+            by_query.setdefault(p.query, []).append(n)
+    chosen = []
+    for q in sorted(by_query):
+        ranked = sorted(by_query[q], key=lambda n: -pairs[n].similarity.gamma)
+        chosen += ranked[:cfg.max_per_query] if cfg.max_per_query else ranked
+    fn = partial(_verify_item, cfg=cfg, half_size_m=half_size_m)
+    out: dict[int, Verification] = {}
+    for start in range(0, len(chosen), batch):
+        part = chosen[start:start + batch]
+        items = [(crop_of(pairs[n].match), crop_of(pairs[n].query),
+                  keyframes[pairs[n].match].pose, keyframes[pairs[n].query].pose,
+                  max_shift_m(pairs[n].match, pairs[n].query)) for n in part]
+        out.update(zip(part, pool.map(fn, items)))
+        if progress is not None:
+            progress(len(out), len(chosen))
+    return out

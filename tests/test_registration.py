@@ -1,0 +1,111 @@
+"""Loop verification: coarse height-grid search, ICP back ends, checks and covariance."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bathyslam.config import VerificationConfig
+from bathyslam.geometry import euler_to_matrix, make_poses
+from bathyslam.registration import coarse_offset, masked_ncc, transform, verify
+
+D = 100.0  # crop half-size
+
+
+def terrain(seed: int, flat: bool = False):
+    """A smooth random height field (m) of 12 sinusoids, or a nearly flat one."""
+    rng = np.random.default_rng(seed)
+    k = rng.uniform(2 * np.pi / 80, 2 * np.pi / 15, 12)
+    ang, ph = rng.uniform(0, np.pi, 12), rng.uniform(0, 2 * np.pi, 12)
+    amp = 0.02 if flat else 1.5
+
+    def h(x, y):
+        return amp * np.sum(np.sin(k * (np.cos(ang) * x[:, None] + np.sin(ang) * y[:, None]) + ph),
+                            axis=1) - 200.0
+    return h
+
+
+def crop_points(h, centre, seed: int, n: int = 12000, noise: float = 0.05) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    xy = centre + rng.uniform(-D, D, (n, 2))
+    return np.column_stack([xy, h(xy[:, 0], xy[:, 1]) + rng.normal(0, noise, n)])
+
+
+def pose(x, y, yaw_deg, z=-140.0):
+    return make_poses(euler_to_matrix(0.01, -0.02, np.radians(yaw_deg)), np.array([x, y, z]))
+
+
+def scenario(h, dr_error=(8.0, -5.0, 0.5)):
+    """Target crop at keyframe i, source crop at j seen through a DR error at j."""
+    pose_i, true_j = pose(0, 0, 10), pose(40, 25, 100)
+    target = crop_points(h, np.array([0.0, 0.0]), 1)
+    source_true = crop_points(h, np.array([40.0, 25.0]), 2)
+    dx, dy, dyaw = dr_error
+    err = make_poses(euler_to_matrix(0.0, 0.0, np.radians(dyaw)), np.array([dx, dy, 0.3]))
+    dr_j = err @ true_j
+    source_dr = transform(dr_j @ np.linalg.inv(true_j), source_true)
+    return target, source_dr, pose_i, dr_j, np.linalg.solve(pose_i, true_j)
+
+
+def test_masked_ncc_matches_brute_force():
+    rng = np.random.default_rng(0)
+    ref, mov = rng.normal(size=(5, 6)), rng.normal(size=(5, 6))
+    rm, mm = (rng.random((5, 6)) > 0.3).astype(float), (rng.random((5, 6)) > 0.3).astype(float)
+    ncc, n, dz = masked_ncc(ref, rm, mov, mm)
+    for k in range(ncc.shape[0]):
+        for l in range(ncc.shape[1]):
+            sx, sy = k - 4, l - 5
+            a, b = [], []
+            for x in range(5):
+                for y in range(6):
+                    u, v = x - sx, y - sy
+                    if 0 <= u < 5 and 0 <= v < 6 and rm[x, y] and mm[u, v]:
+                        a.append(ref[x, y])
+                        b.append(mov[u, v])
+            assert n[k, l] == len(a)
+            if len(a) >= 2 and np.std(a) > 0 and np.std(b) > 0:
+                assert ncc[k, l] == pytest.approx(np.corrcoef(a, b)[0, 1], abs=1e-9)
+                assert dz[k, l] == pytest.approx(np.mean(a) - np.mean(b), abs=1e-9)
+
+
+def test_coarse_offset_recovers_a_shift():
+    h = terrain(5)
+    target = crop_points(h, np.array([0.0, 0.0]), 1)
+    source = crop_points(h, np.array([30.0, -10.0]), 2) - np.array([17.0, -9.0, 0.4])
+    shift, ncc = coarse_offset(target, source, 2.0, 40.0, 0.3)
+    assert np.allclose(shift, [17.0, -9.0, 0.4], atol=[1.01, 1.01, 0.1]) and ncc > 0.9
+    assert coarse_offset(target, source + [500.0, 0, 0], 2.0, 40.0, 0.3) is None
+
+
+@pytest.mark.parametrize("method", ["small_gicp", "open3d_gicp", "kiss_icp"])
+def test_verify_corrects_the_dr_error_with_each_back_end(method):
+    target, source, pose_i, dr_j, T_true = scenario(terrain(5))
+    cfg = VerificationConfig(method=method)
+    v = verify(target, source, pose_i, dr_j, 30.0, cfg, D)
+    assert v.accepted, v.reason
+    err = np.linalg.solve(T_true, v.T)
+    assert np.linalg.norm(err[:3, 3]) < 0.3
+    assert v.correction_m > 5.0 and v.degenerate == 0
+    assert v.overlap > 0.5 and v.rmse_m < 0.2
+    sig = np.sqrt(np.diag(v.covariance))
+    assert np.all(sig > 0) and np.all(sig[3:] < 1.0)
+
+
+def test_flat_seabed_inflates_the_unobservable_directions():
+    target, source, pose_i, dr_j, _ = scenario(terrain(5, flat=True), dr_error=(1.0, -1.0, 0.2))
+    cfg = VerificationConfig(min_coarse_ncc=-1.0)
+    v = verify(target, source, pose_i, dr_j, 30.0, cfg, D)
+    assert v.accepted and v.degenerate >= 2
+    # the weak directions are x, y (and yaw) in the world: horizontal sigma is huge, depth is not
+    C = v.covariance[3:, 3:]
+    R = dr_j[:3, :3]
+    Cw = R @ C @ R.T
+    assert np.sqrt(Cw[0, 0]) > 100 and np.sqrt(Cw[1, 1]) > 100 and np.sqrt(Cw[2, 2]) < 1.0
+
+
+def test_unrelated_crops_are_rejected():
+    target, _, pose_i, dr_j, _ = scenario(terrain(5))
+    other = crop_points(terrain(9), dr_j[:2, 3], 3)
+    v = verify(target, other, pose_i, dr_j, 30.0, VerificationConfig(), D)
+    assert not v.accepted and v.reason.split(":")[0] in ("coarse", "icp")
+    assert np.all(np.isnan(v.covariance))
