@@ -211,12 +211,17 @@ def _results_table(cfg, stages: dict) -> Table:
         for key in ("paper_protocol", "position_free_protocol"):
             if key in det and "ap" in det[key]:
                 table.add_row(f"detector AP, {key.replace('_', ' ')}", f"{det[key]['ap']:.3f}", "")
-    if ver:
-        row = f"{ver['accepted']:,} of {ver['verified']:,}"
-        if "accepted_error_over_0p1d" in ver:
-            row += (f" (precision {ver['accepted_precision']:.2f}, pose error max "
-                    f"{ver['pose_error_max_m']:.2f} m)")
-        table.add_row("loops accepted by ICP", "", row)
+    graph = stages.get("graph", {})
+    for label, entry, count in (("loops accepted by ICP", ver, "accepted"),
+                                ("loops kept by the graph", graph, "loops_kept")):
+        if count not in entry:
+            continue
+        row = f"{entry[count]:,} of {entry['verified'] if entry is ver else entry['loop_factors']:,}"
+        if "accepted_error_over_0p1d" in entry:
+            precision = entry["accepted_precision"]
+            row += (f" (precision {'n/a' if precision is None else f'{precision:.2f}'}, "
+                    f"pose error max {entry['pose_error_max_m']:.2f} m)")
+        table.add_row(label, "", row)
     if "dr" in mp:
         table.add_row("ATE RMSE (m)", f"{mp['dr']['ate_rmse_m']:.2f}",
                       f"{mp['optimised']['ate_rmse_m']:.2f}")
@@ -288,6 +293,11 @@ def main() -> None:
         code = app(standalone_mode=False)
     except BathyslamError as err:
         err_console.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)
+        sys.exit(2)
+    except OSError as err:  # e.g. an output that cannot be written
+        where = f"{err.filename}: " if err.filename else ""
+        err_console.print(f"error: {where}{err.strerror or err}", markup=False, highlight=False,
+                          soft_wrap=True)
         sys.exit(2)
     except click.ClickException as err:
         err.show()

@@ -240,7 +240,8 @@ class VerificationConfig(StrictModel):
     threads: int = Field(1, ge=1, description="threads of the ICP back end")
     min_overlap: float = Field(0.3, gt=0, le=1, description="voxel intersection / smaller cloud")
     overlap_voxel_frac: float = Field(0.05, gt=0, description="voxel of the overlap measure / d")
-    max_rmse_frac: float = Field(0.004, gt=0, description="point-to-plane RMS limit / d")
+    max_rmse_frac: float = Field(0.0035, gt=0, description="point-to-plane RMS limit / d (scale it "
+                                 "with the sonar's range noise on real data)")
     noise_floor_frac: float = Field(0.001, gt=0, description="least residual sigma / d")
     covariance_scale: float = Field(300.0, gt=0, description="inflates sigma^2 (JtJ)^-1 for "
                                     "correlated soundings")
@@ -252,9 +253,12 @@ class GraphConfig(StrictModel):
     """The gtsam pose graph and its solvers."""
 
     robust_kernel: Literal["cauchy", "huber", "none"] = Field("cauchy", description="loop kernel")
-    kernel_width: float = Field(1.0, gt=0, description="kernel width in whitened sigmas")
+    kernel_width: float = Field(3.0, gt=0, description="kernel width, in whitened units of the "
+                                "6-D residual norm (chi2_6 95 % = 3.5)")
     batch: Literal["lm", "gnc", "none"] = Field(
         "lm", description="final batch solve after iSAM2: Levenberg-Marquardt, GNC or none")
+    reject_weight: float = Field(0.1, ge=0, lt=1, description="drop loops whose robust weight at "
+                                 "the solution is below this, then solve again (0 = keep all)")
     relinearize_threshold: float = Field(0.01, gt=0, description="iSAM2 relinearisation threshold")
     prior_sigma_deg: float = Field(0.01, gt=0, description="prior on the first keyframe: rotation")
     prior_sigma_m: float = Field(0.01, gt=0, description="prior on the first keyframe: position")

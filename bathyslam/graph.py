@@ -4,7 +4,9 @@ A prior on the first keyframe, BetweenFactorPose3 odometry with the DR relative 
 and BetweenFactorPose3 loop factors under a robust kernel (Cauchy by default). iSAM2 is
 updated keyframe by keyframe in survey order, each loop entering when its later keyframe
 does, as an online system would; an optional batch solve (Levenberg-Marquardt, or GNC)
-polishes the result. Covariances are in gtsam's Pose3 tangent order [rot, trans].
+polishes the result. Loops whose robust weight at the solution falls below `reject_weight` (they
+disagree with the odometry and the other loops) are dropped and the graph solved once more.
+Covariances are in gtsam's Pose3 tangent order [rot, trans].
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ class GraphResult:
     initial_error: float  # graph error at the DR poses
     final_error: float
     loop_weights: np.ndarray  # (L,) robust weight of each loop at the solution (1 = trusted)
+    kept: np.ndarray  # (L,) False for loops dropped for a weight below `reject_weight`
 
 
 def clean_pose(T: np.ndarray):
@@ -135,9 +138,20 @@ def optimise(initial: np.ndarray, odometry: list[Edge], loops: list[Edge],
     elif cfg.batch == "gnc":
         estimate = _gnc(initial, odometry, loops, online, cfg)
     weights = np.array([_weight(_factor(e, cfg), estimate, cfg) for e in loops])
+    kept = weights >= cfg.reject_weight
+    if not kept.all():  # drop the loops the solution disowns and solve once more without them
+        full = gtsam.NonlinearFactorGraph()
+        full.add(_prior(initial[0], cfg))
+        for e in odometry:
+            full.add(_factor(e, None))
+        for e in (e for e, k in zip(loops, kept) if k):
+            full.add(_factor(e, cfg))
+        estimate = gtsam.LevenbergMarquardtOptimizer(full, estimate,
+                                                     gtsam.LevenbergMarquardtParams()).optimize()
+        weights = np.where(kept, [_weight(_factor(e, cfg), estimate, cfg) for e in loops], weights)
     return GraphResult(poses=_poses(estimate, n), online_poses=_poses(online, n),
                        initial_error=float(full.error(dr_values)),
-                       final_error=float(full.error(estimate)), loop_weights=weights)
+                       final_error=float(full.error(estimate)), loop_weights=weights, kept=kept)
 
 
 def _gnc(initial, odometry, loops, start, cfg: GraphConfig):

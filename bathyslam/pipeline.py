@@ -1,14 +1,16 @@
 """The orchestrator: survey -> DR -> keyframes -> loops -> verification -> graph -> map -> outputs.
 
-`run` is a list of named stages; each is timed into `report.json` and shown as it runs.
-Every output goes through `outputs.atomic_path`, so a failed run leaves earlier files intact.
+`Run` holds a run's state and has one method per stage, each timed into `report.json` and
+shown as it runs; `run()` calls them in order. Benchmarks and tests call the stages
+themselves to experiment between them (e.g. inject false loops before the graph). Every
+output goes through `outputs.atomic_path`, so a failed run leaves earlier files intact.
 """
 
 from __future__ import annotations
 
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
@@ -20,7 +22,7 @@ from bathyslam.evaluation.drift import drift_metrics
 from bathyslam.evaluation.loops import (balanced_pairs, evaluate, pair_labels, plot_pr,
                                         position_free_scores)
 from bathyslam.evaluation.trajectory import trajectory_metrics
-from bathyslam.graph import odometry_edges, optimise, write_g2o, Edge
+from bathyslam.graph import Edge, GraphResult, odometry_edges, optimise, write_g2o
 from bathyslam.io import open_survey
 from bathyslam.loop_table import write_loops_csv
 from bathyslam.mapping import consistency, correct_poses, plot_maps, survey_lines, write_ply
@@ -59,218 +61,255 @@ class StageLog:
         return lambda k, n: self.notify(f"{stage}: {what} {k}/{n}", None)
 
 
-@dataclass
-class Truth:
-    """Ground truth at the keyframes, for labelling and scoring loops."""
+class Run:
+    """One run's state; each stage method fills in what the later ones need."""
 
-    poses: np.ndarray  # (P, 4, 4) per ping
-    kf_pings: np.ndarray
+    def __init__(self, config: BathySlamConfig, run_dir: Path, notify: Notify | None = None):
+        self.config, self.run_dir = config, Path(run_dir)
+        self.log = StageLog(notify)
+        self.d = config.submaps.crop_half_size_m
+        self.report: dict[str, Any] = {"config": config.name, "run_dir": str(run_dir)}
+        self.verifications: dict = {}
+        self.accepted: list[int] = []
+        self.result: GraphResult | None = None
+        self.labels = self.true_dist = None
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        write_text(self.run_dir / "config.yaml", dump_config(config))
 
-    def relative(self, i: int, j: int) -> np.ndarray:
-        return np.linalg.solve(self.poses[self.kf_pings[i]], self.poses[self.kf_pings[j]])
+    # --- stages -----------------------------------------------------------------------
+    def survey(self) -> None:
+        with self.log.stage("survey") as entry:
+            self.data = open_survey(self.config)
+            self.report["survey"] = survey_summary(self.data)
+            entry.update(pings=self.data.n_pings, soundings=self.data.n_soundings)
+            self.truth = self.data.true_poses
+            if self.truth is not None:
+                write_tum(self.run_dir / "trajectory_truth.tum", self.data.ping_time_s, self.truth)
+
+    def navigation(self) -> None:
+        with self.log.stage("navigation") as entry:
+            self.dr = dead_reckon(self.data, self.config.navigation)
+            write_tum(self.run_dir / "trajectory_dr.tum", self.data.ping_time_s, self.dr.poses)
+            entry.update(mode=self.dr.mode, distance_m=round(float(self.dr.distance_m[-1]), 2))
+            if self.truth is not None:
+                entry.update(drift_metrics(self.dr.poses, self.truth, self.dr.distance_m))
+
+    def submaps(self) -> None:
+        with self.log.stage("submaps") as entry:
+            self.world_dr = self.data.world_soundings(self.dr.poses)
+            self.keyframes, skipped = build_keyframes(self.data, self.dr.poses, self.dr.distance_m,
+                                                      self.config.submaps, self.config.seed,
+                                                      world=self.world_dr)
+            self.pings = np.array([kf.ping for kf in self.keyframes], dtype=np.int64)
+            entry.update(keyframes=len(self.keyframes), skipped_too_few_points=skipped)
+
+    def detection(self, pool) -> None:
+        """PCSS features once per keyframe, candidates, Gamma; with truth, labels, PR, AP."""
+        cfg, d = self.config.pcss, self.d
+        with self.log.stage("detection") as entry:
+            cache = FeatureCache(cfg, self.run_dir / "cache" / "features")
+            t0 = time.perf_counter()
+            features = pool.map(cache, [kf.points for kf in self.keyframes],
+                                progress=self.log.progress("detection", "feature maps"))
+            entry["feature_seconds"] = round(time.perf_counter() - t0, 3)
+            db, self.pairs = detect(self.keyframes, features, cfg, self.gate_sigma, d,
+                                    self.config.submaps.half_window_pings,
+                                    progress=self.log.progress("detection", "keyframe"))
+            entry.update(pairs_scored=len(self.pairs), loops=int(sum(p.is_loop for p in self.pairs)))
+            if self.truth is None or not self.pairs:
+                return
+            truth_xy = self.truth[self.pings, :2, 3]
+            q, m = np.array([[p.query, p.match] for p in self.pairs]).T
+            self.true_dist = np.linalg.norm(truth_xy[q] - truth_xy[m], axis=1)
+            self.labels = pair_labels(self.true_dist, d)
+            scores = np.array([p.similarity.gamma for p in self.pairs])
+            entry["candidates"] = evaluate(scores, self.labels, cfg.score_threshold)
+            rng = np.random.default_rng([self.config.seed, 8])
+            proto, proto_labels = balanced_pairs(truth_xy, self.pings, d, cfg.exclude_recent_pings, rng)
+            curves = {"detector candidates": (scores, self.labels)}
+            if len(proto):
+                s_paper = np.array([db.score(int(i), int(j)).gamma for i, j in proto])
+                s_free = position_free_scores(db, proto, cfg)
+                entry["paper_protocol"] = evaluate(s_paper, proto_labels, cfg.score_threshold)
+                entry["position_free_protocol"] = evaluate(s_free, proto_labels, cfg.score_threshold)
+                curves = {"paper protocol": (s_paper, proto_labels),
+                          "position-free protocol": (s_free, proto_labels), **curves}
+            plot_pr(curves, self.run_dir / "pr_curve.png",
+                    f"PCSS {cfg.pairing}, {cfg.curvature} ({self.config.name})")
+
+    def verification(self, pool) -> None:
+        """Register the loops Gamma passed; keep every verdict and its reason."""
+        with self.log.stage("verification") as entry:
+            def crop_of(k: int) -> np.ndarray:
+                kf = self.keyframes[k]
+                return full_crop(self.world_dr, self.data.ping_offsets, kf.ping, kf.pose,
+                                 self.config.submaps)
+
+            def max_shift(i: int, j: int) -> float:
+                return float(self.config.pcss.gate_sigmas * self.gate_sigma(np.array([i]), j)[0])
+
+            self.verifications = verify_loops(self.pairs, self.keyframes, crop_of, max_shift,
+                                              self.config.verification, self.d, pool,
+                                              self.log.progress("verification", "loop"))
+            entry.update(self._verification_summary())
+
+    def graph(self, extra_loops: list[Edge] = ()) -> GraphResult:
+        """Odometry + accepted loops (+ `extra_loops`, for experiments) -> iSAM2 (+ batch)."""
+        with self.log.stage("graph") as entry:
+            kf_dr = self.dr.poses[self.pings]
+            self.odometry = odometry_edges(kf_dr, self.pings, self.dr.relative_covariance,
+                                           self.config.graph)
+            self.accepted = [n for n, v in self.verifications.items() if v.accepted]
+            self.loops = [Edge(self.pairs[n].match, self.pairs[n].query, self.verifications[n].T,
+                               self.verifications[n].covariance) for n in self.accepted]
+            self.result = optimise(kf_dr, self.odometry, [*self.loops, *extra_loops],
+                                   self.config.graph)
+            w, kept = self.result.loop_weights, self.result.kept
+            limit = self.config.graph.reject_weight
+            for n, weight, k in zip(self.accepted, w, kept):
+                if not k:
+                    self.verifications[n] = replace(
+                        self.verifications[n], accepted=False,
+                        reason=f"graph: robust weight {weight:.3f} < {limit} (disagrees with the rest)")
+            kept_loops = [e for e, k in zip(self.loops, kept) if k]
+            write_g2o(self.run_dir / "graph.g2o", self.odometry, kept_loops, self.result.poses)
+            entry.update(keyframes=len(self.keyframes), odometry_factors=len(self.odometry),
+                         loop_factors=len(w), loops_dropped=int(np.sum(~kept)),
+                         loops_kept=int(np.sum(kept)), initial_error=self.result.initial_error,
+                         final_error=self.result.final_error,
+                         loops_down_weighted=int(np.sum(w[kept] < 0.5)),
+                         **self._loop_summary([n for n, k in zip(self.accepted, kept) if k]))
+        return self.result
+
+    def mapping(self) -> None:
+        """Every ping's pose, the soundings again, consistency, PNG, PLY, metrics."""
+        with self.log.stage("mapping") as entry:
+            self.poses = correct_poses(self.dr.poses, self.dr.distance_m, self.pings,
+                                       self.result.poses)
+            write_tum(self.run_dir / "trajectory_optimized.tum", self.data.ping_time_s, self.poses)
+            self.world_opt = self.data.world_soundings(self.poses)
+            entry.update(self._map_outputs())
+            if self.truth is not None:
+                delta = 10 * self.config.submaps.keyframe_spacing_m
+                entry["dr"] = trajectory_metrics(self.dr.poses, self.truth, self.dr.distance_m, delta)
+                entry["optimised"] = trajectory_metrics(self.poses, self.truth, self.dr.distance_m,
+                                                        delta)
+
+    def visualisation(self) -> None:
+        """recording.rrd: maps, trajectories, loop edges and per-loop scores."""
+        from bathyslam.viz import write_recording
+
+        with self.log.stage("visualisation") as entry:
+            traj = {"dr": self.dr.poses[:, :3, 3], "optimised": self.poses[:, :3, 3]}
+            if self.truth is not None:
+                traj["truth"] = self.truth[:, :3, 3]
+            rrd = write_recording(self.run_dir / "recording.rrd", self.world_dr, self.world_opt,
+                                  traj, self.result.poses[:, :3, 3], self._loop_edges(),
+                                  self.config.mapping.recording_points, self.config.seed)
+            entry.update(path=str(rrd), megabytes=round(rrd.stat().st_size / 2**20, 1))
+
+    # --- helpers ----------------------------------------------------------------------
+    def gate_sigma(self, ids: np.ndarray, q: int) -> np.ndarray:
+        """DR horizontal sigma of keyframe q relative to each keyframe in `ids`."""
+        return self.dr.relative_horizontal_sigma(self.pings[ids], int(self.pings[q]))
+
+    def write_loops(self) -> None:
+        """loops.csv with every verdict and, after the graph, each loop's robust weight."""
+        weights = {} if self.result is None else dict(zip(self.accepted,
+                                                          self.result.loop_weights.tolist()))
+        write_loops_csv(self.run_dir / "loops.csv", self.pairs, self.keyframes, self.true_dist,
+                        self.labels, self.verifications, self.pose_errors(self.verifications),
+                        weights)
+
+    def finish(self, last: int) -> dict:
+        """Write report.json (stages, timings, metrics) and return it."""
+        self.report["stages"] = self.log.stages
+        self.report["skipped_stages"] = [s for s in STAGES[:last + 1] if s not in self.log.stages]
+        write_json(self.run_dir / "report.json", self.report)
+        return self.report
+
+    def pose_errors(self, verifications: dict) -> dict[int, float]:
+        """Translation error of each registered pair's measured relative pose vs truth."""
+        if self.truth is None:
+            return {}
+        out = {}
+        for n, v in verifications.items():
+            if np.isfinite(v.rmse_m):
+                i, j = self.pings[self.pairs[n].match], self.pings[self.pairs[n].query]
+                true_T = np.linalg.solve(self.truth[i], self.truth[j])
+                out[n] = float(np.linalg.norm(np.linalg.solve(true_T, v.T)[:3, 3]))
+        return out
+
+    def _verification_summary(self) -> dict:
+        ver = self.verifications
+        reasons: dict[str, int] = {}
+        for v in ver.values():
+            if not v.accepted:
+                key = " ".join(v.reason.split(" ")[:2])
+                reasons[key] = reasons.get(key, 0) + 1
+        accepted = [n for n, v in ver.items() if v.accepted]
+        return {"verified": len(ver), "accepted": len(accepted), "rejected": len(ver) - len(accepted),
+                "reasons": reasons, **self._loop_summary(accepted),
+                "seconds_per_loop": round(float(np.mean([v.seconds for v in ver.values()])), 4)
+                if ver else 0.0}
+
+    def _loop_summary(self, accepted: list[int]) -> dict:
+        """With truth: how many of these loops are positive / negative and their pose errors."""
+        if self.truth is None or not accepted:
+            return {}
+        e = np.array(list(self.pose_errors({n: self.verifications[n] for n in accepted}).values()))
+        lab = self.labels[accepted]
+        return {"accepted_positive": int(np.sum(lab == 1)), "accepted_negative": int(np.sum(lab == 0)),
+                "accepted_precision": float(np.mean(lab[lab >= 0] == 1)) if np.any(lab >= 0) else None,
+                "pose_error_median_m": float(np.median(e)), "pose_error_max_m": float(e.max()),
+                "accepted_error_over_0p1d": int(np.sum(e > 0.1 * self.d))}
+
+    def _map_outputs(self) -> dict:
+        cfg = self.config.mapping
+        cell = cfg.cell_frac * self.d
+        lines = survey_lines(self.dr.poses, self.dr.distance_m, cfg, self.d)
+        before = consistency(self.world_dr, lines, self.data.ping_offsets, cell)
+        after = consistency(self.world_opt, lines, self.data.ping_offsets, cell)
+        plot_maps(self.world_dr, self.world_opt, before, after, self.run_dir / "map_before_after.png",
+                  f"{self.config.name}: map before and after loop closure")
+        if cfg.write_ply:
+            write_ply(self.run_dir / "map_before.ply", self.world_dr)
+            write_ply(self.run_dir / "map_after.ply", self.world_opt)
+        return {"survey_lines": int(lines.max()) + 1, "cell_m": cell,
+                "before": before.metrics(), "after": after.metrics()}
+
+    def _loop_edges(self):
+        from bathyslam.viz import LoopEdge
+
+        edges = []
+        for n, p in enumerate(self.pairs):
+            if p.is_loop:
+                v = self.verifications.get(n)
+                verdict = "loop" if v is None else ("accepted" if v.accepted else "rejected")
+                edges.append(LoopEdge(p.query, p.match, verdict, p.similarity.gamma,
+                                      v.fitness if v is not None else float("nan")))
+        return edges
 
 
 def run(config: BathySlamConfig, run_dir: Path, visualise: bool = True,
         notify: Notify | None = None, stop_after: str | None = None) -> dict[str, Any]:
-    """Run the stages on the configured survey, writing into `run_dir`.
-
-    `notify(stage, entry)` is called when a stage starts (entry None) and ends;
-    `stop_after` names the last stage to run (e.g. "detection" for `loops`).
-    """
-    run_dir.mkdir(parents=True, exist_ok=True)
-    write_text(run_dir / "config.yaml", dump_config(config))
-    log = StageLog(notify)
+    """Run the stages on the configured survey, writing into `run_dir`; `stop_after`
+    names the last stage (e.g. "detection" for `loops`). Returns the report."""
     last = STAGES.index(stop_after) if stop_after else len(STAGES) - 1
-    d = config.submaps.crop_half_size_m
-    report: dict[str, Any] = {"config": config.name, "run_dir": str(run_dir)}
-
-    with log.stage("survey") as entry:
-        survey = open_survey(config)
-        report["survey"] = survey_summary(survey)
-        entry.update(pings=survey.n_pings, soundings=survey.n_soundings)
-        truth_poses = survey.true_poses
-        if truth_poses is not None:
-            write_tum(run_dir / "trajectory_truth.tum", survey.ping_time_s, truth_poses)
-
-    with log.stage("navigation") as entry:
-        dr = dead_reckon(survey, config.navigation)
-        write_tum(run_dir / "trajectory_dr.tum", survey.ping_time_s, dr.poses)
-        entry.update(mode=dr.mode, distance_m=round(float(dr.distance_m[-1]), 2))
-        if truth_poses is not None:
-            entry.update(drift_metrics(dr.poses, truth_poses, dr.distance_m))
-
-    with log.stage("submaps") as entry:
-        world_dr = survey.world_soundings(dr.poses)
-        keyframes, skipped = build_keyframes(survey, dr.poses, dr.distance_m, config.submaps,
-                                             config.seed, world=world_dr)
-        entry.update(keyframes=len(keyframes), skipped_too_few_points=skipped)
-    pings = np.array([kf.ping for kf in keyframes], dtype=np.int64)
-    truth = Truth(truth_poses, pings) if truth_poses is not None else None
-
-    def gate_sigma(ids: np.ndarray, q: int) -> np.ndarray:
-        return dr.relative_horizontal_sigma(pings[ids], int(pings[q]))
-
+    r = Run(config, run_dir, notify)
+    r.survey()
+    r.navigation()
+    r.submaps()
     with executor(config.compute) as pool:
-        with log.stage("detection") as entry:
-            db, pairs, labels, true_dist = _detect(config, run_dir, keyframes, truth, gate_sigma,
-                                                   pool, log, entry)
-        verifications: dict = {}
+        r.detection(pool)
         if last >= STAGES.index("verification") and config.verification.enabled:
-            with log.stage("verification") as entry:
-                def crop_of(k: int) -> np.ndarray:
-                    kf = keyframes[k]
-                    return full_crop(world_dr, survey.ping_offsets, kf.ping, kf.pose, config.submaps)
-
-                def max_shift(i: int, j: int) -> float:
-                    return float(config.pcss.gate_sigmas * gate_sigma(np.array([i]), j)[0])
-
-                verifications = verify_loops(pairs, keyframes, crop_of, max_shift,
-                                             config.verification, d, pool,
-                                             log.progress("verification", "loop"))
-                entry.update(_verification_summary(pairs, verifications, labels, truth, d))
+            r.verification(pool)
     if last < STAGES.index("graph"):
-        write_loops_csv(run_dir / "loops.csv", pairs, keyframes, true_dist, labels, verifications,
-                        _pose_errors(pairs, verifications, truth))
-        return _finish(report, log, run_dir, last)
-
-    accepted = [n for n, v in verifications.items() if v.accepted]
-    with log.stage("graph") as entry:
-        kf_dr = dr.poses[pings]
-        odometry = odometry_edges(kf_dr, pings, dr.relative_covariance, config.graph)
-        loops = [Edge(pairs[n].match, pairs[n].query, verifications[n].T,
-                      verifications[n].covariance) for n in accepted]
-        result = optimise(kf_dr, odometry, loops, config.graph)
-        write_g2o(run_dir / "graph.g2o", odometry, loops, result.poses)
-        weights = dict(zip(accepted, result.loop_weights.tolist()))
-        entry.update(keyframes=len(keyframes), odometry_factors=len(odometry),
-                     loop_factors=len(loops), initial_error=result.initial_error,
-                     final_error=result.final_error,
-                     loops_down_weighted=int(np.sum(result.loop_weights < 0.5)))
-    write_loops_csv(run_dir / "loops.csv", pairs, keyframes, true_dist, labels, verifications,
-                    _pose_errors(pairs, verifications, truth), weights)
-
-    with log.stage("mapping") as entry:
-        poses = correct_poses(dr.poses, dr.distance_m, pings, result.poses)
-        write_tum(run_dir / "trajectory_optimized.tum", survey.ping_time_s, poses)
-        world_opt = survey.world_soundings(poses)
-        entry.update(_map_outputs(config, run_dir, survey, dr, world_dr, world_opt))
-        if truth_poses is not None:
-            delta = 10 * config.submaps.keyframe_spacing_m
-            entry["dr"] = trajectory_metrics(dr.poses, truth_poses, dr.distance_m, delta)
-            entry["optimised"] = trajectory_metrics(poses, truth_poses, dr.distance_m, delta)
-
+        r.write_loops()
+        return r.finish(last)
+    r.graph()
+    r.write_loops()
+    r.mapping()
     if visualise and last >= STAGES.index("visualisation"):
-        with log.stage("visualisation") as entry:
-            from bathyslam.viz import write_recording
-
-            rrd = write_recording(
-                run_dir / "recording.rrd", world_dr, world_opt,
-                {"dr": dr.poses[:, :3, 3], "optimised": poses[:, :3, 3],
-                 **({"truth": truth_poses[:, :3, 3]} if truth_poses is not None else {})},
-                result.poses[:, :3, 3], _loop_edges(pairs, verifications),
-                config.mapping.recording_points, config.seed)
-            entry.update(path=str(rrd), megabytes=round(rrd.stat().st_size / 2**20, 1))
-    return _finish(report, log, run_dir, last)
-
-
-def _finish(report: dict, log: StageLog, run_dir: Path, last: int) -> dict:
-    report["stages"] = log.stages
-    report["skipped_stages"] = [s for s in STAGES[:last + 1] if s not in log.stages]
-    write_json(run_dir / "report.json", report)
-    return report
-
-
-def _detect(config, run_dir, keyframes, truth, gate_sigma, pool, log, entry):
-    """PCSS features once per keyframe, candidates, Gamma; with truth, labels, PR and AP."""
-    cfg, d = config.pcss, config.submaps.crop_half_size_m
-    cache = FeatureCache(cfg, run_dir / "cache" / "features")
-    t0 = time.perf_counter()
-    features = pool.map(cache, [kf.points for kf in keyframes],
-                        progress=log.progress("detection", "feature maps"))
-    entry["feature_seconds"] = round(time.perf_counter() - t0, 3)
-    db, pairs = detect(keyframes, features, cfg, gate_sigma, d,
-                       progress=log.progress("detection", "keyframe"))
-    entry.update(pairs_scored=len(pairs), loops=int(sum(p.is_loop for p in pairs)))
-    if truth is None or not pairs:
-        return db, pairs, None, None
-    truth_xy = truth.poses[truth.kf_pings, :2, 3]
-    q, m = np.array([[p.query, p.match] for p in pairs]).T
-    true_dist = np.linalg.norm(truth_xy[q] - truth_xy[m], axis=1)
-    labels = pair_labels(true_dist, d)
-    scores = np.array([p.similarity.gamma for p in pairs])
-    entry["candidates"] = evaluate(scores, labels, cfg.score_threshold)
-    rng = np.random.default_rng([config.seed, 8])
-    proto, proto_labels = balanced_pairs(truth_xy, truth.kf_pings, d, cfg.exclude_recent_pings, rng)
-    curves = {"detector candidates": (scores, labels)}
-    if len(proto):
-        s_paper = np.array([db.score(int(i), int(j)).gamma for i, j in proto])
-        s_free = position_free_scores(db, proto, cfg)
-        entry["paper_protocol"] = evaluate(s_paper, proto_labels, cfg.score_threshold)
-        entry["position_free_protocol"] = evaluate(s_free, proto_labels, cfg.score_threshold)
-        curves = {"paper protocol": (s_paper, proto_labels),
-                  "position-free protocol": (s_free, proto_labels), **curves}
-    plot_pr(curves, run_dir / "pr_curve.png", f"PCSS {cfg.pairing}, {cfg.curvature} ({config.name})")
-    return db, pairs, labels, true_dist
-
-
-def _pose_errors(pairs, verifications, truth: Truth | None) -> dict[int, float]:
-    """Translation error of each registered pair's measured relative pose against truth."""
-    if truth is None:
-        return {}
-    return {n: float(np.linalg.norm(np.linalg.solve(truth.relative(pairs[n].match, pairs[n].query),
-                                                    v.T)[:3, 3]))
-            for n, v in verifications.items() if np.isfinite(v.rmse_m)}
-
-
-def _verification_summary(pairs, verifications, labels, truth, d: float) -> dict:
-    """Counts by verdict and reason; with truth, the accepted loops' labels and errors."""
-    accepted = [n for n, v in verifications.items() if v.accepted]
-    reasons: dict[str, int] = {}
-    for v in verifications.values():
-        if not v.accepted:
-            key = v.reason.split(" ")[0] + " " + v.reason.split(" ")[1]
-            reasons[key] = reasons.get(key, 0) + 1
-    out: dict[str, Any] = {"verified": len(verifications), "accepted": len(accepted),
-                           "rejected": len(verifications) - len(accepted), "reasons": reasons,
-                           "seconds_per_loop": round(float(np.mean([v.seconds for v in
-                                                                    verifications.values()])), 4)
-                           if verifications else 0.0}
-    if truth is not None and accepted:
-        err = _pose_errors(pairs, {n: verifications[n] for n in accepted}, truth)
-        e = np.array(list(err.values()))
-        lab = labels[accepted]
-        out.update(accepted_positive=int(np.sum(lab == 1)), accepted_negative=int(np.sum(lab == 0)),
-                   accepted_precision=float(np.mean(lab[lab >= 0] == 1)) if np.any(lab >= 0) else None,
-                   pose_error_median_m=float(np.median(e)), pose_error_max_m=float(e.max()),
-                   accepted_error_over_0p1d=int(np.sum(e > 0.1 * d)))
-    return out
-
-
-def _map_outputs(config, run_dir, survey, dr, world_dr, world_opt) -> dict:
-    """Consistency before/after, the depth/consistency PNG and the two PLY maps."""
-    d = config.submaps.crop_half_size_m
-    cell = config.mapping.cell_frac * d
-    lines = survey_lines(dr.poses, dr.distance_m, config.mapping, d)
-    before = consistency(world_dr, lines, survey.ping_offsets, cell)
-    after = consistency(world_opt, lines, survey.ping_offsets, cell)
-    plot_maps(world_dr, world_opt, before, after, run_dir / "map_before_after.png",
-              f"{config.name}: map before and after loop closure")
-    if config.mapping.write_ply:
-        write_ply(run_dir / "map_before.ply", world_dr)
-        write_ply(run_dir / "map_after.ply", world_opt)
-    return {"survey_lines": int(lines.max()) + 1, "cell_m": cell,
-            "before": before.metrics(), "after": after.metrics()}
-
-
-def _loop_edges(pairs, verifications):
-    from bathyslam.viz import LoopEdge
-
-    edges = []
-    for n, p in enumerate(pairs):
-        if not p.is_loop:
-            continue
-        v = verifications.get(n)
-        edges.append(LoopEdge(p.query, p.match, "loop" if v is None else
-                              ("accepted" if v.accepted else "rejected"), p.similarity.gamma,
-                              v.fitness if v is not None else float("nan")))
-    return edges
+        r.visualisation()
+    return r.finish(last)

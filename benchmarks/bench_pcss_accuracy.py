@@ -16,10 +16,9 @@ import numpy as np
 
 from bathyslam.compute import executor
 from bathyslam.config import ComputeConfig, load_config
-from bathyslam.evaluation.loops import average_precision, balanced_pairs
+from bathyslam.evaluation.loops import average_precision, balanced_pairs, position_free_scores
 from bathyslam.navigation import dead_reckon
 from bathyslam.pcss.detector import FeatureCache, KeyframeDatabase
-from bathyslam.pipeline import position_free_scores
 from bathyslam.sim.simulate import simulate
 from bathyslam.submaps import build_keyframes
 

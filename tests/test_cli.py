@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import subprocess
 import sys
@@ -24,8 +25,11 @@ def bathyslam(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess:
 
 
 def tiny_yaml(tmp_path: Path, preset: str = "shallow") -> Path:
+    """The shallow demo config on a tiny survey, with short submap windows so it has loops."""
     cfg = yaml.safe_load((ROOT / "configs/synthetic_shallow.yaml").read_text())
     cfg["simulation"].update(TINY[preset])
+    cfg["submaps"]["half_window_pings"] = 50
+    cfg["pcss"] = {"exclude_recent_pings": 120}
     path = tmp_path / "tiny.yaml"
     path.write_text(yaml.safe_dump(cfg))
     return path
@@ -57,23 +61,71 @@ def test_simulate_then_info(tmp_path):
         assert word in table.stdout
 
 
-def test_run_writes_report_and_names_missing_stages(tmp_path):
+def test_run_writes_every_output_and_evaluate_reproduces_it(tmp_path):
     cfg = tiny_yaml(tmp_path)
-    out = bathyslam("run", str(cfg), "-o", str(tmp_path / "run"), "--no-viz")
+    run = tmp_path / "run"
+    out = bathyslam("run", str(cfg), "-o", str(run), "--view")
     assert out.returncode == 0, out.stderr
-    report = json.loads((tmp_path / "run" / "report.json").read_text())
-    assert report["stages"]["survey"]["status"] == "done"
-    assert "not yet available" in out.stdout
-    assert (tmp_path / "run" / "config.yaml").exists()
-    # dead reckoning and truth as TUM, one line per ping at the ping's own time stamp
-    t_dr, dr = read_tum(tmp_path / "run" / "trajectory_dr.tum")
-    t_gt, gt = read_tum(tmp_path / "run" / "trajectory_truth.tum")
+    report = json.loads((run / "report.json").read_text())
+    assert all(report["stages"][s]["status"] == "done" for s in
+               ("survey", "navigation", "submaps", "detection", "verification", "graph",
+                "mapping", "visualisation"))
+    assert report["skipped_stages"] == []
+    for name in ("config.yaml", "trajectory_dr.tum", "trajectory_optimized.tum",
+                 "trajectory_truth.tum", "loops.csv", "map_before.ply", "map_after.ply",
+                 "graph.g2o", "recording.rrd", "map_before_after.png", "pr_curve.png"):
+        assert (run / name).stat().st_size > 0, name
+    assert "ATE RMSE" in out.stdout and "map consistency error" in out.stdout
+    assert "no display here" in out.stderr  # --view on a headless machine says so, no crash
+    # TUM: one line per ping at the ping's own time stamp, for every trajectory
+    t_dr, dr = read_tum(run / "trajectory_dr.tum")
+    t_gt, gt = read_tum(run / "trajectory_truth.tum")
+    t_opt, _ = read_tum(run / "trajectory_optimized.tum")
     assert len(t_dr) == report["survey"]["pings"] and np.array_equal(t_dr, t_gt)
+    assert np.array_equal(t_dr, t_opt)
     nav = report["stages"]["navigation"]
-    assert nav["status"] == "done" and nav["mode"] == "filter"
-    assert 0 < nav["max_drift_pct"] < 5
+    assert nav["mode"] == "filter" and 0 < nav["max_drift_pct"] < 5
     assert np.linalg.norm(dr[:, :3, 3] - gt[:, :3, 3], axis=1).max() == pytest.approx(
         nav["max_error_m"], rel=1e-3, abs=1e-3)
+    # loops.csv carries the verification of every registered pair
+    with open(run / "loops.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    ver = report["stages"]["verification"]
+    assert sum(r["decision"] == "accepted" for r in rows) == ver["accepted"]
+    assert sum(r["decision"] in ("accepted", "rejected") for r in rows) == ver["verified"]
+    assert all(r["reason"] for r in rows if r["decision"] == "rejected")
+    # the recording is a complete .rrd
+    rerun_exe = Path(sys.executable).parent / "rerun"
+    check = subprocess.run([str(rerun_exe), "rrd", "verify", str(run / "recording.rrd")],
+                           capture_output=True, text=True)
+    assert check.returncode == 0, check.stderr
+    # evaluate recomputes the same numbers from the files
+    ev = bathyslam("evaluate", str(run))
+    assert ev.returncode == 0, ev.stderr
+    metrics = json.loads((run / "evaluation.json").read_text())
+    mapping = report["stages"]["mapping"]
+    assert metrics["optimised"]["ate_rmse_m"] == pytest.approx(mapping["optimised"]["ate_rmse_m"], abs=1e-4)
+    assert metrics["dr"]["ate_rmse_m"] == pytest.approx(mapping["dr"]["ate_rmse_m"], abs=1e-4)
+    assert metrics["consistency_after"]["consistency_mean_m"] == pytest.approx(
+        mapping["after"]["consistency_mean_m"], abs=1e-4)
+    assert metrics["loops"]["accepted"] == ver["accepted"]
+
+
+def test_a_failed_run_leaves_earlier_outputs_whole(tmp_path):
+    cfg = tiny_yaml(tmp_path)
+    run = tmp_path / "run"
+    assert bathyslam("run", str(cfg), "-o", str(run), "--no-viz").returncode == 0
+    before = (run / "report.json").read_text()
+    (run / "map_after.ply").unlink()
+    (run / "map_after.ply").mkdir()  # an output that cannot be replaced
+    (run / "map_after.ply" / "blocker").write_text("x")
+    out = bathyslam("run", str(cfg), "-o", str(run), "--no-viz")
+    assert out.returncode == 2
+    assert len(out.stderr.strip().splitlines()) == 1 and "Traceback" not in out.stderr
+    assert (run / "report.json").read_text() == before  # the earlier report is intact
+    assert not list(run.glob(".*tmp*"))  # no half-written files left behind
+    t, _ = read_tum(run / "trajectory_optimized.tum")
+    assert len(t) == json.loads(before)["survey"]["pings"]
 
 
 def test_run_without_output_uses_runs_folder(tmp_path):

@@ -96,7 +96,7 @@ def test_loops_command_writes_csv_plot_and_ap(tmp_path):
          "--set", "simulation.trajectory.cross_line_headings_deg=[90]",
          "--set", "simulation.terrain.margin_m=120", "--set", "submaps.n_points=1024",
          "--set", "submaps.min_points=256", "--set", "pcss.neighbours=20",
-         "--set", "pcss.exclude_recent_pings=300", "--set", "compute.workers=1"],
+         "--set", "pcss.exclude_recent_pings=300", "--set", "submaps.half_window_pings=100", "--set", "compute.workers=1"],
         capture_output=True, text=True, cwd=ROOT)
     assert out.returncode == 0, out.stderr
     run = tmp_path / "run"

@@ -1,1 +1,2 @@
-"""Evaluation against ground truth: trajectory drift and errors (later: loops, maps)."""
+"""Evaluation: trajectory drift and errors, loop detection (PR, AP), false-loop injection,
+and the metrics of a finished run."""

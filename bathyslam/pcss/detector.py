@@ -154,13 +154,15 @@ class KeyframeDatabase:
 
 def eligible_candidates(db: KeyframeDatabase, q: int,
                         gate_sigma_m: Callable[[np.ndarray, int], np.ndarray],
-                        half_size_m: float) -> np.ndarray:
+                        half_size_m: float, window_pings: int = 0) -> np.ndarray:
     """Earlier keyframes outside the recent window that pass the DR-distance gate: a DR
-    distance within sqrt(2) d (crops that can share ground) plus `gate_sigmas` DR sigmas."""
+    distance within sqrt(2) d (crops that can share ground) plus `gate_sigmas` DR sigmas.
+    Keyframes whose +-`window_pings` submaps share pings with the query's are never
+    candidates, whatever `exclude_recent_pings` says: they would match themselves."""
     cfg = db.cfg
     kq = db.keyframes[q]
     pings = np.array([kf.ping for kf in db.keyframes[:q]], dtype=np.int64)
-    ids = np.flatnonzero(kq.ping - pings >= cfg.exclude_recent_pings)
+    ids = np.flatnonzero(kq.ping - pings >= max(cfg.exclude_recent_pings, 2 * window_pings + 1))
     if cfg.gating and ids.size:
         pos = np.array([db.keyframes[i].position[:2] for i in ids])
         dist = np.linalg.norm(pos - kq.position[:2], axis=1)
@@ -171,7 +173,7 @@ def eligible_candidates(db: KeyframeDatabase, q: int,
 
 def detect(keyframes: list[Keyframe], features: list[FeatureMaps],
            cfg: PcssConfig, gate_sigma_m: Callable[[np.ndarray, int], np.ndarray],
-           half_size_m: float,
+           half_size_m: float, window_pings: int = 0,
            progress: Callable[[int, int], None] | None = None
            ) -> tuple[KeyframeDatabase, list[ScoredPair]]:
     """Run the detector over keyframes in survey order; every scored pair is returned."""
@@ -179,7 +181,7 @@ def detect(keyframes: list[Keyframe], features: list[FeatureMaps],
     pairs: list[ScoredPair] = []
     for q, kf in enumerate(keyframes):
         db.add(kf, features[q])
-        ids = eligible_candidates(db, q, gate_sigma_m, half_size_m)
+        ids = eligible_candidates(db, q, gate_sigma_m, half_size_m, window_pings)
         if cfg.retrieval_top_k:
             ids = db.retrieve(q, ids, cfg.retrieval_top_k)
         for i in ids:

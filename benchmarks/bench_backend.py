@@ -1,0 +1,66 @@
+"""The whole pipeline on both built-in surveys, with the issue's accuracy targets, and the
+robustness check: 20 % false loop factors injected into each graph.
+
+    .venv/bin/python benchmarks/bench_backend.py
+
+Runs `configs/synthetic.yaml` (deep, the demo) and `configs/synthetic_shallow.yaml` end to
+end (outputs under runs/bench-backend-*), then re-solves each graph with false loops added
+(`evaluation.robustness.false_loops`, seed 0). Writes benchmarks/results/backend.md.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from bathyslam.compute import executor
+from bathyslam.config import load_config
+from bathyslam.evaluation.robustness import false_loops
+from bathyslam.pipeline import Run
+
+from results_table import save_table
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main() -> None:
+    rows = ["| survey | loops proposed / verified / kept | precision kept | max pose error kept (m) | "
+            "ATE DR -> optimised (m) | ratio | consistency before -> after (m) | ratio | "
+            "ATE with 20 % false loops (m) | wall time (s) |",
+            "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for name, path in (("deep", "configs/synthetic.yaml"), ("shallow", "configs/synthetic_shallow.yaml")):
+        cfg = load_config(ROOT / path)
+        r = Run(cfg, ROOT / "runs" / f"bench-backend-{name}")
+        r.survey()
+        r.navigation()
+        r.submaps()
+        with executor(cfg.compute) as pool:
+            r.detection(pool)
+            r.verification(pool)
+        r.graph()
+        r.mapping()
+        st = r.log.stages
+        wall = sum(e["seconds"] for e in st.values())
+        det, graph, mp = st["detection"], st["graph"], st["mapping"]
+        a_dr, a_opt = mp["dr"]["ate_rmse_m"], mp["optimised"]["ate_rmse_m"]
+        c_b, c_a = mp["before"]["consistency_mean_m"], mp["after"]["consistency_mean_m"]
+        cov = np.median([e.covariance for e in r.loops], axis=0)
+        bad = false_loops(r.truth[r.pings, :2, 3], round(0.2 * len(r.loops)), r.d, cov,
+                          np.random.default_rng(0))
+        r.graph(extra_loops=bad)
+        r.mapping()
+        a_bad = r.log.stages["mapping"]["optimised"]["ate_rmse_m"]
+        rows.append(f"| {name} | {det['loops']} / {st['verification']['verified']} / "
+                    f"{graph['loops_kept']} | {graph.get('accepted_precision', float('nan')):.2f} | "
+                    f"{graph.get('pose_error_max_m', float('nan')):.2f} | {a_dr:.2f} -> {a_opt:.2f} | "
+                    f"{a_opt / a_dr:.2f} | {c_b:.3f} -> {c_a:.3f} | {c_a / c_b:.2f} | "
+                    f"{a_bad:.2f} ({len(bad)} false, {a_bad / a_opt - 1:+.1%}) | {wall:.0f} |")
+        print(rows[-1], flush=True)
+    save_table("backend", "The back end on the built-in surveys (targets: ATE ratio <= 0.4, "
+               "consistency ratio <= 0.6, no kept loop off by more than 0.1 d; false loops "
+               "within 10 %)", rows)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,97 @@
+"""The pose graph: iSAM2 in survey order, robust loops, batch solvers, g2o export."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from bathyslam.config import GraphConfig
+from bathyslam.geometry import euler_to_matrix, make_poses, se3_exp, se3_log
+from bathyslam.graph import Edge, optimise, write_g2o
+from bathyslam.evaluation.trajectory import ate
+
+SIG = np.array([0.002, 0.002, 0.01, 0.05, 0.05, 0.02])  # odometry sigmas [rot, trans]
+
+
+def square_laps(seed: int = 0, laps: int = 4, side: int = 10):
+    """Poses around a 40 m square (10 per side), noisy odometry, and loops between laps."""
+    rng = np.random.default_rng(seed)
+    per_lap = 4 * side
+    n = laps * per_lap + 1
+    truth = []
+    for k in range(n):
+        s, pos = divmod(k % per_lap, side)
+        yaw = np.pi / 2 * s
+        corners = np.array([[0, 0], [40, 0], [40, 40], [0, 40]], float)
+        start = corners[s]
+        direction = np.array([np.cos(yaw), np.sin(yaw)])
+        xy = start + direction * 4.0 * pos
+        truth.append(make_poses(euler_to_matrix(0.0, 0.0, yaw), np.r_[xy, -20.0]))
+    truth = np.array(truth)
+    cov = np.diag(SIG**2)
+    odometry, dr = [], [truth[0]]
+    for k in range(1, n):
+        T = np.linalg.solve(truth[k - 1], truth[k]) @ se3_exp(rng.normal(0, SIG))
+        odometry.append(Edge(k - 1, k, T, cov))
+        dr.append(dr[-1] @ T)
+    loops = []
+    loop_cov = np.diag(np.r_[[0.002] * 3, [0.05] * 3] ** 2)
+    for k in range(per_lap, n, 3):
+        i = k - per_lap
+        T = np.linalg.solve(truth[i], truth[k]) @ se3_exp(rng.normal(0, np.sqrt(np.diag(loop_cov))))
+        loops.append(Edge(i, k, T, loop_cov))
+    return truth, np.array(dr), odometry, loops
+
+
+def test_loops_correct_the_drift():
+    truth, dr, odometry, loops = square_laps()
+    res = optimise(dr, odometry, loops, GraphConfig())
+    a_dr, a_opt = ate(dr, truth)["ate_rmse_m"], ate(res.poses, truth)["ate_rmse_m"]
+    assert a_opt < 0.3 * a_dr
+    assert res.final_error < res.initial_error
+    assert np.median(res.loop_weights) > 0.5
+    # iSAM2's online estimate already holds the loops; LM only polishes it
+    assert ate(res.online_poses, truth)["ate_rmse_m"] < 1.5 * a_opt
+
+
+@pytest.mark.parametrize("batch", ["lm", "gnc", "none"])
+def test_a_false_loop_is_down_weighted(batch):
+    truth, dr, odometry, loops = square_laps()
+    clean = optimise(dr, odometry, loops, GraphConfig(batch=batch)).poses
+    bad = Edge(5, 100, np.linalg.solve(truth[5], truth[100]) @ se3_exp(np.r_[0, 0, 0.3, 8, -6, 0]),
+               loops[0].covariance)
+    res = optimise(dr, odometry, loops + [bad], GraphConfig(batch=batch))
+    assert ate(res.poses, truth)["ate_rmse_m"] < 1.1 * ate(clean, truth)["ate_rmse_m"] + 0.02
+    if batch == "gnc":
+        return  # GNC weighs Gaussian loops itself; there is no kernel to switch off
+    assert res.loop_weights[-1] < 0.05
+    plain = optimise(dr, odometry, loops + [bad], GraphConfig(robust_kernel="none", batch=batch))
+    assert ate(plain.poses, truth)["ate_rmse_m"] > 2 * ate(res.poses, truth)["ate_rmse_m"]
+
+
+def test_huber_kernel_also_runs():
+    truth, dr, odometry, loops = square_laps()
+    res = optimise(dr, odometry, loops, GraphConfig(robust_kernel="huber", kernel_width=1.345))
+    assert ate(res.poses, truth)["ate_rmse_m"] < 0.3 * ate(dr, truth)["ate_rmse_m"]
+
+
+def test_g2o_round_trip(tmp_path):
+    truth, dr, odometry, loops = square_laps()
+    res = optimise(dr, odometry, loops, GraphConfig())
+    path = write_g2o(tmp_path / "graph.g2o", odometry, loops, res.poses)
+    graph, values = gtsam.readG2o(str(path), True)
+    assert graph.size() == len(odometry) + len(loops)
+    assert values.size() == len(dr)
+    got = np.array([values.atPose3(k).matrix() for k in range(len(dr))])
+    assert np.abs(got[:, :3, 3] - res.poses[:, :3, 3]).max() < 1e-4
+
+
+def test_se3_exp_log_match_gtsam():
+    rng = np.random.default_rng(1)
+    xi = rng.normal(size=(40, 6))
+    xi[:4, :3] *= 1e-7  # the small-angle branch
+    T = se3_exp(xi)
+    ref = np.array([gtsam.Pose3.Expmap(x).matrix() for x in xi])
+    assert np.abs(T - ref).max() < 1e-12
+    assert np.abs(se3_log(T) - np.array([gtsam.Pose3.Logmap(gtsam.Pose3(r)) for r in ref])).max() < 1e-9

@@ -1,0 +1,111 @@
+"""The corrected map: per-ping interpolation of keyframe corrections, survey lines,
+consistency error (against a brute-force version) and the map outputs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bathyslam.config import MappingConfig
+from bathyslam.geometry import euler_to_matrix, make_poses, se3_exp, travelled
+from bathyslam.mapping import consistency, correct_poses, plot_maps, survey_lines, write_ply
+
+
+def track(n=300):
+    yaw = np.linspace(0, 1.0, n)
+    xy = np.column_stack([np.cumsum(np.cos(yaw)), np.cumsum(np.sin(yaw))])
+    return make_poses(euler_to_matrix(0 * yaw, 0 * yaw, yaw), np.column_stack([xy, -np.ones(n)]))
+
+
+def test_correct_poses_is_exact_at_keyframes_and_continuous():
+    dr = track()
+    dist = travelled(dr[:, :3, 3])
+    kf = np.array([0, 60, 150, 299])
+    rng = np.random.default_rng(0)
+    opt = dr[kf] @ se3_exp(rng.normal(0, [0.01] * 3 + [0.5] * 3, (4, 6)))
+    out = correct_poses(dr, dist, kf, opt)
+    assert np.allclose(out[kf], opt, atol=1e-9)
+    steps = np.linalg.norm(np.diff(out[:, :3, 3], axis=0), axis=1)
+    assert steps.max() < 1.1  # dr steps are 1 m; corrections add a little
+    assert np.allclose(correct_poses(dr, dist, kf, dr[kf]), dr, atol=1e-9)
+
+
+def test_a_pure_shift_is_interpolated_linearly_in_distance():
+    dr = track()
+    dist = travelled(dr[:, :3, 3])
+    kf = np.array([0, 200])
+    opt = dr[kf].copy()
+    opt[1, :3, 3] += [4.0, -2.0, 0.0]
+    out = correct_poses(dr, dist, kf, opt)
+    frac = dist[100] / dist[200]
+    assert np.allclose(out[100, :3, 3] - dr[100, :3, 3], frac * np.array([4.0, -2.0, 0.0]), atol=1e-6)
+    assert np.allclose(out[250, :3, 3] - dr[250, :3, 3], [4.0, -2.0, 0.0], atol=1e-6)  # after the last
+
+
+def lawnmower(legs=4, length=200, spacing=30):
+    poses = []
+    for k in range(legs):
+        y = k * spacing
+        xs = np.arange(0, length, 1.0)
+        yaw = 0.0 if k % 2 == 0 else np.pi
+        xs = xs if k % 2 == 0 else xs[::-1]
+        for x in xs:
+            poses.append(make_poses(euler_to_matrix(0.0, 0.0, yaw), np.array([x, y, -50.0])))
+        if k < legs - 1:  # a half-circle turn
+            for a in np.linspace(0, np.pi, 40)[1:-1]:
+                cx = length if k % 2 == 0 else 0.0
+                sgn = 1 if k % 2 == 0 else -1
+                p = np.array([cx + sgn * spacing / 2 * np.sin(a), y + spacing / 2 * (1 - np.cos(a)), -50.0])
+                poses.append(make_poses(euler_to_matrix(0.0, 0.0, yaw + a * sgn), p))
+    return np.array(poses)
+
+
+def test_survey_lines_split_a_lawnmower_at_its_turns():
+    poses = lawnmower()
+    line = survey_lines(poses, travelled(poses[:, :3, 3]), MappingConfig(), 50.0)
+    assert line.max() + 1 == 4
+    assert np.all(line[:150] == 0)
+
+
+def brute_consistency(world, line, cell):
+    origin = world[:, :2].min(axis=0)
+    ij = np.floor((world[:, :2] - origin) / cell).astype(int)
+    spreads = []
+    for c in {tuple(x) for x in ij}:
+        in_cell = np.all(ij == c, axis=1) & (line >= 0)
+        means = [world[in_cell & (line == l), 2].mean() for l in np.unique(line[in_cell])]
+        if len(means) >= 2:
+            spreads.append(np.std(means))
+    return np.mean(spreads), len(spreads)
+
+
+def test_consistency_matches_brute_force():
+    rng = np.random.default_rng(2)
+    world = np.column_stack([rng.uniform(0, 10, 400), rng.uniform(0, 6, 400), rng.normal(0, 1, 400)])
+    ping_line = rng.integers(-1, 4, 40)
+    offsets = np.arange(0, 401, 10)
+    c = consistency(world, ping_line, offsets, 2.0).metrics()
+    mean, cells = brute_consistency(world, np.repeat(ping_line, 10), 2.0)
+    assert c["consistency_mean_m"] == pytest.approx(mean, rel=1e-12)
+    assert c["cells_multi_line"] == cells
+
+
+def test_consistency_sees_a_vertical_offset_between_lines(tmp_path):
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(0, 20, (2000, 2))
+    z = np.sin(xy[:, 0] / 3)
+    a = np.column_stack([xy, z])
+    b = np.column_stack([xy, z + 0.4])
+    offsets = np.array([0, 2000, 4000])
+    good = consistency(np.vstack([a, a]), np.array([0, 1]), offsets, 1.0).metrics()
+    bad = consistency(np.vstack([a, b]), np.array([0, 1]), offsets, 1.0)
+    assert good["consistency_mean_m"] < 1e-9
+    assert bad.metrics()["consistency_mean_m"] == pytest.approx(0.2, abs=1e-9)
+    png = plot_maps(np.vstack([a, b]), np.vstack([a, a]), bad,
+                    consistency(np.vstack([a, a]), np.array([0, 1]), offsets, 1.0),
+                    tmp_path / "maps.png", "test")
+    assert png.stat().st_size > 10_000
+    import open3d as o3d
+
+    ply = write_ply(tmp_path / "map.ply", a)
+    assert np.array_equal(np.asarray(o3d.io.read_point_cloud(str(ply)).points), a)
