@@ -1,4 +1,4 @@
-"""Command line: `python -m bathyslam {run,loops,evaluate,simulate,info,dump-config}`.
+"""Command line: `python -m bathyslam {run,loops,evaluate,benchmark,simulate,info,dump-config}`.
 
 The CLI only parses arguments and prints; the work lives in the stage modules. Any
 `BathyslamError` (bad config, bad survey file) becomes one line on stderr and exit code 2.
@@ -272,6 +272,28 @@ def loops(config: Path = typer.Argument(..., help="run config (YAML)"),
     report = _with_status(cfg, run_dir, lambda notify: run_pipeline(
         cfg, Path(run_dir), visualise=False, notify=notify, stop_after="detection"))
     _print_run(cfg, report, run_dir)
+
+
+@app.command("benchmark")
+def benchmark_cmd(configs: List[Path] = typer.Argument(..., help="survey configs (with ground truth)"),
+                  output: Optional[Path] = typer.Option(None, "-o", "--output",
+                                                        help="report folder [default: runs/benchmark-<time>]"),
+                  quick: bool = typer.Option(False, "--quick", help="30 + 30 pairs, 20 loops per method"),
+                  overrides: Optional[List[str]] = SetOption) -> None:
+    """PCSS, its ablations and the baselines on the same keyframes and pairs, per survey:
+    benchmark.md (AP, timing, SLAM tables), benchmark.json and pr_<survey>.png."""
+    from bathyslam.evaluation.benchmark import benchmark
+
+    cfgs = [_load(c, overrides) for c in configs]
+    out_dir = output or Path("runs") / f"benchmark-{datetime.now():%Y%m%d-%H%M%S}"
+    with console.status("benchmark ...") as status:
+        def notify(stage: str, entry: dict | None) -> None:
+            if entry is None:
+                status.update(f"{stage} ...")
+
+        benchmark(cfgs, Path(out_dir), quick=quick, notify=notify)
+    console.print((Path(out_dir) / "benchmark.md").read_text(), markup=False, highlight=False)
+    console.print(f"report in {out_dir}")
 
 
 @app.command("dump-config")

@@ -4,7 +4,8 @@ kiss-icp, all behind the same coarse search and checks.
     .venv/bin/python benchmarks/bench_registration.py [--pairs 60]
 
 Pairs of the demo keyframes chosen by ground truth: positives closer than 0.5 d (revisits
-at least `exclude_recent_pings` apart), negatives further than 2 d but within the DR gate.
+at least `exclude_recent_pings` apart), negatives further than 2 d but inside the detector's
+DR gate (pairs the detector could propose).
 Error = translation of (T_true)^-1 T_measured. Writes benchmarks/results/registration.md.
 """
 
@@ -38,8 +39,9 @@ def pairs_by_truth(kfs, truth, dr, cfg, n: int, rng) -> tuple[list, list]:
         i = np.flatnonzero(pings[j] - pings >= cfg.pcss.exclude_recent_pings)
         dist = np.linalg.norm(xy[i] - xy[j], axis=1)
         dr_dist = np.linalg.norm(dr.poses[pings[i], :2, 3] - dr.poses[pings[j], :2, 3], axis=1)
+        gate = np.sqrt(2) * d + cfg.pcss.gate_sigmas * dr.relative_horizontal_sigma(pings[i], pings[j])
         pos += [(int(a), j) for a in i[dist < 0.5 * d]]
-        neg += [(int(a), j) for a in i[(dist > 2 * d) & (dr_dist < np.sqrt(2) * d)]]
+        neg += [(int(a), j) for a in i[(dist > 2 * d) & (dr_dist <= gate)]]
     pick = lambda x: [x[k] for k in rng.permutation(len(x))[:n]]  # noqa: E731
     return pick(pos), pick(neg)
 

@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Set up .venv on a fresh machine: create it, install bathyslam with its test deps, and make
+# Set up .venv on a fresh machine: create it, install bathyslam with its test deps and the
+# optional benchmark baselines, and make
 # sure open3d can load its system libraries (installing them with apt-get when we are root).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -8,7 +9,7 @@ PYTHON=${PYTHON:-python3}
 stamp=.venv/.bathyslam-installed
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   .venv/bin/python -m pip install --quiet --disable-pip-version-check --upgrade pip
-  .venv/bin/python -m pip install --quiet --disable-pip-version-check -e '.[test]'
+  .venv/bin/python -m pip install --quiet --disable-pip-version-check -e '.[test,baselines]'
   touch "$stamp"
 fi
 if ! .venv/bin/python -c "import open3d" >/dev/null 2>&1; then
