@@ -291,7 +291,9 @@ def benchmark_cmd(configs: List[Path] = typer.Argument(..., help="survey configs
             if entry is None:
                 status.update(f"{stage} ...")
 
-        benchmark(cfgs, Path(out_dir), quick=quick, notify=notify)
+        command = "python -m bathyslam benchmark " + " ".join(
+            [*map(str, configs), *(f"--set {o}" for o in overrides or []), *(["--quick"] if quick else [])])
+        benchmark(cfgs, Path(out_dir), quick=quick, notify=notify, command=command)
     console.print((Path(out_dir) / "benchmark.md").read_text(), markup=False, highlight=False)
     console.print(f"report in {out_dir}")
 

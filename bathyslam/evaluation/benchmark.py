@@ -71,9 +71,11 @@ def detector_table(run: Run, pairs: np.ndarray, pool, quick: bool) -> dict[str, 
     cfg = run.config.pcss
     out: dict[str, dict] = {}
 
-    def add(name, scores, t_feat, t_pair):
+    def add(name, scores, t_feat, t_pair, total=None):
+        if total is None:
+            total = t_feat * len(run.keyframes) + t_pair * len(pairs)
         out[name] = {"scores": np.asarray(scores, float), "feature_s_per_keyframe": t_feat,
-                     "score_s_per_pair": t_pair}
+                     "score_s_per_pair": t_pair, "total_s": total}
 
     S, tf, tp, feats = _pcss_scores(run.keyframes, cfg, pairs, pool)
     add(f"PCSS ({cfg.pairing}, {cfg.curvature}, {run.config.submaps.crop})", S.sum(axis=1), tf, tp)
@@ -107,7 +109,7 @@ def detector_table(run: Run, pairs: np.ndarray, pool, quick: bool) -> dict[str, 
         t0 = time.perf_counter()
         scores = baseline.score_pairs(run.keyframes, pairs)
         total = time.perf_counter() - t0
-        add(baseline.name, scores, float("nan"), total / max(len(pairs), 1))
+        add(baseline.name, scores, float("nan"), total / max(len(pairs), 1), total)
     return out
 
 
@@ -154,10 +156,11 @@ def slam_table(run: Run, pool, out_dir: Path, quick: bool) -> dict[str, dict]:
 
 
 def benchmark(configs: list[BathySlamConfig], out_dir: Path, quick: bool = False,
-              notify: Notify | None = None) -> dict:
-    """Run every method on every survey; write benchmark.md, benchmark.json, pr_<survey>.png."""
+              notify: Notify | None = None, command: str = "") -> dict:
+    """Run every method on every survey; write benchmark.md, benchmark.json, pr_<survey>.png.
+    `command` (the command line that made it) goes into the report."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    results: dict = {"quick": quick, "surveys": {}}
+    results: dict = {"quick": quick, "command": command, "surveys": {}}
     for config in configs:
         name = config.name
         config = config.model_copy(update={"mapping": config.mapping.model_copy(
@@ -193,8 +196,10 @@ def report_markdown(results: dict) -> str:
     """AP table (methods x surveys), timing table, SLAM table."""
     surveys = {k: v for k, v in results["surveys"].items() if "methods" in v}
     names = list(dict.fromkeys(m for s in surveys.values() for m in s["methods"]))
-    lines = ["# Loop detection benchmark" + (" (quick)" if results["quick"] else ""), "",
-             "## Average precision, the paper's balanced protocol", "",
+    lines = ["# Loop detection benchmark" + (" (quick)" if results["quick"] else ""), ""]
+    if results.get("command"):
+        lines += [f"`{results['command']}` (AP and SLAM numbers are deterministic; timings are not)", ""]
+    lines += ["## Average precision, the paper's balanced protocol", "",
              "| method | " + " | ".join(f"{s} ({v['positives']} + {v['negatives']})"
                                        for s, v in surveys.items()) + " |",
              "| --- |" + " ---: |" * len(surveys)]
@@ -205,15 +210,15 @@ def report_markdown(results: dict) -> str:
             cells.append(f"not installed: `{e['not_installed']}`" if "not_installed" in e
                          else f"{e['ap']:.3f}" if "ap" in e else "-")
         lines.append(f"| {m} | " + " | ".join(cells) + " |")
-    lines += ["", "## Timing (per keyframe: features; per pair: scoring)", "",
-              "| survey | method | feature time per keyframe (ms) | score time per pair (ms) |",
-              "| --- | --- | ---: | ---: |"]
+    lines += ["", "## Timing (wall time on this machine; baselines describe and score in one step)", "",
+              "| survey | method | feature time per keyframe (ms) | score time per pair (ms) | total (s) |",
+              "| --- | --- | ---: | ---: | ---: |"]
     for s, v in surveys.items():
         for m, e in v["methods"].items():
             if "ap" in e:
                 ft = e["feature_s_per_keyframe"]
                 lines.append(f"| {s} | {m} | {'-' if ft != ft else f'{1000 * ft:.1f}'} | "
-                             f"{1000 * e['score_s_per_pair']:.2f} |")
+                             f"{1000 * e['score_s_per_pair']:.2f} | {e['total_s']:.1f} |")
     lines += ["", "## SLAM: each method's loops through the same verification and graph", "",
               "| survey | loops from | proposed | kept | ATE RMSE (m) | consistency (m) |",
               "| --- | --- | ---: | ---: | ---: | ---: |"]
