@@ -46,8 +46,7 @@ def _sample(points: np.ndarray, n: int, seed: int) -> np.ndarray:
 
 def write_recording(path: Path, before: np.ndarray, after: np.ndarray,
                     trajectories: dict[str, np.ndarray], kf_positions: np.ndarray,
-                    loops: list[LoopEdge], max_points: int, seed: int,
-                    report_md: str = "") -> Path:
+                    loops: list[LoopEdge], max_points: int, seed: int) -> Path:
     """Log everything into an .rrd file, written atomically."""
     import rerun as rr
 
@@ -80,9 +79,6 @@ def write_recording(path: Path, before: np.ndarray, after: np.ndarray,
                 rec.send_columns("plots/icp_fitness",
                                  indexes=[rr.TimeColumn("keyframe", sequence=[e.query for e in reg])],
                                  columns=rr.Scalars.columns(scalars=[e.fitness for e in reg]))
-        if report_md:
-            rec.log("report", rr.TextDocument(report_md, media_type=rr.MediaType.MARKDOWN),
-                    static=True)
         rec.flush()
         rec.disconnect()
     return path
