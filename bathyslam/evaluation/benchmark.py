@@ -21,7 +21,8 @@ from bathyslam.compute import executor
 from bathyslam.config import BathySlamConfig
 from bathyslam.evaluation.baselines import MapClosuresBaseline, ScanContext, SiftKeypoints
 from bathyslam.evaluation.baselines.map_closures import INSTALL, available
-from bathyslam.evaluation.loops import average_precision, balanced_pairs, plot_pr
+from bathyslam.evaluation.loops import (average_precision, balanced_pairs, plot_pr,
+                                        position_free_similarities)
 from bathyslam.outputs import write_json, write_text
 from bathyslam.pcss.detector import FeatureCache, KeyframeDatabase, ScoredPair
 from bathyslam.pcss.features import MAP_NAMES
@@ -41,9 +42,10 @@ SINGLE_PING_M = 30  # a single ping's crop holds tens of points (< M = 100); pin
 Notify = Callable[[str, "dict | None"], None]
 
 
-def _pcss_scores(keyframes, pcss_cfg, pairs, pool, feats=None) -> tuple[np.ndarray, float, float, list]:
-    """(pairs, 6) S of a PCSS configuration, feature seconds per keyframe (wall time over
-    the pool, computed afresh: no disk cache), score seconds per pair, and the features."""
+def _pcss_scores(keyframes, pcss_cfg, pairs, pool, feats=None):
+    """(pairs, 6) S of a PCSS configuration under the paper's protocol and position-free,
+    feature seconds per keyframe (wall time over the pool, computed afresh: no disk cache),
+    score seconds per pair (paper protocol), and the features."""
     t0 = time.perf_counter()
     if feats is None:
         feats = pool.map(FeatureCache(pcss_cfg), [kf.points for kf in keyframes])
@@ -52,8 +54,9 @@ def _pcss_scores(keyframes, pcss_cfg, pairs, pool, feats=None) -> tuple[np.ndarr
     for kf, f in zip(keyframes, feats):
         db.add(kf, f)
     t0 = time.perf_counter()
-    S = np.array([db.score(int(i), int(j)).S for i, j in pairs]) if len(pairs) else np.zeros((0, 6))
-    return S, t_feat, (time.perf_counter() - t0) / max(len(pairs), 1), feats
+    S = np.array([db.score(int(i), int(j)).S for i, j in pairs]).reshape(-1, 6)
+    t_pair = (time.perf_counter() - t0) / max(len(pairs), 1)
+    return S, position_free_similarities(db, pairs, pcss_cfg), t_feat, t_pair, feats
 
 
 def _rebuilt(run: Run, **submaps) -> tuple[list, np.ndarray]:
@@ -71,24 +74,26 @@ def detector_table(run: Run, pairs: np.ndarray, pool, quick: bool) -> dict[str, 
     cfg = run.config.pcss
     out: dict[str, dict] = {}
 
-    def add(name, scores, t_feat, t_pair, total=None):
+    def add(name, scores, free, t_feat, t_pair, total=None):
         if total is None:
             total = t_feat * len(run.keyframes) + t_pair * len(pairs)
-        out[name] = {"scores": np.asarray(scores, float), "feature_s_per_keyframe": t_feat,
-                     "score_s_per_pair": t_pair, "total_s": total}
+        out[name] = {"scores": np.asarray(scores, float), "free_scores": np.asarray(free, float),
+                     "feature_s_per_keyframe": t_feat, "score_s_per_pair": t_pair, "total_s": total}
 
-    S, tf, tp, feats = _pcss_scores(run.keyframes, cfg, pairs, pool)
-    add(f"PCSS ({cfg.pairing}, {cfg.curvature}, {run.config.submaps.crop})", S.sum(axis=1), tf, tp)
+    S, F, tf, tp, feats = _pcss_scores(run.keyframes, cfg, pairs, pool)
+    add(f"PCSS ({cfg.pairing}, {cfg.curvature}, {run.config.submaps.crop})", S.sum(axis=1),
+        F.sum(axis=1), tf, tp)
     for name, maps in MAP_SUBSETS.items():
-        add(name, S[:, [MAP_NAMES.index(m) for m in maps]].sum(axis=1), tf, tp)
+        cols = [MAP_NAMES.index(m) for m in maps]
+        add(name, S[:, cols].sum(axis=1), F[:, cols].sum(axis=1), tf, tp)
     other_pairing = "all_pairs" if cfg.pairing == "nearest" else "nearest"
-    S2, _, tp2, _ = _pcss_scores(run.keyframes, cfg.model_copy(update={"pairing": other_pairing}),
-                                 pairs, pool, feats)  # the same feature maps
-    add(f"PCSS pairing {other_pairing}", S2.sum(axis=1), tf, tp2)
+    S2, F2, _, tp2, _ = _pcss_scores(run.keyframes, cfg.model_copy(update={"pairing": other_pairing}),
+                                     pairs, pool, feats)  # the same feature maps
+    add(f"PCSS pairing {other_pairing}", S2.sum(axis=1), F2.sum(axis=1), tf, tp2)
     other_curv = "quadric" if cfg.curvature == "surface_variation" else "surface_variation"
-    S3, tf3, tp3, _ = _pcss_scores(run.keyframes, cfg.model_copy(update={"curvature": other_curv}),
-                                   pairs, pool)
-    add(f"PCSS curvature {other_curv}", S3.sum(axis=1), tf3, tp3)
+    S3, F3, tf3, tp3, _ = _pcss_scores(run.keyframes, cfg.model_copy(update={"curvature": other_curv}),
+                                       pairs, pool)
+    add(f"PCSS curvature {other_curv}", S3.sum(axis=1), F3.sum(axis=1), tf3, tp3)
     other_crop = "cylinder" if run.config.submaps.crop == "square" else "square"
     for name, update in ((f"PCSS crop {other_crop}", {"crop": other_crop}),
                          (f"PCSS single ping (no accumulation, M = {SINGLE_PING_M})",
@@ -97,10 +102,10 @@ def detector_table(run: Run, pairs: np.ndarray, pool, quick: bool) -> dict[str, 
         ok = (idx[pairs[:, 0]] >= 0) & (idx[pairs[:, 1]] >= 0)
         m = cfg.model_copy(update={"neighbours": min(cfg.neighbours, SINGLE_PING_M)}) \
             if "single" in name else cfg
-        Sv, tfv, tpv, _ = _pcss_scores(kfs, m, idx[pairs[ok]], pool)
-        scores = np.full(len(pairs), -np.inf)
-        scores[ok] = Sv.sum(axis=1)
-        add(name, scores, tfv, tpv)
+        Sv, Fv, tfv, tpv, _ = _pcss_scores(kfs, m, idx[pairs[ok]], pool)
+        scores, free = np.full(len(pairs), -np.inf), np.full(len(pairs), -np.inf)
+        scores[ok], free[ok] = Sv.sum(axis=1), Fv.sum(axis=1)
+        add(name, scores, free, tfv, tpv)
     d = run.d
     for baseline in (ScanContext(d), SiftKeypoints(d), MapClosuresBaseline(d)):
         if isinstance(baseline, MapClosuresBaseline) and not available():
@@ -109,7 +114,8 @@ def detector_table(run: Run, pairs: np.ndarray, pool, quick: bool) -> dict[str, 
         t0 = time.perf_counter()
         scores = baseline.score_pairs(run.keyframes, pairs)
         total = time.perf_counter() - t0
-        add(baseline.name, scores, float("nan"), total / max(len(pairs), 1), total)
+        # computed around each keyframe, rotation-invariant: position-free by construction
+        add(baseline.name, scores, scores, float("nan"), total / max(len(pairs), 1), total)
     return out
 
 
@@ -180,10 +186,14 @@ def benchmark(configs: list[BathySlamConfig], out_dir: Path, quick: bool = False
             methods = detector_table(run, pairs, pool, quick)
             slam = slam_table(run, pool, out_dir / name, quick)
         curves = {k: (m["scores"], labels) for k, m in methods.items() if "scores" in m}
-        plot_pr(curves, out_dir / f"pr_{name}.png", f"loop detection on {name}")
+        plot_pr(curves, out_dir / f"pr_{name}.png", f"loop detection on {name}, paper protocol")
+        free = {k: (m["free_scores"], labels) for k, m in methods.items() if "scores" in m}
+        plot_pr(free, out_dir / f"pr_{name}_position_free.png",
+                f"loop detection on {name}, position-free")
         for m in methods.values():
             if "scores" in m:
                 m["ap"] = average_precision(m.pop("scores"), labels)
+                m["ap_position_free"] = average_precision(m.pop("free_scores"), labels)
         results["surveys"][name] = {"positives": int(labels.sum()),
                                     "negatives": int((labels == 0).sum()),
                                     "methods": methods, "slam": slam}
@@ -200,15 +210,24 @@ def report_markdown(results: dict) -> str:
     if results.get("command"):
         lines += [f"`{results['command']}` (AP and SLAM numbers are deterministic; timings are not)", ""]
     lines += ["## Average precision, the paper's balanced protocol", "",
-             "| method | " + " | ".join(f"{s} ({v['positives']} + {v['negatives']})"
-                                       for s, v in surveys.items()) + " |",
-             "| --- |" + " ---: |" * len(surveys)]
+              "paper: pairs scored as the paper does (PCSS's nearest pairing compares the crops",
+              "in the DR frame, so it sees the DR positions); position-free: every crop shifted",
+              "so its keyframe sits at x = y = 0, what a vehicle whose DR drifted by more than d",
+              "sees. The baselines work around each keyframe and are rotation-invariant, so both",
+              "columns are the same for them.", "",
+              "| method | " + " | ".join(f"{s} ({v['positives']} + {v['negatives']}): paper | "
+                                        f"{s}: position-free" for s, v in surveys.items()) + " |",
+              "| --- |" + " ---: | ---: |" * len(surveys)]
     for m in names:
         cells = []
         for s in surveys.values():
             e = s["methods"].get(m, {})
-            cells.append(f"not installed: `{e['not_installed']}`" if "not_installed" in e
-                         else f"{e['ap']:.3f}" if "ap" in e else "-")
+            if "not_installed" in e:
+                cells += [f"not installed: `{e['not_installed']}`", "-"]
+            elif "ap" in e:
+                cells += [f"{e['ap']:.3f}", f"{e['ap_position_free']:.3f}"]
+            else:
+                cells += ["-", "-"]
         lines.append(f"| {m} | " + " | ".join(cells) + " |")
     lines += ["", "## Timing (wall time on this machine; baselines describe and score in one step)", "",
               "| survey | method | feature time per keyframe (ms) | score time per pair (ms) | total (s) |",
@@ -217,7 +236,7 @@ def report_markdown(results: dict) -> str:
         for m, e in v["methods"].items():
             if "ap" in e:
                 ft = e["feature_s_per_keyframe"]
-                lines.append(f"| {s} | {m} | {'-' if ft != ft else f'{1000 * ft:.1f}'} | "
+                lines.append(f"| {s} | {m} | {'-' if ft is None or ft != ft else f'{1000 * ft:.1f}'} | "
                              f"{1000 * e['score_s_per_pair']:.2f} | {e['total_s']:.1f} |")
     lines += ["", "## SLAM: each method's loops through the same verification and graph", "",
               "| survey | loops from | proposed | kept | ATE RMSE (m) | consistency (m) |",

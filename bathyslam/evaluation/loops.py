@@ -93,13 +93,16 @@ def plot_pr(curves: dict[str, tuple[np.ndarray, np.ndarray]], path: Path, title:
 
     from bathyslam.outputs import atomic_path
 
-    fig, ax = plt.subplots(figsize=(6, 5))
-    for label, (scores, labels) in curves.items():
+    fig, ax = plt.subplots(figsize=(7, 5.5))
+    colours = plt.get_cmap("tab20").colors
+    for n, (label, (scores, labels)) in enumerate(curves.items()):
         keep = labels >= 0
         if labels[keep].sum() == 0:
             continue
         p, r, _ = precision_recall(scores[keep], labels[keep])
-        ax.plot(np.r_[0.0, r], np.r_[p[0], p], label=f"{label} (AP {average_precision(scores[keep], labels[keep]):.3f})")
+        ax.plot(np.r_[0.0, r], np.r_[p[0], p], color=colours[n % len(colours)],
+                linestyle=("-", "--", ":")[n // len(colours) % 3],
+                label=f"{label} (AP {average_precision(scores[keep], labels[keep]):.3f})")
     ax.set_xlabel("recall")
     ax.set_ylabel("precision")
     ax.set_xlim(0, 1)
@@ -115,8 +118,14 @@ def plot_pr(curves: dict[str, tuple[np.ndarray, np.ndarray]], path: Path, title:
 
 def position_free_scores(db: KeyframeDatabase, pairs: np.ndarray, cfg) -> np.ndarray:
     """Gamma of each pair with both crops shifted so their keyframes sit at x = y = 0."""
+    return position_free_similarities(db, pairs, cfg).sum(axis=1)
+
+
+def position_free_similarities(db: KeyframeDatabase, pairs: np.ndarray, cfg) -> np.ndarray:
+    """The six S (pairs, 6) of each pair with both crops shifted so their keyframes sit at
+    x = y = 0 (what a vehicle whose DR drifted by more than d sees)."""
     if cfg.pairing == "all_pairs":  # pose-independent already
-        return np.array([db.score(int(i), int(j)).gamma for i, j in pairs])
+        return np.array([db.score(int(i), int(j)).S for i, j in pairs]).reshape(-1, 6)
     centred: dict[int, tuple[FeatureMaps, cKDTree]] = {}
 
     def get(k: int):
@@ -129,5 +138,5 @@ def position_free_scores(db: KeyframeDatabase, pairs: np.ndarray, cfg) -> np.nda
     out = []
     for i, j in pairs:
         (fa, ta), (fb, tb) = get(int(i)), get(int(j))
-        out.append(nearest_similarity(fa, fb, ta, tb, cfg.epsilon).sum())
-    return np.array(out)
+        out.append(nearest_similarity(fa, fb, ta, tb, cfg.epsilon))
+    return np.array(out).reshape(-1, 6)
