@@ -50,7 +50,7 @@ def test_depth_image_is_uint8_and_spans_the_range():
     xy = rng.uniform(-10, 10, (20000, 2))
     pts = np.column_stack([xy, np.sin(xy[:, 0])])
     img = depth_image(pts, np.zeros(3), 10.0)
-    assert img.dtype == np.uint8 and img.shape == (128, 128) and img.max() == 255 and img.min() == 0
+    assert img.dtype == np.uint8 and img.shape == (64, 64) and img.max() == 255 and img.min() == 0
 
 
 def test_benchmark_quick_writes_the_report(tmp_path):

@@ -5,15 +5,16 @@ images; score = its number of inliers."""
 from __future__ import annotations
 
 import numpy as np
+from scipy.ndimage import distance_transform_edt
 
-IMAGE_CELLS = 128  # depth image side, in cells, over the crop (2d / 128 per cell)
+IMAGE_CELLS = 64  # depth image side over the crop: 2d / 64 per cell, ~2 of 8192 points per cell
 RATIO = 0.8
 RANSAC_PX = 3.0
 
 
 def depth_image(points: np.ndarray, centre: np.ndarray, half_size_m: float) -> np.ndarray:
     """uint8 image of the crop's mean depth per cell (detrended by a plane, 1-99 % stretched;
-    empty cells take the image median)."""
+    an empty cell takes its nearest filled cell's value, so holes make no edges)."""
     cell = 2 * half_size_m / IMAGE_CELLS
     ij = np.floor((points[:, :2] - centre[:2] + half_size_m) / cell).astype(np.int64)
     ok = np.all((ij >= 0) & (ij < IMAGE_CELLS), axis=1)
@@ -23,11 +24,15 @@ def depth_image(points: np.ndarray, centre: np.ndarray, half_size_m: float) -> n
     flat = ij[ok, 0] * IMAGE_CELLS + ij[ok, 1]
     n = np.bincount(flat, minlength=IMAGE_CELLS**2)
     s = np.bincount(flat, weights=z, minlength=IMAGE_CELLS**2)
-    img = np.where(n > 0, s / np.maximum(n, 1), np.nan)
-    lo, hi = np.nanpercentile(img, [1, 99]) if np.isfinite(img).any() else (0.0, 1.0)
-    img = np.where(np.isfinite(img), img, np.nanmedian(img) if np.isfinite(img).any() else 0.0)
+    img = (s / np.maximum(n, 1)).reshape(IMAGE_CELLS, IMAGE_CELLS)
+    empty = (n == 0).reshape(IMAGE_CELLS, IMAGE_CELLS)
+    if empty.all():
+        return np.zeros((IMAGE_CELLS, IMAGE_CELLS), np.uint8)
+    _, (ii, jj) = distance_transform_edt(empty, return_indices=True)
+    img = img[ii, jj]
+    lo, hi = np.percentile(img, [1, 99])
     u = np.clip((img - lo) / max(hi - lo, 1e-9), 0, 1)
-    return (u * 255).astype(np.uint8).reshape(IMAGE_CELLS, IMAGE_CELLS)
+    return (u * 255).astype(np.uint8)
 
 
 class SiftKeypoints:
