@@ -180,7 +180,7 @@ def _with_status(cfg, run_dir: Path, work):
 
 
 def _print_run(cfg, report: dict, run_dir: Path) -> None:
-    """The end-of-run tables: stages and timings, then the results."""
+    """The end-of-run tables: the survey, stages and timings, and last the results."""
     table = Table(title=f"bathyslam run {cfg.name}: stages")
     table.add_column("stage")
     table.add_column("status")
@@ -189,9 +189,9 @@ def _print_run(cfg, report: dict, run_dir: Path) -> None:
         table.add_row(name, entry["status"], f"{entry.get('seconds', 0):.2f}")
     for name in report["skipped_stages"]:
         table.add_row(name, "[yellow]skipped[/]", "-")
+    console.print(_summary_table(report["survey"]))
     console.print(table)
     console.print(_results_table(cfg, report["stages"]))
-    console.print(_summary_table(report["survey"]))
     console.print(f"outputs in {run_dir}")
 
 

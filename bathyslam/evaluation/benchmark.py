@@ -137,7 +137,8 @@ def _slam_row(run: Run, pairs: list[ScoredPair], pool, out_dir: Path) -> dict:
 
 
 def slam_table(run: Run, pool, out_dir: Path, quick: bool) -> dict[str, dict]:
-    """DR, PCSS loops, and each baseline's top candidates (as many as PCSS proposes)."""
+    """DR, PCSS loops, and each baseline's top candidates (as many as PCSS proposes, those
+    it scores above 0: MapClosures and SIFT score 0 where they found no match)."""
     run.detection(pool)
     pcss_pairs = list(run.pairs)
     n_loops = sum(p.is_loop for p in pcss_pairs)
@@ -153,7 +154,8 @@ def slam_table(run: Run, pool, out_dir: Path, quick: bool) -> dict[str, dict]:
         if isinstance(baseline, MapClosuresBaseline) and not available():
             continue
         scores = baseline.score_pairs(run.keyframes, cand) if len(cand) else np.zeros(0)
-        top = set(np.argsort(-scores, kind="stable")[:n_loops].tolist())
+        ranked = np.argsort(-scores, kind="stable")[:n_loops]
+        top = set(ranked[scores[ranked] > 0].tolist())  # a score of 0: the method found nothing
         pairs = [ScoredPair(p.query, p.match, p.similarity, p.dr_distance_m, k in top)
                  for k, p in enumerate(pcss_pairs)]
         slug = baseline.name.split(" ")[0].lower()
