@@ -51,7 +51,7 @@ def main() -> None:
     parser.add_argument("--pairs", type=int, default=60)
     args = parser.parse_args()
     rows = ["| survey | method | positives accepted | error median / p90 / max (m) | "
-            "rotation error median (deg) | negatives accepted | time per pair median (s) |",
+            "rotation error median (deg) | negatives accepted | time per positive pair, median (s) |",
             "| --- | --- | ---: | ---: | ---: | ---: | ---: |"]
     for name, path in (("deep", "configs/synthetic.yaml"), ("shallow", "configs/synthetic_shallow.yaml")):
         cfg = load_config(ROOT / path)
@@ -74,7 +74,8 @@ def main() -> None:
                         np.array([ki.ping]), kj.ping)[0]
                     t0 = time.perf_counter()
                     v = verify(crops[i], crops[j], ki.pose, kj.pose, float(gate), vc, d)
-                    times.append(time.perf_counter() - t0)
+                    if group == "pos":  # a full registration; negatives mostly stop early
+                        times.append(time.perf_counter() - t0)
                     if not v.accepted:
                         continue
                     if group == "neg":
