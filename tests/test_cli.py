@@ -139,7 +139,7 @@ def test_run_without_output_uses_runs_folder(tmp_path):
 def test_bad_input_is_one_line_and_exit_2(tmp_path):
     for args in (["info", str(tmp_path / "missing.npz")],
                  ["run", str(tmp_path / "missing.yaml")],
-                 ["run", str(ROOT / "configs/antarctica.yaml")],
+                 ["run", str(ROOT / "configs/antarctica.yaml"), "--set", f"output.root={tmp_path}"],
                  ["simulate", str(ROOT / "configs/synthetic.yaml"), "-o", str(tmp_path),
                   "--set", "simulation.mbes.swath_deg=200"]):
         out = bathyslam(*args)
