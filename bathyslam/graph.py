@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from bathyslam.config import GraphConfig
+from bathyslam.errors import BathyslamError
 from bathyslam.outputs import atomic_path
 
 
@@ -100,7 +101,17 @@ def _poses(values, n: int) -> np.ndarray:
 
 def optimise(initial: np.ndarray, odometry: list[Edge], loops: list[Edge],
              cfg: GraphConfig) -> GraphResult:
-    """iSAM2 over the keyframes in survey order, then the optional batch solve."""
+    """iSAM2 over the keyframes in survey order, then the optional batch solve; gtsam's
+    errors on an ill-posed graph become one-line `BathyslamError`s."""
+    try:
+        return _optimise(initial, odometry, loops, cfg)
+    except RuntimeError as err:
+        lines = [line for line in str(err).splitlines() if line.strip()]
+        raise BathyslamError(f"pose graph: gtsam could not solve it ({' '.join(lines[:2])})") from None
+
+
+def _optimise(initial: np.ndarray, odometry: list[Edge], loops: list[Edge],
+              cfg: GraphConfig) -> GraphResult:
     import gtsam
     from gtsam.symbol_shorthand import X
 

@@ -200,3 +200,14 @@ def test_a_survey_without_pings_is_a_clear_error(tmp_path):
                     "--set", f"dataset.path={path}")
     assert out.returncode == 2 and "needs at least 2" in out.stderr
     assert "Traceback" not in out.stderr
+
+
+def test_evaluate_rejects_what_is_not_a_run(tmp_path):
+    out = bathyslam("evaluate", str(tmp_path))
+    assert out.returncode == 2 and "config.yaml: missing" in out.stderr
+    from bathyslam.errors import BathyslamError
+    from bathyslam.evaluation.run import loop_metrics
+
+    (tmp_path / "loops.csv").write_text("garbage\n1\n")
+    with pytest.raises(BathyslamError, match="not a bathyslam loops.csv"):
+        loop_metrics(tmp_path / "loops.csv", 100.0)

@@ -95,3 +95,12 @@ def test_se3_exp_log_match_gtsam():
     ref = np.array([gtsam.Pose3.Expmap(x).matrix() for x in xi])
     assert np.abs(T - ref).max() < 1e-12
     assert np.abs(se3_log(T) - np.array([gtsam.Pose3.Logmap(gtsam.Pose3(r)) for r in ref])).max() < 1e-9
+
+
+def test_an_ill_posed_graph_is_a_clear_error():
+    from bathyslam.errors import BathyslamError
+
+    truth, dr, odometry, loops = square_laps()
+    broken = [Edge(e.i, e.j, e.T, np.zeros((6, 6)) + np.diag([1e-300] * 6)) for e in odometry]
+    with pytest.raises(BathyslamError, match="pose graph"):
+        optimise(dr, broken, [], GraphConfig())

@@ -31,7 +31,11 @@ def _require(path: Path) -> Path:
 def loop_metrics(loops_csv: Path, half_size_m: float) -> dict:
     """Counts of proposed / verified / accepted loops and, with labels, their precision."""
     with open(loops_csv, newline="") as fh:
-        rows = list(csv.DictReader(fh))
+        reader = csv.DictReader(fh)
+        missing = {"decision", "label", "true_pose_error_m"} - set(reader.fieldnames or ())
+        if missing:
+            raise BathyslamError(f"{loops_csv}: not a bathyslam loops.csv (no {', '.join(sorted(missing))} column)")
+        rows = list(reader)
     accepted = [r for r in rows if r.get("decision") == "accepted"]
     out = {"pairs_scored": len(rows),
            "proposed": sum(r["decision"] != "no loop" for r in rows),
