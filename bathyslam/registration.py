@@ -295,7 +295,12 @@ def verify_loops(pairs: list, keyframes: list, crop_of: Callable[[int], np.ndarr
     out: dict[int, Verification] = {}
     for start in range(0, len(chosen), batch):
         part = chosen[start:start + batch]
-        items = [(crop_of(pairs[n].match), crop_of(pairs[n].query),
+        crops: dict[int, np.ndarray] = {}  # once per keyframe of the batch, not per pair
+        for n in part:
+            for k in (pairs[n].match, pairs[n].query):
+                if k not in crops:
+                    crops[k] = crop_of(k)
+        items = [(crops[pairs[n].match], crops[pairs[n].query],
                   keyframes[pairs[n].match].pose, keyframes[pairs[n].query].pose,
                   max_shift_m(pairs[n].match, pairs[n].query)) for n in part]
         out.update(zip(part, pool.map(fn, items)))
