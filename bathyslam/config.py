@@ -219,7 +219,11 @@ class PcssConfig(StrictModel):
     exclude_recent_pings: int = Field(1000, ge=0, description="skip candidates this close in time")
     gating: bool = Field(True, description="skip pairs whose DR distance is implausible")
     gate_sigmas: float = Field(3.0, gt=0, description="DR uncertainty allowed by the gate")
-    retrieval_top_k: int = Field(0, ge=0, description="descriptor retrieval top-k (0 = score all)")
+    retrieval_top_k: int = Field(0, ge=0, description="score only the k best gated candidates "
+                                 "per keyframe (0 = every one: cost grows with the survey)")
+    retrieval: Literal["position", "descriptor"] = Field(
+        "position", description="how the top k are ranked: position (least of the DR gate used) "
+        "or descriptor (nearest map quantiles, position-free)")
     epsilon: float = Field(2.220446049250313e-16, gt=0, description="S's denominator guard")
 
 

@@ -28,7 +28,7 @@ from bathyslam.loop_table import write_loops_csv
 from bathyslam.mapping import consistency, correct_poses, plot_maps, survey_lines, write_ply
 from bathyslam.navigation import dead_reckon
 from bathyslam.outputs import write_json, write_text
-from bathyslam.pcss.detector import FeatureCache, detect
+from bathyslam.pcss.detector import FeatureCache, detect, score_pairs
 from bathyslam.registration import verify_loops
 from bathyslam.submaps import build_keyframes, full_crop
 from bathyslam.summary import survey_summary
@@ -58,7 +58,14 @@ class StageLog:
         self.notify(name, entry)
 
     def progress(self, stage: str, what: str) -> Callable[[int, int], None]:
-        return lambda k, n: self.notify(f"{stage}: {what} {k}/{n}", None)
+        """A (done, total) callback that tells `notify` the count, elapsed time and ETA."""
+        start = time.perf_counter()
+
+        def report(k: int, n: int) -> None:
+            elapsed = time.perf_counter() - start
+            eta = f", ETA {elapsed / k * (n - k):.0f} s" if k else ""
+            self.notify(f"{stage}: {what} {k:,}/{n:,} ({elapsed:.0f} s{eta})", None)
+        return report
 
 
 class Run:
@@ -112,10 +119,11 @@ class Run:
             features = pool.map(cache, [kf.points for kf in self.keyframes],
                                 progress=self.log.progress("detection", "feature maps"))
             entry["feature_seconds"] = round(time.perf_counter() - t0, 3)
-            db, self.pairs = detect(self.keyframes, features, cfg, self.gate_sigma, d,
-                                    self.config.submaps.half_window_pings,
-                                    progress=self.log.progress("detection", "keyframe"))
-            entry.update(pairs_scored=len(self.pairs), loops=int(sum(p.is_loop for p in self.pairs)))
+            self.pairs = detect(self.keyframes, features, cfg, self.gate_sigma, d,
+                                self.config.submaps.half_window_pings, pool,
+                                progress=self.log.progress("detection", "pair"))
+            entry.update(pairs_scored=len(self.pairs), loops=int(sum(p.is_loop for p in self.pairs)),
+                         pairs_per_keyframe=round(len(self.pairs) / max(len(self.keyframes), 1), 2))
             if self.truth is None or not self.pairs:
                 return
             truth_xy = self.truth[self.pings, :2, 3]
@@ -128,8 +136,10 @@ class Run:
             proto, proto_labels = balanced_pairs(truth_xy, self.pings, d, cfg.exclude_recent_pings, rng)
             curves = {"detector candidates": (scores, self.labels)}
             if len(proto):
-                s_paper = np.array([db.score(int(i), int(j)).gamma for i, j in proto])
-                s_free = position_free_scores(db, proto, cfg)
+                progress = self.log.progress("detection", "protocol pair")
+                s_paper = score_pairs(proto, features, cfg, pool, progress).sum(axis=1)
+                positions = np.array([kf.position for kf in self.keyframes])
+                s_free = position_free_scores(features, positions, proto, cfg, pool)
                 entry["paper_protocol"] = evaluate(s_paper, proto_labels, cfg.score_threshold)
                 entry["position_free_protocol"] = evaluate(s_free, proto_labels, cfg.score_threshold)
                 curves = {"paper protocol": (s_paper, proto_labels),

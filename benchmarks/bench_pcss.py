@@ -19,7 +19,7 @@ import numpy as np
 
 from bathyslam.config import load_config
 from bathyslam.navigation import dead_reckon
-from bathyslam.pcss.detector import DescriptorIndex, KeyframeDatabase
+from bathyslam.pcss.detector import DescriptorIndex, PairScorer, descriptor
 from bathyslam.pcss.features import compute_maps
 from bathyslam.sim.simulate import simulate
 from bathyslam.submaps import build_keyframes
@@ -55,9 +55,8 @@ def main() -> None:
         print(rows[-1], flush=True)
     feats = [compute_maps(k.points, 100) for k in real]
     for pairing, target in (("nearest", "< 20 ms"), ("all_pairs", "< 2 ms")):
-        db = KeyframeDatabase(cfg.pcss.model_copy(update={"pairing": pairing}))
-        for k, f in zip(real, feats):
-            db.add(k, f)
+        db = PairScorer(feats, cfg.pcss.model_copy(update={"pairing": pairing}))
+        [db.score(i, i + 1) for i in range(20)]  # per-keyframe data built once, as in a run
         t = median_time(lambda: [db.score(i, i + 1) for i in range(20)], args.repeat) / 20
         rows.append(f"| Gamma per pair, {pairing} (per-keyframe data cached) | "
                     f"{1000 * t:.2f} ms | {target} |")
@@ -65,10 +64,8 @@ def main() -> None:
     # database search for one query: candidate selection, optional descriptor retrieval,
     # then exact Gamma of every remaining candidate. Stored keyframes cycle the real ones, so
     # each scored pair costs what a real one does while memory stays small.
-    db = KeyframeDatabase(cfg.pcss.model_copy(update={"pairing": "all_pairs"}))
-    for k, f in zip(real, feats):
-        db.add(k, f)
-    descs = np.array(db.index.descriptors)
+    db = PairScorer(feats, cfg.pcss.model_copy(update={"pairing": "all_pairs"}))
+    descs = np.array([descriptor(f.maps) for f in feats])
     rng = np.random.default_rng(0)
     for size in (1_000, 10_000):
         index = DescriptorIndex()

@@ -18,7 +18,7 @@ from bathyslam.compute import executor
 from bathyslam.config import ComputeConfig, load_config
 from bathyslam.evaluation.loops import average_precision, balanced_pairs, position_free_scores
 from bathyslam.navigation import dead_reckon
-from bathyslam.pcss.detector import FeatureCache, KeyframeDatabase
+from bathyslam.pcss.detector import FeatureCache, PairScorer
 from bathyslam.sim.simulate import simulate
 from bathyslam.submaps import build_keyframes
 
@@ -51,11 +51,9 @@ def main() -> None:
                 feats = pool.map(FeatureCache(pcss), [k.points for k in kfs])
             for pairing in ("nearest", "all_pairs"):
                 p = pcss.model_copy(update={"pairing": pairing})
-                db = KeyframeDatabase(p)
-                for k, f in zip(kfs, feats):
-                    db.add(k, f)
-                paper = np.array([db.score(int(i), int(j)).gamma for i, j in pairs])
-                free = position_free_scores(db, pairs, p)
+                scorer = PairScorer(feats, p)
+                paper = np.array([scorer.score(int(i), int(j)).gamma for i, j in pairs])
+                free = position_free_scores(feats, np.array([k.position for k in kfs]), pairs, p)
                 rows.append(f"| {name} | {pairing} | {curvature} | {int(labels.sum())} / "
                             f"{int((labels == 0).sum())} | {average_precision(paper, labels):.3f} | "
                             f"{average_precision(free, labels):.3f} |")

@@ -8,10 +8,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from bathyslam.config import PcssConfig
+from bathyslam.compute import SerialExecutor, executor
+from bathyslam.config import ComputeConfig, PcssConfig
 from bathyslam.pcss import feature_maps, similarity
-from bathyslam.pcss.features import compute_maps
-from bathyslam.pcss.detector import KeyframeDatabase, descriptor, detect
+from bathyslam.pcss.features import FeatureMaps, compute_maps
+from bathyslam.pcss.detector import CandidateSearch, descriptor, detect, score_pairs
 from bathyslam.pcss.similarity import (all_pairs_mean, nearest_similarity, point_similarity,
                                        sort_map)
 from bathyslam.submaps import Keyframe
@@ -134,35 +135,68 @@ def test_detector_excludes_recent_and_gates_by_distance():
     kfs = _keyframes(20)
     feats = [compute_maps(k.points, 10) for k in kfs]
     cfg = PcssConfig(neighbours=10, exclude_recent_pings=500, gate_sigmas=1.0)
-    _, pairs = detect(kfs, feats, cfg, gate_sigma_m=lambda ids, q: np.ones(len(ids)), half_size_m=5.0)
+    pairs = detect(kfs, feats, cfg, gate_sigma_m=lambda ids, q: np.ones(len(ids)), half_size_m=5.0)
     for p in pairs:
         assert kfs[p.query].ping - kfs[p.match].ping >= 500
         assert p.dr_distance_m <= np.sqrt(2) * 5.0 + 1.0
         assert p.is_loop == (p.similarity.gamma > cfg.score_threshold)
     assert pairs  # keyframes 10 apart revisit the same x
-    ungated = detect(kfs, feats, cfg.model_copy(update={"gating": False}), lambda ids, q: np.ones(len(ids)), 5.0)[1]
+    ungated = detect(kfs, feats, cfg.model_copy(update={"gating": False}), lambda ids, q: np.ones(len(ids)), 5.0)
     assert len(ungated) > len(pairs)
 
 
-def test_retrieval_returns_the_nearest_descriptors_and_the_exact_score():
+def test_descriptor_retrieval_returns_the_nearest_descriptors_and_the_exact_score():
     kfs = _keyframes(60)
     feats = [compute_maps(k.points, 10) for k in kfs]
-    cfg = PcssConfig(neighbours=10, exclude_recent_pings=0, gating=False)
-    db = KeyframeDatabase(cfg)
-    for k, f in zip(kfs, feats):
-        db.add(k, f)
-    q = 59
-    eligible = np.arange(59)
-    top = db.retrieve(q, eligible, 5)
+    cfg = PcssConfig(neighbours=10, exclude_recent_pings=0, gating=False, retrieval="descriptor",
+                     retrieval_top_k=5)
+    search = CandidateSearch(kfs, feats, cfg, lambda ids, q: np.zeros(len(ids)), 5.0)
+    top = [search(q) for q in range(60)][-1]
     table = np.array([descriptor(f.maps) for f in feats])
     scale = table.std(axis=0) + 1e-12
-    dist = np.linalg.norm((table[:59] - table[q]) / scale, axis=1)
+    dist = np.linalg.norm((table[:59] - table[59]) / scale, axis=1)
     assert set(top) == set(np.argsort(dist)[:5])
-    full = detect(kfs, feats, cfg, lambda ids, q: np.zeros(len(ids)), 5.0)[1]
-    top_k = detect(kfs, feats, cfg.model_copy(update={"retrieval_top_k": 5}), lambda ids, q: np.zeros(len(ids)), 5.0)[1]
+    full = detect(kfs, feats, cfg.model_copy(update={"retrieval_top_k": 0}), lambda ids, q: np.zeros(len(ids)), 5.0)
+    top_k = detect(kfs, feats, cfg, lambda ids, q: np.zeros(len(ids)), 5.0)
     assert len(top_k) < len(full)
     exact = {(p.query, p.match): p.similarity.gamma for p in full}
     assert all(exact[(p.query, p.match)] == p.similarity.gamma for p in top_k)
+
+
+def test_position_retrieval_keeps_the_k_candidates_using_least_of_their_gate():
+    kfs = _keyframes(40, spacing=3.0)
+    feats = [compute_maps(k.points, 10) for k in kfs]
+    cfg = PcssConfig(neighbours=10, exclude_recent_pings=300, retrieval_top_k=4)
+    sigma = lambda ids, q: 0.1 * (kfs[q].ping - np.array([kfs[i].ping for i in ids])) / 100
+    search = CandidateSearch(kfs, feats, cfg, sigma, 5.0)
+    for q in range(40):
+        brute = []  # slow version: every earlier keyframe, its gate, sorted by the fraction used
+        for i in range(q):
+            if kfs[q].ping - kfs[i].ping < 300:
+                continue
+            used = np.linalg.norm(kfs[i].position[:2] - kfs[q].position[:2]) / (
+                np.sqrt(2) * 5.0 + 3.0 * sigma([i], q)[0])
+            if used <= 1.0:
+                brute.append((used, i))
+        assert list(search(q)) == sorted(i for _, i in sorted(brute)[:4])
+
+
+def test_parallel_scoring_is_identical_to_serial_and_shifts_like_moving_the_points():
+    kfs = _keyframes(30)
+    feats = [compute_maps(k.points, 10) for k in kfs]
+    cfg = PcssConfig(neighbours=10, exclude_recent_pings=0, gating=False)
+    serial = detect(kfs, feats, cfg, lambda ids, q: np.zeros(len(ids)), 5.0)
+    with executor(ComputeConfig(executor="processes", workers=2)) as pool:
+        parallel = detect(kfs, feats, cfg, lambda ids, q: np.zeros(len(ids)), 5.0, pool=pool)
+    assert len(serial) == len(parallel) == 30 * 29 // 2
+    assert all((a.query, a.match) == (b.query, b.match) and np.array_equal(a.similarity.S, b.similarity.S)
+               for a, b in zip(serial, parallel))
+    pairs = np.array([[0, 5], [3, 17], [5, 29]])
+    shift = np.random.default_rng(1).normal(0, 4, (30, 3))
+    moved = [FeatureMaps(points=f.points - s, maps=f.maps) for f, s in zip(feats, shift)]
+    expect = [nearest_similarity(moved[i], moved[j]) for i, j in pairs]
+    assert np.array_equal(score_pairs(pairs, feats, cfg, SerialExecutor(), shift=shift, per_block=2),
+                          np.array(expect))
 
 
 @settings(max_examples=60, deadline=None)

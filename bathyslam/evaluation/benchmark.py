@@ -24,7 +24,7 @@ from bathyslam.evaluation.baselines.map_closures import INSTALL, available
 from bathyslam.evaluation.loops import (average_precision, balanced_pairs, plot_pr,
                                         position_free_similarities)
 from bathyslam.outputs import write_json, write_text
-from bathyslam.pcss.detector import FeatureCache, KeyframeDatabase, ScoredPair
+from bathyslam.pcss.detector import FeatureCache, ScoredPair, score_pairs
 from bathyslam.pcss.features import MAP_NAMES
 from bathyslam.pipeline import Run
 from bathyslam.submaps import build_keyframes
@@ -50,13 +50,11 @@ def _pcss_scores(keyframes, pcss_cfg, pairs, pool, feats=None):
     if feats is None:
         feats = pool.map(FeatureCache(pcss_cfg), [kf.points for kf in keyframes])
     t_feat = (time.perf_counter() - t0) / max(len(keyframes), 1)
-    db = KeyframeDatabase(pcss_cfg)
-    for kf, f in zip(keyframes, feats):
-        db.add(kf, f)
     t0 = time.perf_counter()
-    S = np.array([db.score(int(i), int(j)).S for i, j in pairs]).reshape(-1, 6)
+    S = score_pairs(pairs, feats, pcss_cfg, pool)
     t_pair = (time.perf_counter() - t0) / max(len(pairs), 1)
-    return S, position_free_similarities(db, pairs, pcss_cfg), t_feat, t_pair, feats
+    positions = np.array([kf.position for kf in keyframes])
+    return S, position_free_similarities(feats, positions, pairs, pcss_cfg, pool), t_feat, t_pair, feats
 
 
 def _rebuilt(run: Run, **submaps) -> tuple[list, np.ndarray]:

@@ -9,11 +9,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
-from bathyslam.pcss.detector import KeyframeDatabase
-from bathyslam.pcss.features import FeatureMaps
-from bathyslam.pcss.similarity import nearest_similarity
+from bathyslam.compute import SerialExecutor
+from bathyslam.pcss.detector import score_pairs
 
 POSITIVE_FRACTION_OF_D = 0.5
 NEGATIVE_MULTIPLE_OF_D = 2.0
@@ -116,27 +114,16 @@ def plot_pr(curves: dict[str, tuple[np.ndarray, np.ndarray]], path: Path, title:
     return path
 
 
-def position_free_scores(db: KeyframeDatabase, pairs: np.ndarray, cfg) -> np.ndarray:
+def position_free_scores(features, positions: np.ndarray, pairs: np.ndarray, cfg,
+                         pool=None) -> np.ndarray:
     """Gamma of each pair with both crops shifted so their keyframes sit at x = y = 0."""
-    return position_free_similarities(db, pairs, cfg).sum(axis=1)
+    return position_free_similarities(features, positions, pairs, cfg, pool).sum(axis=1)
 
 
-def position_free_similarities(db: KeyframeDatabase, pairs: np.ndarray, cfg) -> np.ndarray:
+def position_free_similarities(features, positions: np.ndarray, pairs: np.ndarray, cfg,
+                               pool=None) -> np.ndarray:
     """The six S (pairs, 6) of each pair with both crops shifted so their keyframes sit at
-    x = y = 0 (what a vehicle whose DR drifted by more than d sees)."""
-    if cfg.pairing == "all_pairs":  # pose-independent already
-        return np.array([db.score(int(i), int(j)).S for i, j in pairs]).reshape(-1, 6)
-    centred: dict[int, tuple[FeatureMaps, cKDTree]] = {}
-
-    def get(k: int):
-        if k not in centred:
-            shift = np.r_[db.keyframes[k].position[:2], 0.0]
-            fm = FeatureMaps(points=db.features[k].points - shift, maps=db.features[k].maps)
-            centred[k] = (fm, cKDTree(fm.points))
-        return centred[k]
-
-    out = []
-    for i, j in pairs:
-        (fa, ta), (fb, tb) = get(int(i)), get(int(j))
-        out.append(nearest_similarity(fa, fb, ta, tb, cfg.epsilon))
-    return np.array(out).reshape(-1, 6)
+    x = y = 0 (what a vehicle whose DR drifted by more than d sees); `positions` (K, 3)."""
+    shift = np.column_stack([positions[:, :2], np.zeros(len(positions))])
+    return score_pairs(pairs, features, cfg, pool or SerialExecutor(),
+                       shift=None if cfg.pairing == "all_pairs" else shift)

@@ -1,30 +1,37 @@
 """Keyframe database and loop detection (paper III-D, plus candidate gating and retrieval).
 
-Features are computed once per keyframe (cached in memory and, with a cache folder, on disk
-keyed by a hash of the points and the feature settings). For each new keyframe the
-candidates are the earlier keyframes outside `exclude_recent_pings`, optionally gated by DR
-distance against the DR uncertainty, optionally narrowed to the top-k of a descriptor index
-(quantiles of the six maps in a KD-tree, rebuilt as the database grows), then scored
-exactly; a pair is a loop if Gamma > gamma.
+Detection runs in three steps so the expensive ones spread over `compute.executor`:
+1. feature maps once per keyframe (cached in memory and, with a cache folder, on disk keyed
+   by a hash of the points and the feature settings), in parallel;
+2. candidates per keyframe, in survey order: earlier keyframes outside the recent window,
+   gated by DR distance against the DR uncertainty and, with retrieval, cut to the top k
+   (`position`: the k that use the least of their gate, i.e. the most plausible revisits in
+   the DR frame; `descriptor`: the k nearest in a KD-tree of map quantiles). Cheap and serial;
+3. the exact Gamma of every candidate pair, in blocks, in parallel; a loop if Gamma > gamma.
+Blocks are scored by one function wherever they run, so every executor gives the serial result.
 """
 
 from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree
 
+from bathyslam.compute import SerialExecutor
 from bathyslam.config import PcssConfig
 from bathyslam.pcss.features import FeatureMaps, feature_maps
-from bathyslam.pcss.similarity import (Similarity, SortedMap, all_pairs_similarity,
-                                       nearest_similarity, sort_map)
+from bathyslam.pcss.similarity import (Similarity, all_pairs_similarity, nearest_similarity,
+                                       sort_map)
 from bathyslam.submaps import Keyframe
 
 DESCRIPTOR_QUANTILES = (0.1, 0.25, 0.5, 0.75, 0.9)
+PAIRS_PER_BLOCK = 64
+Progress = Callable[[int, int], None]
 
 
 @dataclass(frozen=True)
@@ -118,77 +125,131 @@ class DescriptorIndex:
         return np.array(found)[np.argsort(dist, kind="stable")[:k]]
 
 
-class KeyframeDatabase:
-    """Stored keyframes with what pair scoring needs, computed once per keyframe."""
+class PairScorer:
+    """Gamma of keyframe pairs from their feature maps; what a keyframe needs for scoring
+    (a KD-tree for `nearest`, sorted maps for `all_pairs`) is built on first use, once.
+    `shift` (keyframe id -> xyz) moves a keyframe's points before the `nearest` pairing."""
 
-    def __init__(self, cfg: PcssConfig) -> None:
-        self.cfg = cfg
-        self.keyframes: list[Keyframe] = []
-        self.features: list[FeatureMaps] = []
-        self.index = DescriptorIndex()
-        self._trees: list[cKDTree] = []
-        self._sorted: list[list[SortedMap]] = []
+    def __init__(self, features: Mapping[int, FeatureMaps] | Sequence[FeatureMaps],
+                 cfg: PcssConfig, shift: Mapping[int, np.ndarray] | None = None) -> None:
+        self.features, self.cfg, self.shift = features, cfg, shift
+        self._prepared: dict[int, tuple] = {}
 
-    def add(self, kf: Keyframe, fm: FeatureMaps) -> None:
-        self.keyframes.append(kf)
-        self.features.append(fm)
-        if self.cfg.pairing == "nearest":
-            self._trees.append(cKDTree(fm.points))
-        else:
-            self._sorted.append([sort_map(c, self.cfg.epsilon) for c in fm.maps.T])
-        self.index.add(descriptor(fm.maps))
+    def _prepare(self, k: int) -> tuple:
+        if k not in self._prepared:
+            fm = self.features[k]
+            if self.cfg.pairing == "all_pairs":
+                self._prepared[k] = ([sort_map(c, self.cfg.epsilon) for c in fm.maps.T],)
+            else:
+                if self.shift is not None:
+                    fm = FeatureMaps(points=fm.points - self.shift[k], maps=fm.maps)
+                self._prepared[k] = (fm, cKDTree(fm.points))
+        return self._prepared[k]
 
     def score(self, i: int, j: int) -> Similarity:
-        """Gamma and per-map S of stored keyframes i and j with the configured pairing."""
-        if self.cfg.pairing == "nearest":
-            S = nearest_similarity(self.features[i], self.features[j], self._trees[i],
-                                   self._trees[j], self.cfg.epsilon)
+        """Gamma and per-map S of keyframes i and j with the configured pairing."""
+        a, b = self._prepare(i), self._prepare(j)
+        if self.cfg.pairing == "all_pairs":
+            S = all_pairs_similarity(a[0], b[0], self.cfg.epsilon)
         else:
-            S = all_pairs_similarity(self._sorted[i], self._sorted[j], self.cfg.epsilon)
+            S = nearest_similarity(a[0], b[0], a[1], b[1], self.cfg.epsilon)
         return Similarity(gamma=float(S.sum()), S=S)
 
-    def retrieve(self, q: int, eligible: np.ndarray, k: int) -> np.ndarray:
-        """The k eligible (earlier) keyframes whose descriptors are nearest to keyframe q's."""
-        return self.index.query(self.index.descriptors[q], eligible, k)
+
+@dataclass(frozen=True)
+class ScoreBlock:
+    """A unit of parallel work: some pairs and the feature maps (and shifts) they use."""
+
+    pairs: np.ndarray  # (n, 2) keyframe ids
+    features: dict[int, FeatureMaps]
+    shift: dict[int, np.ndarray] | None = None
 
 
-def eligible_candidates(db: KeyframeDatabase, q: int,
-                        gate_sigma_m: Callable[[np.ndarray, int], np.ndarray],
-                        half_size_m: float, window_pings: int = 0) -> np.ndarray:
-    """Earlier keyframes outside the recent window that pass the DR-distance gate: a DR
-    distance within sqrt(2) d (crops that can share ground) plus `gate_sigmas` DR sigmas.
-    Keyframes whose +-`window_pings` submaps share pings with the query's are never
-    candidates, whatever `exclude_recent_pings` says: they would match themselves."""
-    cfg = db.cfg
-    kq = db.keyframes[q]
-    pings = np.array([kf.ping for kf in db.keyframes[:q]], dtype=np.int64)
-    ids = np.flatnonzero(kq.ping - pings >= max(cfg.exclude_recent_pings, 2 * window_pings + 1))
-    if cfg.gating and ids.size:
-        pos = np.array([db.keyframes[i].position[:2] for i in ids])
-        dist = np.linalg.norm(pos - kq.position[:2], axis=1)
-        limit = np.sqrt(2) * half_size_m + cfg.gate_sigmas * gate_sigma_m(ids, q)
-        ids = ids[dist <= limit]
-    return ids
+def score_block(block: ScoreBlock, cfg: PcssConfig) -> np.ndarray:
+    """The six S (n, 6) of each pair of a block."""
+    scorer = PairScorer(block.features, cfg, block.shift)
+    return np.array([scorer.score(int(i), int(j)).S for i, j in block.pairs]).reshape(-1, 6)
 
 
-def detect(keyframes: list[Keyframe], features: list[FeatureMaps],
-           cfg: PcssConfig, gate_sigma_m: Callable[[np.ndarray, int], np.ndarray],
-           half_size_m: float, window_pings: int = 0,
-           progress: Callable[[int, int], None] | None = None
-           ) -> tuple[KeyframeDatabase, list[ScoredPair]]:
-    """Run the detector over keyframes in survey order; every scored pair is returned."""
-    db = KeyframeDatabase(cfg)
-    pairs: list[ScoredPair] = []
-    for q, kf in enumerate(keyframes):
-        db.add(kf, features[q])
-        ids = eligible_candidates(db, q, gate_sigma_m, half_size_m, window_pings)
-        if cfg.retrieval_top_k:
-            ids = db.retrieve(q, ids, cfg.retrieval_top_k)
-        for i in ids:
-            sim = db.score(int(i), q)
-            dist = float(np.linalg.norm(keyframes[int(i)].position[:2] - kf.position[:2]))
-            pairs.append(ScoredPair(query=q, match=int(i), similarity=sim, dr_distance_m=dist,
-                                    is_loop=sim.gamma > cfg.score_threshold))
+def score_pairs(pairs: np.ndarray, features: Sequence[FeatureMaps], cfg: PcssConfig, pool,
+                progress: Progress | None = None, shift: np.ndarray | None = None,
+                per_block: int = PAIRS_PER_BLOCK) -> np.ndarray:
+    """The six S (n, 6) of keyframe pairs (n, 2), scored in blocks by `pool` (any executor);
+    `shift` (keyframes, 3) moves each keyframe's points first (position-free scoring)."""
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    blocks = []
+    for start in range(0, len(pairs), per_block):
+        part = pairs[start:start + per_block]
+        ids = [int(k) for k in np.unique(part)]
+        blocks.append(ScoreBlock(part, {k: features[k] for k in ids},
+                                 None if shift is None else {k: shift[k] for k in ids}))
+    if not blocks:
+        return np.zeros((0, 6))
+    done = [0]
+
+    def step(k: int, n: int) -> None:
+        done[0] += len(blocks[k - 1].pairs)
         if progress is not None:
-            progress(q + 1, len(keyframes))
-    return db, pairs
+            progress(done[0], len(pairs))
+
+    return np.concatenate(pool.map(partial(score_block, cfg=cfg), blocks, progress=step))
+
+
+class CandidateSearch:
+    """Which earlier keyframes each keyframe is scored against (step 2 above)."""
+
+    def __init__(self, keyframes: Sequence[Keyframe], features: Sequence[FeatureMaps],
+                 cfg: PcssConfig, gate_sigma_m: Callable[[np.ndarray, int], np.ndarray],
+                 half_size_m: float, window_pings: int = 0) -> None:
+        self.cfg, self.gate_sigma_m, self.half_size_m = cfg, gate_sigma_m, half_size_m
+        self.window_pings = window_pings
+        self.pings = np.array([kf.ping for kf in keyframes], dtype=np.int64)
+        self.xy = np.array([kf.position[:2] for kf in keyframes]).reshape(-1, 2)
+        self.index = DescriptorIndex()
+        self.features = features
+
+    def eligible(self, q: int) -> tuple[np.ndarray, np.ndarray]:
+        """Earlier keyframes outside the recent window that pass the DR-distance gate (a DR
+        distance within sqrt(2) d, crops that can share ground, plus `gate_sigmas` DR
+        sigmas), and the fraction of its gate each one uses. Keyframes whose
+        +-`window_pings` submaps share pings with the query's are never candidates, whatever
+        `exclude_recent_pings` says: they would match themselves."""
+        cfg = self.cfg
+        gap = max(cfg.exclude_recent_pings, 2 * self.window_pings + 1)
+        ids = np.flatnonzero(self.pings[q] - self.pings[:q] >= gap)
+        if not cfg.gating:
+            return ids, np.zeros(len(ids))
+        dist = np.linalg.norm(self.xy[ids] - self.xy[q], axis=1)
+        used = dist / (np.sqrt(2) * self.half_size_m + cfg.gate_sigmas * self.gate_sigma_m(ids, q))
+        keep = used <= 1.0
+        return ids[keep], used[keep]
+
+    def __call__(self, q: int) -> np.ndarray:
+        """The candidates of keyframe q; call in survey order (the descriptor index grows)."""
+        cfg = self.cfg
+        ids, used = self.eligible(q)
+        if cfg.retrieval == "descriptor":
+            self.index.add(descriptor(self.features[q].maps))
+            if cfg.retrieval_top_k:
+                return self.index.query(self.index.descriptors[q], ids, cfg.retrieval_top_k)
+        elif cfg.retrieval == "position" and cfg.retrieval_top_k and len(ids) > cfg.retrieval_top_k:
+            return np.sort(ids[np.argsort(used, kind="stable")[:cfg.retrieval_top_k]])
+        return ids
+
+
+def detect(keyframes: list[Keyframe], features: Sequence[FeatureMaps], cfg: PcssConfig,
+           gate_sigma_m: Callable[[np.ndarray, int], np.ndarray], half_size_m: float,
+           window_pings: int = 0, pool=None, progress: Progress | None = None
+           ) -> list[ScoredPair]:
+    """Run the detector over keyframes in survey order; every scored pair is returned."""
+    search = CandidateSearch(keyframes, features, cfg, gate_sigma_m, half_size_m, window_pings)
+    pairs = [(int(i), q) for q in range(len(keyframes)) for i in search(q)]
+    S = score_pairs(np.array(pairs).reshape(-1, 2), features, cfg, pool or SerialExecutor(),
+                    progress)
+    out = []
+    for (i, q), s in zip(pairs, S):
+        sim = Similarity(gamma=float(s.sum()), S=s)
+        out.append(ScoredPair(query=q, match=i, similarity=sim,
+                              dr_distance_m=float(np.linalg.norm(search.xy[i] - search.xy[q])),
+                              is_loop=sim.gamma > cfg.score_threshold))
+    return out

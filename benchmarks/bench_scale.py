@@ -1,0 +1,141 @@
+"""Scaling: the Antarctica-sized survey end to end at 10 %, 30 % and 100 % of its pings.
+
+    .venv/bin/python benchmarks/bench_scale.py [--data data/scale] [--fractions 10 30 100]
+
+Each size is `configs/synthetic_antarctica.yaml` simulated at a smaller `simulation.scale`
+(same preset, density and line pattern; written once as .cereal under --data and read back
+through the auvlib reader), then `run` in a fresh process. A thread samples the RSS of that
+process and its workers every 0.2 s, so each stage gets its wall time and its peak memory.
+The 10 % survey is also run without retrieval (every gated candidate scored exactly): the
+reference the retrieval runs must match. Writes benchmarks/results/scale.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from results_table import save_table
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "configs" / "synthetic_antarctica.yaml"
+SCALE = {10: 1.65, 30: 6.3, 100: 23.0}  # simulation.scale giving ~10 / 30 / 100 % of the pings
+STAGES = ("survey", "navigation", "submaps", "detection", "verification", "graph", "mapping",
+          "visualisation")
+
+
+def child(run_dir: str, overrides: list[str]) -> None:
+    """Run the pipeline here, sampling the process tree's RSS per stage; print JSON."""
+    import psutil
+
+    from bathyslam.config import load_config
+    from bathyslam.pipeline import run
+
+    me = psutil.Process()
+    current, peak, done = ["setup"], {}, threading.Event()
+
+    def sample() -> None:
+        while not done.is_set():
+            rss = me.memory_info().rss
+            for c in me.children(recursive=True):
+                try:
+                    rss += c.memory_info().rss
+                except psutil.Error:
+                    pass
+            peak[current[0]] = max(peak.get(current[0], 0), rss)
+            time.sleep(0.2)
+
+    def notify(stage: str, entry: dict | None) -> None:
+        if entry is None and stage in STAGES:
+            current[0] = stage
+        if entry is not None or stage in STAGES:
+            print(f"[{time.strftime('%H:%M:%S')}] {stage}{' done' if entry else ''}",
+                  file=sys.stderr, flush=True)
+
+    threading.Thread(target=sample, daemon=True).start()
+    t0 = time.perf_counter()
+    report = run(load_config(CONFIG, overrides), Path(run_dir), notify=notify)
+    wall = time.perf_counter() - t0
+    done.set()
+    print(json.dumps({"wall_s": wall, "peak_rss": peak, "stages": report["stages"]}))
+
+
+def survey(data: Path, fraction: int) -> Path:
+    """The .cereal of one size, simulated on first use."""
+    folder = data / f"{fraction}pct"
+    if not (folder / "synthetic_antarctica.cereal").exists():
+        subprocess.run([sys.executable, "-m", "bathyslam", "simulate", str(CONFIG), "--format",
+                        "auvlib", "-o", str(folder), "--set", f"simulation.scale={SCALE[fraction]}"],
+                       cwd=ROOT, check=True)
+    return folder
+
+
+def measure(folder: Path, name: str, extra: list[str]) -> dict:
+    overrides = [f"dataset.path={folder / 'synthetic_antarctica.cereal'}",
+                 f"dataset.truth={folder / 'truth'}", *extra]
+    out = subprocess.run([sys.executable, __file__, "--child", str(ROOT / "runs" / "bench-scale" / name),
+                          *overrides], cwd=ROOT, check=True, stdout=subprocess.PIPE, text=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, default=ROOT / "data" / "scale")
+    parser.add_argument("--fractions", type=int, nargs="+", default=[10, 30, 100])
+    parser.add_argument("--child", nargs=argparse.REMAINDER)
+    args = parser.parse_args()
+    if args.child:
+        return child(args.child[0], args.child[1:])
+    results = []
+    for fraction in args.fractions:
+        folder = survey(args.data, fraction)
+        cases = [("retrieval", [])]
+        if fraction == 10:
+            cases.append(("no retrieval", ["pcss.retrieval_top_k=0"]))
+        for label, extra in cases:
+            print(f"{fraction} %, {label} ...", flush=True)
+            results.append((fraction, label, measure(folder, f"{fraction}pct-{label.replace(' ', '-')}", extra)))
+    save_table("scale", "Scaling to an Antarctica-sized survey (2 cores)", table(results))
+
+
+def table(results: list) -> list[str]:
+    """Three tables: time per stage, peak memory per stage, what was found and how well."""
+    head = "| survey | search | pings | keyframes | pairs scored exactly | per keyframe |"
+    rows = [head + "".join(f" {s} (s) |" for s in STAGES) + " total (s) |",
+            "| --- | --- |" + " ---: |" * (4 + len(STAGES) + 1)]
+    for f, label, r in results:
+        st = r["stages"]
+        rows.append(f"| {f} % | {label} | {st['survey']['pings']:,} | {st['submaps']['keyframes']:,} | "
+                    f"{st['detection']['pairs_scored']:,} | {st['detection']['pairs_per_keyframe']:.1f} |"
+                    + "".join(f" {st[s]['seconds']:.1f} |" if s in st else " - |" for s in STAGES)
+                    + f" {r['wall_s']:.0f} |")
+    rows += ["", "Peak memory (RSS of the run and its worker processes, GiB) per stage:", "",
+             "| survey | search |" + "".join(f" {s} |" for s in STAGES) + " peak |",
+             "| --- | --- |" + " ---: |" * (len(STAGES) + 1)]
+    for f, label, r in results:
+        peak = r["peak_rss"]
+        rows.append(f"| {f} % | {label} |" + "".join(
+            f" {peak[s] / 2**30:.2f} |" if s in peak else " - |" for s in STAGES)
+            + f" {max(peak.values()) / 2**30:.2f} |")
+    rows += ["", "| survey | search | loops proposed | candidate AP | AP, paper protocol | "
+             "accepted by ICP | kept | precision kept | ATE DR -> optimised (m) | "
+             "consistency before -> after (m) |",
+             "| --- | --- |" + " ---: |" * 8]
+    for f, label, r in results:
+        st = r["stages"]
+        det, ver, g, mp = st["detection"], st["verification"], st["graph"], st["mapping"]
+        rows.append(f"| {f} % | {label} | {det['loops']:,} | {det['candidates']['ap']:.3f} | "
+                    f"{det['paper_protocol']['ap']:.3f} | {ver['accepted']:,} | {g['loops_kept']:,} | "
+                    f"{g.get('accepted_precision') or float('nan'):.2f} | "
+                    f"{mp['dr']['ate_rmse_m']:.2f} -> {mp['optimised']['ate_rmse_m']:.2f} | "
+                    f"{mp['before']['consistency_mean_m']:.3f} -> {mp['after']['consistency_mean_m']:.3f} |")
+    return rows
+
+
+if __name__ == "__main__":
+    main()
