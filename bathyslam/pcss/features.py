@@ -16,7 +16,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
+
+from bathyslam.pcss.knn import NeighbourIndex
 
 MAP_NAMES = ("G_mu", "G_var", "N_mu", "N_var", "C_mu", "C_var")
 
@@ -85,7 +86,7 @@ def compute_maps(points: np.ndarray, neighbours: int = 100,
     k = min(neighbours, len(points))
     if k < 3:
         raise ValueError(f"need at least 3 points for feature maps, got {len(points)}")
-    dist, idx = cKDTree(points).query(points, k=k)
+    dist, idx = NeighbourIndex(points).query(points, k)
     nb = points[idx]
     eigval, eigvec = neighbourhood_pca(nb)
     normals = eigvec[:, :, 0]
