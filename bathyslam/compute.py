@@ -9,7 +9,10 @@ from __future__ import annotations
 
 import os
 from contextlib import contextmanager
+from functools import partial
 from typing import Any, Callable, Iterable, Iterator, Sequence
+
+from threadpoolctl import threadpool_limits
 
 from bathyslam.config import ComputeConfig
 from bathyslam.errors import BathyslamError
@@ -27,11 +30,19 @@ def _collect(results: Iterable, total: int, progress: Progress | None) -> list:
     return out
 
 
+def _one_thread(fn: Callable, item: Any) -> Any:
+    """fn(item) with BLAS on one thread, in every executor: the workers already fill the
+    cores (two BLAS threads per worker made feature maps 25 % slower on 2 cores), and BLAS
+    results can differ in the last bit with the thread count, so serial must match."""
+    with threadpool_limits(1):
+        return fn(item)
+
+
 class SerialExecutor:
     """Runs everything in this process."""
 
     def map(self, fn: Callable, items: Sequence, progress: Progress | None = None) -> list:
-        return _collect(map(fn, items), len(items), progress)
+        return _collect(map(partial(_one_thread, fn), items), len(items), progress)
 
 
 class ProcessExecutor:
@@ -42,7 +53,8 @@ class ProcessExecutor:
 
     def map(self, fn: Callable, items: Sequence, progress: Progress | None = None) -> list:
         chunk = max(1, len(items) // (16 * self.workers))
-        return _collect(self.pool.map(fn, items, chunksize=chunk), len(items), progress)
+        return _collect(self.pool.map(partial(_one_thread, fn), items, chunksize=chunk),
+                        len(items), progress)
 
 
 class DaskExecutor:
@@ -54,7 +66,7 @@ class DaskExecutor:
     def map(self, fn: Callable, items: Sequence, progress: Progress | None = None) -> list:
         from distributed import as_completed
 
-        futures = self.client.map(fn, list(items), pure=False)
+        futures = self.client.map(partial(_one_thread, fn), list(items), pure=False)
         for done, _ in enumerate(as_completed(futures), start=1):
             if progress:
                 progress(done, len(futures))

@@ -21,7 +21,7 @@ from bathyslam.config import BathySlamConfig, dump_config
 from bathyslam.evaluation.drift import drift_metrics
 from bathyslam.evaluation.loops import (balanced_pairs, evaluate, pair_labels, plot_pr,
                                         position_free_scores)
-from bathyslam.evaluation.trajectory import trajectory_metrics
+from bathyslam.evaluation.trajectory import ate, trajectory_metrics
 from bathyslam.graph import Edge, GraphResult, odometry_edges, optimise, write_g2o
 from bathyslam.io import open_survey
 from bathyslam.loop_table import write_loops_csv
@@ -34,8 +34,8 @@ from bathyslam.submaps import build_keyframes, full_crop
 from bathyslam.summary import survey_summary
 from bathyslam.trajectory_io import write_tum
 
-STAGES = ("survey", "navigation", "submaps", "detection", "verification", "graph", "mapping",
-          "visualisation")
+STAGES = ("survey", "navigation", "submaps", "detection", "verification", "graph", "refinement",
+          "mapping", "visualisation")
 Notify = Callable[[str, "dict | None"], None]
 
 
@@ -116,8 +116,8 @@ class Run:
         with self.log.stage("detection") as entry:
             cache = FeatureCache(cfg, self.run_dir / "cache" / "features")
             t0 = time.perf_counter()
-            features = pool.map(cache, [kf.points for kf in self.keyframes],
-                                progress=self.log.progress("detection", "feature maps"))
+            self.features = features = pool.map(cache, [kf.points for kf in self.keyframes],
+                                                progress=self.log.progress("detection", "feature maps"))
             entry["feature_seconds"] = round(time.perf_counter() - t0, 3)
             self.pairs = detect(self.keyframes, features, cfg, self.gate_sigma, d,
                                 self.config.submaps.half_window_pings, pool,
@@ -127,9 +127,7 @@ class Run:
             if self.truth is None or not self.pairs:
                 return
             truth_xy = self.truth[self.pings, :2, 3]
-            q, m = np.array([[p.query, p.match] for p in self.pairs]).T
-            self.true_dist = np.linalg.norm(truth_xy[q] - truth_xy[m], axis=1)
-            self.labels = pair_labels(self.true_dist, d)
+            self.true_dist, self.labels = self._truth_labels(self.pairs)
             scores = np.array([p.similarity.gamma for p in self.pairs])
             entry["candidates"] = evaluate(scores, self.labels, cfg.score_threshold)
             rng = np.random.default_rng([self.config.seed, 8])
@@ -150,46 +148,53 @@ class Run:
     def verification(self, pool) -> None:
         """Register the loops Gamma passed; keep every verdict and its reason."""
         with self.log.stage("verification") as entry:
-            def crop_of(k: int) -> np.ndarray:
-                kf = self.keyframes[k]
-                return full_crop(self.world_dr, self.data.ping_offsets, kf.ping, kf.pose,
-                                 self.config.submaps)
-
-            def max_shift(i: int, j: int) -> float:
-                return float(self.config.pcss.gate_sigmas * self.gate_sigma(np.array([i]), j)[0])
-
-            self.verifications = verify_loops(self.pairs, self.keyframes, crop_of, max_shift,
-                                              self.config.verification, self.d, pool,
-                                              self.log.progress("verification", "loop"))
+            self.verifications = self._verify(self.pairs, pool)
             entry.update(self._verification_summary())
 
     def graph(self, extra_loops: list[Edge] = ()) -> GraphResult:
         """Odometry + accepted loops (+ `extra_loops`, for experiments) -> iSAM2 (+ batch)."""
         with self.log.stage("graph") as entry:
-            kf_dr = self.dr.poses[self.pings]
-            self.odometry = odometry_edges(kf_dr, self.pings, self.dr.relative_covariance,
-                                           self.config.graph)
-            self.accepted = [n for n, v in self.verifications.items() if v.accepted]
-            self.loops = [Edge(self.pairs[n].match, self.pairs[n].query, self.verifications[n].T,
-                               self.verifications[n].covariance) for n in self.accepted]
-            self.result = optimise(kf_dr, self.odometry, [*self.loops, *extra_loops],
-                                   self.config.graph)
-            w, kept = self.result.loop_weights, self.result.kept
-            limit = self.config.graph.reject_weight
-            for n, weight, k in zip(self.accepted, w, kept):
-                if not k:
-                    self.verifications[n] = replace(
-                        self.verifications[n], accepted=False,
-                        reason=f"graph: robust weight {weight:.3f} < {limit} (disagrees with the rest)")
-            kept_loops = [e for e, k in zip(self.loops, kept) if k]
-            write_g2o(self.run_dir / "graph.g2o", self.odometry, kept_loops, self.result.poses)
-            entry.update(keyframes=len(self.keyframes), odometry_factors=len(self.odometry),
-                         loop_factors=len(w), loops_dropped=int(np.sum(~kept)),
-                         loops_kept=int(np.sum(kept)), initial_error=self.result.initial_error,
-                         final_error=self.result.final_error,
-                         loops_down_weighted=int(np.sum(w[kept] < 0.5)),
-                         **self._loop_summary([n for n, k in zip(self.accepted, kept) if k]))
+            entry.update(self._solve(extra_loops))
         return self.result
+
+    def refinement(self, pool) -> None:
+        """Search for loops again with the keyframes at their optimised poses (pairs not
+        scored before), verify the new ones there and solve again; repeat while new loops
+        are accepted, at most `graph.refine_rounds` times. On a long survey the DR offset at a
+        late revisit outgrows the crops; loops found nearer in time pull it back within reach."""
+        cfg = self.config
+        with self.log.stage("refinement") as entry:
+            entry["rounds"] = rounds = []
+            if self.truth is not None:
+                entry["keyframe_ate_rmse_m_before"] = ate(self.result.poses,
+                                                          self.truth[self.pings])["ate_rmse_m"]
+            for n in range(cfg.graph.refine_rounds):
+                C = self.result.poses @ np.linalg.inv(self.dr.poses[self.pings])
+                seen = {(p.query, p.match) for p in self.pairs}
+                new = detect(self.keyframes, self.features, cfg.pcss, self.gate_sigma, self.d,
+                             cfg.submaps.half_window_pings, pool,
+                             self.log.progress("refinement", f"round {n + 1} pair"), C, seen)
+                ver = self._verify(new, pool, C, f"round {n + 1} loop")
+                base = len(self.pairs)
+                self.pairs = [*self.pairs, *new]
+                self.verifications.update({base + k: v for k, v in ver.items()})
+                if self.truth is not None:
+                    dist, lab = self._truth_labels(new)
+                    self.true_dist = np.r_[self.true_dist, dist]
+                    self.labels = np.r_[self.labels, lab].astype(np.int8)
+                accepted = sum(v.accepted for v in ver.values())
+                row = {"round": n + 1, "pairs_scored": len(new),
+                       "loops": int(sum(p.is_loop for p in new)), "verified": len(ver),
+                       "accepted": int(accepted)}
+                if accepted:
+                    self.log.stages["graph"].update(self._solve())
+                if self.truth is not None:
+                    row["keyframe_ate_rmse_m"] = ate(self.result.poses, self.truth[self.pings])["ate_rmse_m"]
+                rounds.append(row)
+                if not accepted:
+                    break
+            entry.update(pairs_scored=sum(r["pairs_scored"] for r in rounds),
+                         accepted=sum(r["accepted"] for r in rounds))
 
     def mapping(self) -> None:
         """Every ping's pose, the soundings again, consistency, PNG, PLY, metrics."""
@@ -219,6 +224,58 @@ class Run:
             entry.update(path=str(rrd), megabytes=round(rrd.stat().st_size / 2**20, 1))
 
     # --- helpers ----------------------------------------------------------------------
+    def _verify(self, pairs: list, pool, correction: np.ndarray | None = None,
+                what: str = "loop") -> dict:
+        """verify_loops on `pairs` with the keyframes in the DR frame, or moved by
+        `correction` (keyframes, 4, 4) into an optimised one."""
+        kf_dr = self.dr.poses[self.pings]
+
+        def crop_of(k: int) -> np.ndarray:
+            kf = self.keyframes[k]
+            pts = full_crop(self.world_dr, self.data.ping_offsets, kf.ping, kf.pose,
+                            self.config.submaps)
+            return pts if correction is None else pts @ correction[k, :3, :3].T + correction[k, :3, 3]
+
+        def max_shift(i: int, j: int) -> float:
+            return float(self.config.pcss.gate_sigmas * self.gate_sigma(np.array([i]), j)[0])
+
+        poses = kf_dr if correction is None else correction @ kf_dr
+        stage = "verification" if correction is None else "refinement"
+        return verify_loops(pairs, poses, crop_of, max_shift, self.config.verification, self.d,
+                            pool, self.log.progress(stage, what))
+
+    def _solve(self, extra_loops: list[Edge] = ()) -> dict:
+        """The graph with every loop accepted so far; loops it disowns are marked rejected."""
+        kf_dr = self.dr.poses[self.pings]
+        self.odometry = odometry_edges(kf_dr, self.pings, self.dr.relative_covariance,
+                                       self.config.graph)
+        self.accepted = [n for n, v in self.verifications.items() if v.accepted]
+        self.loops = [Edge(self.pairs[n].match, self.pairs[n].query, self.verifications[n].T,
+                           self.verifications[n].covariance) for n in self.accepted]
+        self.result = optimise(kf_dr, self.odometry, [*self.loops, *extra_loops], self.config.graph)
+        w, kept = self.result.loop_weights, self.result.kept
+        limit = self.config.graph.reject_weight
+        for n, weight, k in zip(self.accepted, w, kept):
+            if not k:
+                self.verifications[n] = replace(
+                    self.verifications[n], accepted=False,
+                    reason=f"graph: robust weight {weight:.3f} < {limit} (disagrees with the rest)")
+        kept_loops = [e for e, k in zip(self.loops, kept) if k]
+        write_g2o(self.run_dir / "graph.g2o", self.odometry, kept_loops, self.result.poses)
+        return dict(keyframes=len(self.keyframes), odometry_factors=len(self.odometry),
+                    loop_factors=len(w), loops_dropped=int(np.sum(~kept)),
+                    loops_kept=int(np.sum(kept)), initial_error=self.result.initial_error,
+                    final_error=self.result.final_error,
+                    loops_down_weighted=int(np.sum(w[kept] < 0.5)),
+                    **self._loop_summary([n for n, k in zip(self.accepted, kept) if k]))
+
+    def _truth_labels(self, pairs: list) -> tuple[np.ndarray, np.ndarray]:
+        """True keyframe distance and label (1 / 0 / -1 ignored) of each pair."""
+        truth_xy = self.truth[self.pings, :2, 3]
+        q, m = np.array([[p.query, p.match] for p in pairs], dtype=np.int64).reshape(-1, 2).T
+        dist = np.linalg.norm(truth_xy[q] - truth_xy[m], axis=1)
+        return dist, pair_labels(dist, self.d)
+
     def gate_sigma(self, ids: np.ndarray, q: int) -> np.ndarray:
         """DR horizontal sigma of keyframe q relative to each keyframe in `ids`."""
         return self.dr.relative_horizontal_sigma(self.pings[ids], int(self.pings[q]))
@@ -314,11 +371,13 @@ def run(config: BathySlamConfig, run_dir: Path, visualise: bool = True,
         r.detection(pool)
         if last >= STAGES.index("verification") and config.verification.enabled:
             r.verification(pool)
-    if last < STAGES.index("graph"):
-        r.write_loops()
-        return r.finish(last)
-    r.graph()
+        if last >= STAGES.index("graph"):
+            r.graph()
+            if config.graph.refine_rounds and config.verification.enabled:
+                r.refinement(pool)
     r.write_loops()
+    if last < STAGES.index("mapping"):
+        return r.finish(last)
     r.mapping()
     if visualise and last >= STAGES.index("visualisation"):
         r.visualisation()

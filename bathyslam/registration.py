@@ -276,13 +276,15 @@ def _verify_item(item: tuple, cfg: VerificationConfig, half_size_m: float) -> Ve
     return verify(*item, cfg=cfg, half_size_m=half_size_m)
 
 
-def verify_loops(pairs: list, keyframes: list, crop_of: Callable[[int], np.ndarray],
+def verify_loops(pairs: list, poses: np.ndarray, crop_of: Callable[[int], np.ndarray],
                  max_shift_m: Callable[[int, int], float], cfg: VerificationConfig,
                  half_size_m: float, pool, progress: Callable[[int, int], None] | None = None,
                  batch: int = 32) -> dict[int, Verification]:
     """Verify the pairs whose Gamma passed, at most `max_per_query` per query keyframe
-    (highest Gamma first); returns {pair index: Verification}. Crops are made here, in
-    batches, and registered by `pool` (any `compute.executor`)."""
+    (highest Gamma first); returns {pair index: Verification}. `poses` (keyframes, 4, 4) and
+    `crop_of(k)` place the keyframes in one frame (DR, or an optimised one), where the
+    relative pose starts from. Crops are made here, in batches, and registered by `pool`
+    (any `compute.executor`)."""
     by_query: dict[int, list[int]] = {}
     for n, p in enumerate(pairs):
         if p.is_loop:
@@ -301,7 +303,7 @@ def verify_loops(pairs: list, keyframes: list, crop_of: Callable[[int], np.ndarr
                 if k not in crops:
                     crops[k] = crop_of(k)
         items = [(crops[pairs[n].match], crops[pairs[n].query],
-                  keyframes[pairs[n].match].pose, keyframes[pairs[n].query].pose,
+                  poses[pairs[n].match], poses[pairs[n].query],
                   max_shift_m(pairs[n].match, pairs[n].query)) for n in part]
         out.update(zip(part, pool.map(fn, items)))
         if progress is not None:

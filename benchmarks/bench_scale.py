@@ -4,8 +4,8 @@
 
 Each size is `configs/synthetic_antarctica.yaml` simulated at a smaller `simulation.scale`
 (same preset, density and line pattern; written once as .cereal under --data and read back
-through the auvlib reader), then `run` in a fresh process. A thread samples the RSS of that
-process and its workers every 0.2 s, so each stage gets its wall time and its peak memory.
+through the auvlib reader), then `run` in a fresh process. A thread samples the memory (PSS) of
+that process and its workers every 0.2 s, so each stage gets its wall time and its peak memory.
 The 10 % survey is also run without retrieval (every gated candidate scored exactly): the
 reference the retrieval runs must match. Writes benchmarks/results/scale.md.
 """
@@ -24,9 +24,9 @@ from results_table import save_table
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "synthetic_antarctica.yaml"
-SCALE = {10: 1.65, 30: 6.3, 100: 23.0}  # simulation.scale giving ~10 / 30 / 100 % of the pings
-STAGES = ("survey", "navigation", "submaps", "detection", "verification", "graph", "mapping",
-          "visualisation")
+SCALE = {10: 1.85, 30: 6.3, 100: 23.0}  # simulation.scale giving ~10 / 30 / 100 % of the pings
+STAGES = ("survey", "navigation", "submaps", "detection", "verification", "graph", "refinement",
+          "mapping", "visualisation")
 
 
 def child(run_dir: str, overrides: list[str]) -> None:
@@ -39,12 +39,12 @@ def child(run_dir: str, overrides: list[str]) -> None:
     me = psutil.Process()
     current, peak, done = ["setup"], {}, threading.Event()
 
-    def sample() -> None:
+    def sample() -> None:  # PSS: pages the forked workers share with the run count once
         while not done.is_set():
-            rss = me.memory_info().rss
-            for c in me.children(recursive=True):
+            rss = 0
+            for p in (me, *me.children(recursive=True)):
                 try:
-                    rss += c.memory_info().rss
+                    rss += p.memory_full_info().pss
                 except psutil.Error:
                     pass
             peak[current[0]] = max(peak.get(current[0], 0), rss)
@@ -114,7 +114,7 @@ def table(results: list) -> list[str]:
                     f"{st['detection']['pairs_scored']:,} | {st['detection']['pairs_per_keyframe']:.1f} |"
                     + "".join(f" {st[s]['seconds']:.1f} |" if s in st else " - |" for s in STAGES)
                     + f" {r['wall_s']:.0f} |")
-    rows += ["", "Peak memory (RSS of the run and its worker processes, GiB) per stage:", "",
+    rows += ["", "Peak memory (PSS of the run and its worker processes, GiB) per stage:", "",
              "| survey | search |" + "".join(f" {s} |" for s in STAGES) + " peak |",
              "| --- | --- |" + " ---: |" * (len(STAGES) + 1)]
     for f, label, r in results:
@@ -122,15 +122,18 @@ def table(results: list) -> list[str]:
         rows.append(f"| {f} % | {label} |" + "".join(
             f" {peak[s] / 2**30:.2f} |" if s in peak else " - |" for s in STAGES)
             + f" {max(peak.values()) / 2**30:.2f} |")
-    rows += ["", "| survey | search | loops proposed | candidate AP | AP, paper protocol | "
-             "accepted by ICP | kept | precision kept | ATE DR -> optimised (m) | "
-             "consistency before -> after (m) |",
-             "| --- | --- |" + " ---: |" * 8]
+    rows += ["", "| survey | search | pairs scored exactly, refinement | loops proposed | "
+             "candidate AP | AP, paper protocol | AP, position-free | accepted by ICP (+ refinement) | "
+             "kept | precision kept | ATE DR -> optimised (m) | consistency before -> after (m) |",
+             "| --- | --- |" + " ---: |" * 10]
     for f, label, r in results:
         st = r["stages"]
         det, ver, g, mp = st["detection"], st["verification"], st["graph"], st["mapping"]
-        rows.append(f"| {f} % | {label} | {det['loops']:,} | {det['candidates']['ap']:.3f} | "
-                    f"{det['paper_protocol']['ap']:.3f} | {ver['accepted']:,} | {g['loops_kept']:,} | "
+        ref = st.get("refinement", {"pairs_scored": 0, "accepted": 0})
+        rows.append(f"| {f} % | {label} | {ref['pairs_scored']:,} | {det['loops']:,} | "
+                    f"{det['candidates']['ap']:.3f} | {det['paper_protocol']['ap']:.3f} | "
+                    f"{det['position_free_protocol']['ap']:.3f} | "
+                    f"{ver['accepted']:,} (+ {ref['accepted']:,}) | {g['loops_kept']:,} | "
                     f"{g.get('accepted_precision') or float('nan'):.2f} | "
                     f"{mp['dr']['ate_rmse_m']:.2f} -> {mp['optimised']['ate_rmse_m']:.2f} | "
                     f"{mp['before']['consistency_mean_m']:.3f} -> {mp['after']['consistency_mean_m']:.3f} |")

@@ -181,7 +181,7 @@ def test_position_retrieval_keeps_the_k_candidates_using_least_of_their_gate():
         assert list(search(q)) == sorted(i for _, i in sorted(brute)[:4])
 
 
-def test_parallel_scoring_is_identical_to_serial_and_shifts_like_moving_the_points():
+def test_parallel_scoring_is_identical_to_serial_and_transforms_like_moving_the_points():
     kfs = _keyframes(30)
     feats = [compute_maps(k.points, 10) for k in kfs]
     cfg = PcssConfig(neighbours=10, exclude_recent_pings=0, gating=False)
@@ -192,10 +192,12 @@ def test_parallel_scoring_is_identical_to_serial_and_shifts_like_moving_the_poin
     assert all((a.query, a.match) == (b.query, b.match) and np.array_equal(a.similarity.S, b.similarity.S)
                for a, b in zip(serial, parallel))
     pairs = np.array([[0, 5], [3, 17], [5, 29]])
-    shift = np.random.default_rng(1).normal(0, 4, (30, 3))
-    moved = [FeatureMaps(points=f.points - s, maps=f.maps) for f, s in zip(feats, shift)]
+    T = np.tile(np.eye(4), (30, 1, 1))
+    T[:, :3, :3] = Rotation.from_euler("z", np.linspace(-20, 20, 30)[:, None], degrees=True).as_matrix()
+    T[:, :3, 3] = np.random.default_rng(1).normal(0, 4, (30, 3))
+    moved = [FeatureMaps(points=f.points @ t[:3, :3].T + t[:3, 3], maps=f.maps) for f, t in zip(feats, T)]
     expect = [nearest_similarity(moved[i], moved[j]) for i, j in pairs]
-    assert np.array_equal(score_pairs(pairs, feats, cfg, SerialExecutor(), shift=shift, per_block=2),
+    assert np.array_equal(score_pairs(pairs, feats, cfg, SerialExecutor(), transform=T, per_block=2),
                           np.array(expect))
 
 

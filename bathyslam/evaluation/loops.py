@@ -124,6 +124,7 @@ def position_free_similarities(features, positions: np.ndarray, pairs: np.ndarra
                                pool=None) -> np.ndarray:
     """The six S (pairs, 6) of each pair with both crops shifted so their keyframes sit at
     x = y = 0 (what a vehicle whose DR drifted by more than d sees); `positions` (K, 3)."""
-    shift = np.column_stack([positions[:, :2], np.zeros(len(positions))])
+    centre = np.tile(np.eye(4), (len(positions), 1, 1))
+    centre[:, :2, 3] = -positions[:, :2]
     return score_pairs(pairs, features, cfg, pool or SerialExecutor(),
-                       shift=None if cfg.pairing == "all_pairs" else shift)
+                       transform=None if cfg.pairing == "all_pairs" else centre)

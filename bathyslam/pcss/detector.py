@@ -128,11 +128,12 @@ class DescriptorIndex:
 class PairScorer:
     """Gamma of keyframe pairs from their feature maps; what a keyframe needs for scoring
     (a KD-tree for `nearest`, sorted maps for `all_pairs`) is built on first use, once.
-    `shift` (keyframe id -> xyz) moves a keyframe's points before the `nearest` pairing."""
+    `transform` (keyframe id -> 4x4) moves a keyframe's points before the `nearest` pairing
+    (the maps are invariant to rigid motion, so they stay)."""
 
     def __init__(self, features: Mapping[int, FeatureMaps] | Sequence[FeatureMaps],
-                 cfg: PcssConfig, shift: Mapping[int, np.ndarray] | None = None) -> None:
-        self.features, self.cfg, self.shift = features, cfg, shift
+                 cfg: PcssConfig, transform: Mapping[int, np.ndarray] | None = None) -> None:
+        self.features, self.cfg, self.transform = features, cfg, transform
         self._prepared: dict[int, tuple] = {}
 
     def _prepare(self, k: int) -> tuple:
@@ -141,8 +142,9 @@ class PairScorer:
             if self.cfg.pairing == "all_pairs":
                 self._prepared[k] = ([sort_map(c, self.cfg.epsilon) for c in fm.maps.T],)
             else:
-                if self.shift is not None:
-                    fm = FeatureMaps(points=fm.points - self.shift[k], maps=fm.maps)
+                if self.transform is not None:
+                    T = self.transform[k]
+                    fm = FeatureMaps(points=fm.points @ T[:3, :3].T + T[:3, 3], maps=fm.maps)
                 self._prepared[k] = (fm, cKDTree(fm.points))
         return self._prepared[k]
 
@@ -158,31 +160,31 @@ class PairScorer:
 
 @dataclass(frozen=True)
 class ScoreBlock:
-    """A unit of parallel work: some pairs and the feature maps (and shifts) they use."""
+    """A unit of parallel work: some pairs and the feature maps (and transforms) they use."""
 
     pairs: np.ndarray  # (n, 2) keyframe ids
     features: dict[int, FeatureMaps]
-    shift: dict[int, np.ndarray] | None = None
+    transform: dict[int, np.ndarray] | None = None
 
 
 def score_block(block: ScoreBlock, cfg: PcssConfig) -> np.ndarray:
     """The six S (n, 6) of each pair of a block."""
-    scorer = PairScorer(block.features, cfg, block.shift)
+    scorer = PairScorer(block.features, cfg, block.transform)
     return np.array([scorer.score(int(i), int(j)).S for i, j in block.pairs]).reshape(-1, 6)
 
 
 def score_pairs(pairs: np.ndarray, features: Sequence[FeatureMaps], cfg: PcssConfig, pool,
-                progress: Progress | None = None, shift: np.ndarray | None = None,
+                progress: Progress | None = None, transform: np.ndarray | None = None,
                 per_block: int = PAIRS_PER_BLOCK) -> np.ndarray:
     """The six S (n, 6) of keyframe pairs (n, 2), scored in blocks by `pool` (any executor);
-    `shift` (keyframes, 3) moves each keyframe's points first (position-free scoring)."""
+    `transform` (keyframes, 4, 4) moves each keyframe's points first (another frame)."""
     pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
     blocks = []
     for start in range(0, len(pairs), per_block):
         part = pairs[start:start + per_block]
         ids = [int(k) for k in np.unique(part)]
         blocks.append(ScoreBlock(part, {k: features[k] for k in ids},
-                                 None if shift is None else {k: shift[k] for k in ids}))
+                                 None if transform is None else {k: transform[k] for k in ids}))
     if not blocks:
         return np.zeros((0, 6))
     done = [0]
@@ -200,11 +202,12 @@ class CandidateSearch:
 
     def __init__(self, keyframes: Sequence[Keyframe], features: Sequence[FeatureMaps],
                  cfg: PcssConfig, gate_sigma_m: Callable[[np.ndarray, int], np.ndarray],
-                 half_size_m: float, window_pings: int = 0) -> None:
+                 half_size_m: float, window_pings: int = 0, xy: np.ndarray | None = None) -> None:
         self.cfg, self.gate_sigma_m, self.half_size_m = cfg, gate_sigma_m, half_size_m
         self.window_pings = window_pings
         self.pings = np.array([kf.ping for kf in keyframes], dtype=np.int64)
-        self.xy = np.array([kf.position[:2] for kf in keyframes]).reshape(-1, 2)
+        self.xy = (np.array([kf.position[:2] for kf in keyframes]).reshape(-1, 2)
+                   if xy is None else np.asarray(xy)[:, :2])
         self.index = DescriptorIndex()
         self.features = features
 
@@ -239,13 +242,19 @@ class CandidateSearch:
 
 def detect(keyframes: list[Keyframe], features: Sequence[FeatureMaps], cfg: PcssConfig,
            gate_sigma_m: Callable[[np.ndarray, int], np.ndarray], half_size_m: float,
-           window_pings: int = 0, pool=None, progress: Progress | None = None
+           window_pings: int = 0, pool=None, progress: Progress | None = None,
+           transform: np.ndarray | None = None, skip: set | frozenset = frozenset()
            ) -> list[ScoredPair]:
-    """Run the detector over keyframes in survey order; every scored pair is returned."""
-    search = CandidateSearch(keyframes, features, cfg, gate_sigma_m, half_size_m, window_pings)
-    pairs = [(int(i), q) for q in range(len(keyframes)) for i in search(q)]
+    """Run the detector over keyframes in survey order; every scored pair is returned.
+    `transform` (keyframes, 4, 4) places the keyframes in another frame than DR (an
+    optimised one) for the search and the pairing; (query, match) pairs in `skip` are left out."""
+    xy = None if transform is None else np.array(
+        [(T @ kf.pose)[:2, 3] for T, kf in zip(transform, keyframes)])
+    search = CandidateSearch(keyframes, features, cfg, gate_sigma_m, half_size_m, window_pings, xy)
+    pairs = [(int(i), q) for q in range(len(keyframes)) for i in search(q)
+             if (q, int(i)) not in skip]
     S = score_pairs(np.array(pairs).reshape(-1, 2), features, cfg, pool or SerialExecutor(),
-                    progress)
+                    progress, transform)
     out = []
     for (i, q), s in zip(pairs, S):
         sim = Similarity(gamma=float(s.sum()), S=s)
