@@ -211,7 +211,11 @@ def _results_table(cfg, stages: dict) -> Table:
         for key in ("paper_protocol", "position_free_protocol"):
             if key in det and "ap" in det[key]:
                 table.add_row(f"detector AP, {key.replace('_', ' ')}", f"{det[key]['ap']:.3f}", "")
-    graph = stages.get("graph", {})
+    graph, ref = stages.get("graph", {}), stages.get("refinement", {})
+    if "rounds" in ref:
+        table.add_row(f"refinement: loops accepted in {len(ref['rounds'])} round(s)", "",
+                      f"{ref['accepted']:,} (of {sum(r['verified'] for r in ref['rounds']):,} "
+                      f"verified, {ref['pairs_scored']:,} new pairs)")
     for label, entry, count in (("loops accepted by ICP", ver, "accepted"),
                                 ("loops kept by the graph", graph, "loops_kept")):
         if count not in entry:

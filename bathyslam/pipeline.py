@@ -79,7 +79,7 @@ class Run:
         self.verifications: dict = {}
         self.accepted: list[int] = []
         self.result: GraphResult | None = None
-        self.labels = self.true_dist = None
+        self.labels = self.true_dist = self.protocol = None
         self.run_dir.mkdir(parents=True, exist_ok=True)
         write_text(self.run_dir / "config.yaml", dump_config(config))
 
@@ -131,7 +131,8 @@ class Run:
             scores = np.array([p.similarity.gamma for p in self.pairs])
             entry["candidates"] = evaluate(scores, self.labels, cfg.score_threshold)
             rng = np.random.default_rng([self.config.seed, 8])
-            proto, proto_labels = balanced_pairs(truth_xy, self.pings, d, cfg.exclude_recent_pings, rng)
+            self.protocol = proto, proto_labels = balanced_pairs(truth_xy, self.pings, d,
+                                                                 cfg.exclude_recent_pings, rng)
             curves = {"detector candidates": (scores, self.labels)}
             if len(proto):
                 progress = self.log.progress("detection", "protocol pair")
@@ -195,6 +196,12 @@ class Run:
                     break
             entry.update(pairs_scored=sum(r["pairs_scored"] for r in rounds),
                          accepted=sum(r["accepted"] for r in rounds))
+            if self.protocol is not None and len(self.protocol[0]):
+                # the paper's balanced pairs again, with the crops where the last search saw them
+                C = self.result.poses @ np.linalg.inv(self.dr.poses[self.pings])
+                s = score_pairs(self.protocol[0], self.features, cfg.pcss, pool, transform=C)
+                entry["paper_protocol_optimised_frame"] = evaluate(
+                    s.sum(axis=1), self.protocol[1], cfg.pcss.score_threshold)
 
     def mapping(self) -> None:
         """Every ping's pose, the soundings again, consistency, PNG, PLY, metrics."""

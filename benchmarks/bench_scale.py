@@ -5,7 +5,7 @@
 Each size is `configs/synthetic_antarctica.yaml` simulated at a smaller `simulation.scale`
 (same preset, density and line pattern; written once as .cereal under --data and read back
 through the auvlib reader), then `run` in a fresh process. A thread samples the memory (PSS) of
-that process and its workers every 0.2 s, so each stage gets its wall time and its peak memory.
+that process and its workers every second, so each stage gets its wall time and its peak memory.
 The 10 % survey is also run without retrieval (every gated candidate scored exactly): the
 reference the retrieval runs must match. Writes benchmarks/results/scale.md.
 """
@@ -48,7 +48,7 @@ def child(run_dir: str, overrides: list[str]) -> None:
                 except psutil.Error:
                     pass
             peak[current[0]] = max(peak.get(current[0], 0), rss)
-            time.sleep(0.2)
+            time.sleep(1.0)  # reading smaps costs CPU: sparse enough not to slow the run
 
     def notify(stage: str, entry: dict | None) -> None:
         if entry is None and stage in STAGES:
@@ -123,15 +123,17 @@ def table(results: list) -> list[str]:
             f" {peak[s] / 2**30:.2f} |" if s in peak else " - |" for s in STAGES)
             + f" {max(peak.values()) / 2**30:.2f} |")
     rows += ["", "| survey | search | pairs scored exactly, refinement | loops proposed | "
-             "candidate AP | AP, paper protocol | AP, position-free | accepted by ICP (+ refinement) | "
+             "candidate AP | AP, paper protocol (DR frame) | AP, paper protocol (optimised frame) | "
+             "AP, position-free | accepted by ICP (+ refinement) | "
              "kept | precision kept | ATE DR -> optimised (m) | consistency before -> after (m) |",
-             "| --- | --- |" + " ---: |" * 10]
+             "| --- | --- |" + " ---: |" * 11]
     for f, label, r in results:
         st = r["stages"]
         det, ver, g, mp = st["detection"], st["verification"], st["graph"], st["mapping"]
         ref = st.get("refinement", {"pairs_scored": 0, "accepted": 0})
         rows.append(f"| {f} % | {label} | {ref['pairs_scored']:,} | {det['loops']:,} | "
                     f"{det['candidates']['ap']:.3f} | {det['paper_protocol']['ap']:.3f} | "
+                    f"{ref.get('paper_protocol_optimised_frame', {}).get('ap', float('nan')):.3f} | "
                     f"{det['position_free_protocol']['ap']:.3f} | "
                     f"{ver['accepted']:,} (+ {ref['accepted']:,}) | {g['loops_kept']:,} | "
                     f"{g.get('accepted_precision') or float('nan'):.2f} | "

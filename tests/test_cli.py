@@ -70,7 +70,7 @@ def test_run_writes_every_output_and_evaluate_reproduces_it(tmp_path):
     assert all(report["stages"][s]["status"] == "done" for s in
                ("survey", "navigation", "submaps", "detection", "verification", "graph",
                 "mapping", "visualisation"))
-    assert report["skipped_stages"] == []
+    assert report["skipped_stages"] == ["refinement"]  # graph.refine_rounds is 0 by default
     for name in ("config.yaml", "trajectory_dr.tum", "trajectory_optimized.tum",
                  "trajectory_truth.tum", "loops.csv", "map_before.ply", "map_after.ply",
                  "graph.g2o", "recording.rrd", "map_before_after.png", "pr_curve.png"):
