@@ -167,10 +167,9 @@ class Run:
         with self.log.stage("refinement") as entry:
             entry["rounds"] = rounds = []
             if self.truth is not None:
-                entry["keyframe_ate_rmse_m_before"] = ate(self.result.poses,
-                                                          self.truth[self.pings])["ate_rmse_m"]
+                entry["keyframe_ate_rmse_m_before"] = self._keyframe_ate()
             for n in range(cfg.graph.refine_rounds):
-                C = self.result.poses @ np.linalg.inv(self.dr.poses[self.pings])
+                C = self._correction()
                 seen = {(p.query, p.match) for p in self.pairs}
                 new = detect(self.keyframes, self.features, cfg.pcss, self.gate_sigma, self.d,
                              cfg.submaps.half_window_pings, pool,
@@ -190,7 +189,7 @@ class Run:
                 if accepted:
                     self.log.stages["graph"].update(self._solve())
                 if self.truth is not None:
-                    row["keyframe_ate_rmse_m"] = ate(self.result.poses, self.truth[self.pings])["ate_rmse_m"]
+                    row["keyframe_ate_rmse_m"] = self._keyframe_ate()
                 rounds.append(row)
                 if not accepted:
                     break
@@ -198,8 +197,8 @@ class Run:
                          accepted=sum(r["accepted"] for r in rounds))
             if self.protocol is not None and len(self.protocol[0]):
                 # the paper's balanced pairs again, with the crops where the last search saw them
-                C = self.result.poses @ np.linalg.inv(self.dr.poses[self.pings])
-                s = score_pairs(self.protocol[0], self.features, cfg.pcss, pool, transform=C)
+                s = score_pairs(self.protocol[0], self.features, cfg.pcss, pool,
+                                transform=self._correction())
                 entry["paper_protocol_optimised_frame"] = evaluate(
                     s.sum(axis=1), self.protocol[1], cfg.pcss.score_threshold)
 
@@ -250,6 +249,14 @@ class Run:
         stage = "verification" if correction is None else "refinement"
         return verify_loops(pairs, poses, crop_of, max_shift, self.config.verification, self.d,
                             pool, self.log.progress(stage, what))
+
+    def _correction(self) -> np.ndarray:
+        """Per keyframe (keyframes, 4, 4), the rigid motion from its DR pose to its optimised one."""
+        return self.result.poses @ np.linalg.inv(self.dr.poses[self.pings])
+
+    def _keyframe_ate(self) -> float:
+        """ATE RMSE of the optimised keyframe poses against truth (m)."""
+        return ate(self.result.poses, self.truth[self.pings])["ate_rmse_m"]
 
     def _solve(self, extra_loops: list[Edge] = ()) -> dict:
         """The graph with every loop accepted so far; loops it disowns are marked rejected."""

@@ -115,6 +115,8 @@ def test_refinement_verifies_in_the_optimised_frame_and_scores_only_new_pairs(sm
         before = len(r.pairs)
         r.config.graph.refine_rounds = 2
         r.refinement(pool)
+    xy = np.array([kf.position[:2] for kf in r.keyframes])
+    assert all(np.isclose(p.dr_distance_m, np.linalg.norm(xy[p.query] - xy[p.match])) for p in r.pairs)
     keys = [(p.query, p.match) for p in r.pairs]
     assert len(set(keys)) == len(keys) and len(r.labels) == len(r.pairs) >= before
     ref = r.log.stages["refinement"]

@@ -247,9 +247,10 @@ def detect(keyframes: list[Keyframe], features: Sequence[FeatureMaps], cfg: Pcss
            ) -> list[ScoredPair]:
     """Run the detector over keyframes in survey order; every scored pair is returned.
     `transform` (keyframes, 4, 4) places the keyframes in another frame than DR (an
-    optimised one) for the search and the pairing; (query, match) pairs in `skip` are left out."""
-    xy = None if transform is None else np.array(
-        [(T @ kf.pose)[:2, 3] for T, kf in zip(transform, keyframes)])
+    optimised one) for the search and the pairing (`dr_distance_m` stays the DR distance);
+    (query, match) pairs in `skip` are left out."""
+    dr_xy = np.array([kf.position[:2] for kf in keyframes]).reshape(-1, 2)
+    xy = None if transform is None else (transform @ np.array([kf.pose for kf in keyframes]))[:, :2, 3]
     search = CandidateSearch(keyframes, features, cfg, gate_sigma_m, half_size_m, window_pings, xy)
     pairs = [(int(i), q) for q in range(len(keyframes)) for i in search(q)
              if (q, int(i)) not in skip]
@@ -259,6 +260,6 @@ def detect(keyframes: list[Keyframe], features: Sequence[FeatureMaps], cfg: Pcss
     for (i, q), s in zip(pairs, S):
         sim = Similarity(gamma=float(s.sum()), S=s)
         out.append(ScoredPair(query=q, match=i, similarity=sim,
-                              dr_distance_m=float(np.linalg.norm(search.xy[i] - search.xy[q])),
+                              dr_distance_m=float(np.linalg.norm(dr_xy[i] - dr_xy[q])),
                               is_loop=sim.gamma > cfg.score_threshold))
     return out
