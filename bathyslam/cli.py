@@ -22,12 +22,17 @@ from bathyslam import __version__
 from bathyslam.errors import BathyslamError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
-                  help="Offline SLAM for multibeam sonar surveys with PCSS loop detection.")
-console = Console()
+                  help="Offline SLAM for multibeam sonar surveys with PCSS loop detection.\n\n"
+                       "Start with: python -m bathyslam run configs/synthetic.yaml. "
+                       "`dump-config CONFIG` shows every setting a config resolves to.")
+console = Console(log_path=False)
 err_console = Console(stderr=True)
 
-SetOption = typer.Option(None, "--set", help="override a config value: section.key=value",
+SetOption = typer.Option(None, "--set", help="override a config value, parsed as YAML; repeatable. "
+                         "Example: --set pcss.score_threshold=3.1 (keys: `dump-config CONFIG`)",
                          rich_help_panel="Overrides")
+ConfigArgument = typer.Argument(..., metavar="CONFIG", help="run config (YAML), e.g. "
+                                "configs/synthetic.yaml; `dump-config` shows all its values")
 
 
 def _version(value: bool) -> None:
@@ -54,13 +59,18 @@ class SimFormat(str, Enum):
 
 
 @app.command()
-def simulate(config: Path = typer.Argument(..., help="config with a `simulation` section"),
-             output: Path = typer.Option(..., "-o", "--output", help="folder to write into"),
+def simulate(config: Path = typer.Argument(..., metavar="CONFIG",
+                                           help="config with a `simulation` section, e.g. "
+                                                "configs/synthetic.yaml"),
+             output: Path = typer.Option(..., "-o", "--output",
+                                         help="folder to write into, e.g. runs/sim"),
              fmt: SimFormat = typer.Option(SimFormat.bathyslam, "--format",
                                            help="bathyslam (own format) or auvlib (.cereal "
                                                 "with DR navigation, truth beside it)"),
              overrides: Optional[List[str]] = SetOption) -> None:
-    """Simulate a survey with ground truth and write it."""
+    """Simulate a survey with ground truth and write it.
+
+    Example: python -m bathyslam simulate configs/synthetic.yaml -o runs/sim --format auvlib"""
     from bathyslam.io.native import write_survey
     from bathyslam.sim.simulate import simulate as run_simulation
 
@@ -119,10 +129,14 @@ def _summary_table(summary: dict) -> Table:
 
 
 @app.command()
-def info(path: Path = typer.Argument(..., help="survey file/folder, or a config (.yaml)"),
+def info(path: Path = typer.Argument(..., metavar="PATH",
+                                     help="survey file or folder (format from the path), or a "
+                                          "config (.yaml), e.g. runs/sim"),
          overrides: Optional[List[str]] = SetOption,
          as_json: bool = typer.Option(False, "--json", help="print the summary as JSON")) -> None:
-    """Print a summary of a survey: size, duration, track, extent, depths, sensors, truth."""
+    """Print a summary of a survey: size, duration, track, extent, depths, sensors, truth.
+
+    Example: python -m bathyslam info runs/sim --json"""
     import json
 
     from bathyslam.io import open_path, open_survey
@@ -142,14 +156,17 @@ def info(path: Path = typer.Argument(..., help="survey file/folder, or a config 
 
 
 @app.command()
-def run(config: Path = typer.Argument(..., help="run config (YAML)"),
+def run(config: Path = ConfigArgument,
         output: Optional[Path] = typer.Option(None, "-o", "--output",
-                                              help="run folder [default: runs/<config>-<time>]"),
+                                              help="run folder, e.g. runs/demo (default: "
+                                                   "runs/<config name>-<date>-<time>)"),
         overrides: Optional[List[str]] = SetOption,
         no_viz: bool = typer.Option(False, "--no-viz", help="skip the rerun recording"),
         view: bool = typer.Option(False, "--view", help="open the recording in the rerun viewer")
         ) -> None:
-    """Run the SLAM pipeline on a survey and write every output into a run folder."""
+    """Run the SLAM pipeline on a survey and write every output into a run folder.
+
+    Example: python -m bathyslam run configs/synthetic.yaml -o runs/demo --set seed=3"""
     from bathyslam.pipeline import run as run_pipeline
 
     cfg = _load(config, overrides)
@@ -238,8 +255,12 @@ def _results_table(cfg, stages: dict) -> Table:
 
 
 @app.command()
-def evaluate(run_dir: Path = typer.Argument(..., help="a folder written by `run`")) -> None:
-    """Recompute an existing run's metrics (ATE/RPE, consistency, loop precision)."""
+def evaluate(run_dir: Path = typer.Argument(..., metavar="RUN_DIR",
+                                            help="a folder written by `run`, e.g. runs/demo")
+             ) -> None:
+    """Recompute an existing run's metrics (ATE/RPE, consistency, loop precision).
+
+    Example: python -m bathyslam evaluate runs/demo"""
     from bathyslam.evaluation.run import evaluate_run
 
     with console.status(f"evaluating {run_dir} ..."):
@@ -264,11 +285,14 @@ def _flatten(d: dict, prefix: str = "") -> dict:
 
 
 @app.command()
-def loops(config: Path = typer.Argument(..., help="run config (YAML)"),
+def loops(config: Path = ConfigArgument,
           output: Optional[Path] = typer.Option(None, "-o", "--output",
-                                                help="run folder [default: runs/<config>-loops-<time>]"),
+                                                help="run folder, e.g. runs/loops (default: "
+                                                     "runs/<config name>-loops-<date>-<time>)"),
           overrides: Optional[List[str]] = SetOption) -> None:
-    """Survey -> DR -> keyframes -> PCSS detection: loops.csv, PR curve and AP (with truth)."""
+    """Survey -> DR -> keyframes -> PCSS detection: loops.csv, PR curve and AP (with truth).
+
+    Example: python -m bathyslam loops configs/synthetic_shallow.yaml -o runs/loops"""
     from bathyslam.pipeline import run as run_pipeline
 
     cfg = _load(config, overrides)
@@ -279,13 +303,19 @@ def loops(config: Path = typer.Argument(..., help="run config (YAML)"),
 
 
 @app.command("benchmark")
-def benchmark_cmd(configs: List[Path] = typer.Argument(..., help="survey configs (with ground truth)"),
+def benchmark_cmd(configs: List[Path] = typer.Argument(..., metavar="CONFIG...",
+                                                       help="survey configs with ground truth, "
+                                                            "e.g. configs/synthetic.yaml"),
                   output: Optional[Path] = typer.Option(None, "-o", "--output",
-                                                        help="report folder [default: runs/benchmark-<time>]"),
+                                                        help="report folder, e.g. runs/bench "
+                                                             "(default: runs/benchmark-<date>-<time>)"),
                   quick: bool = typer.Option(False, "--quick", help="30 + 30 pairs, 20 loops per method"),
                   overrides: Optional[List[str]] = SetOption) -> None:
     """PCSS, its ablations and the baselines on the same keyframes and pairs, per survey:
-    benchmark.md (AP, timing, SLAM tables), benchmark.json and pr_<survey>.png."""
+    benchmark.md (AP, timing, SLAM tables), benchmark.json and pr_<survey>.png. The SIFT and
+    MapClosures baselines need the `baselines` extra (pip install 'bathyslam[baselines]').
+
+    Example: python -m bathyslam benchmark configs/synthetic.yaml configs/synthetic_shallow.yaml --quick"""
     from bathyslam.evaluation.benchmark import benchmark
 
     cfgs = [_load(c, overrides) for c in configs]
@@ -303,9 +333,13 @@ def benchmark_cmd(configs: List[Path] = typer.Argument(..., help="survey configs
 
 
 @app.command("dump-config")
-def dump_config_cmd(config: Path = typer.Argument(..., help="config to resolve"),
+def dump_config_cmd(config: Path = typer.Argument(..., metavar="CONFIG",
+                                                  help="config to resolve, e.g. configs/antarctica.yaml"),
                     overrides: Optional[List[str]] = SetOption) -> None:
-    """Print the effective config with every default and preset value filled in."""
+    """Print the effective config with every default and preset value filled in: every key
+    `--set` accepts.
+
+    Example: python -m bathyslam dump-config configs/synthetic.yaml --set seed=3"""
     from bathyslam.config import dump_config
 
     console.print(dump_config(_load(config, overrides)), markup=False, highlight=False)

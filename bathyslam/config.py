@@ -7,6 +7,8 @@ single `ConfigError` line naming the file, the dotted key and the problem.
 from __future__ import annotations
 
 import copy
+import difflib
+import typing
 from pathlib import Path
 from typing import Any, Literal, Sequence
 
@@ -360,11 +362,40 @@ def apply_overrides(data: dict, overrides: Sequence[str]) -> dict:
     return data
 
 
+def config_keys(model: type[BaseModel] = None, prefix: str = "") -> list[str]:
+    """Every dotted key of the config tree (`pcss.score_threshold`, ...)."""
+    keys = []
+    for name, field in (model or BathySlamConfig).model_fields.items():
+        keys.append(prefix + name)
+        for sub in (field.annotation, *typing.get_args(field.annotation)):
+            if isinstance(sub, type) and issubclass(sub, StrictModel):
+                keys += config_keys(sub, f"{prefix}{name}.")
+    return keys
+
+
+def suggest_key(key: str) -> str | None:
+    """The valid key nearest to an unknown dotted `key`: a close spelling in the same section,
+    else the same name in another section, else the closest key anywhere."""
+    keys = config_keys()
+    section, _, name = key.rpartition(".")
+    leaves = {k: k.rpartition(".")[2] for k in keys}
+    siblings = {leaf: k for k, leaf in leaves.items() if k.rpartition(".")[0] == section}
+    close = difflib.get_close_matches(name, list(siblings), n=1, cutoff=0.7)
+    if close:
+        return siblings[close[0]]
+    elsewhere = [k for k, leaf in leaves.items() if leaf == name]
+    if elsewhere:
+        return elsewhere[0]
+    close = difflib.get_close_matches(key, keys, n=1, cutoff=0.8)
+    return close[0] if close else None
+
+
 def _format_error(source: str, err: ValidationError) -> str:
     first = err.errors()[0]
     key = ".".join(str(p) for p in first["loc"]) or "(root)"
     if first["type"] == "extra_forbidden":
-        problem = "unknown key"
+        nearest = suggest_key(key)
+        problem = f"unknown key (did you mean {nearest}?)" if nearest else "unknown key"
     elif first["type"] == "missing":
         problem = "required key is missing"
     else:

@@ -17,7 +17,9 @@ import numpy as np
 
 from bathyslam.config import MappingConfig
 from bathyslam.geometry import se3_exp, se3_log, wrap_angle
+from bathyslam.io.ply import write_ply
 from bathyslam.outputs import atomic_path
+from bathyslam.survey import Survey
 
 
 def correct_poses(dr_poses: np.ndarray, distance_m: np.ndarray, kf_pings: np.ndarray,
@@ -158,14 +160,8 @@ def plot_maps(before: np.ndarray, after: np.ndarray, c_before: Consistency,
     return path
 
 
-def write_ply(path: Path, points: np.ndarray) -> Path:
-    """Binary PLY (float64, exact) of the soundings, written atomically via open3d."""
-    import open3d as o3d
-
-    from bathyslam.errors import BathyslamError
-
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    with atomic_path(path) as tmp:
-        if not o3d.io.write_point_cloud(str(tmp), cloud, write_ascii=False):
-            raise BathyslamError(f"{path}: could not write the point cloud")
-    return path
+def write_map_ply(path: Path, survey: Survey, world: np.ndarray, lines: np.ndarray) -> Path:
+    """The georeferenced soundings as binary PLY, each with its ping, survey line and time."""
+    ping = np.repeat(np.arange(survey.n_pings, dtype=np.uint32), np.diff(survey.ping_offsets))
+    return write_ply(path, world, ping=ping, line=lines[ping].astype(np.int32),
+                     time=survey.ping_time_s[ping])

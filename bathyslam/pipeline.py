@@ -25,7 +25,7 @@ from bathyslam.evaluation.trajectory import ate, trajectory_metrics
 from bathyslam.graph import Edge, GraphResult, odometry_edges, optimise, write_g2o
 from bathyslam.io import open_survey
 from bathyslam.loop_table import write_loops_csv
-from bathyslam.mapping import consistency, correct_poses, plot_maps, survey_lines, write_ply
+from bathyslam.mapping import consistency, correct_poses, plot_maps, survey_lines, write_map_ply
 from bathyslam.navigation import dead_reckon
 from bathyslam.outputs import write_json, write_text
 from bathyslam.pcss.detector import FeatureCache, detect, score_pairs
@@ -354,8 +354,8 @@ class Run:
         plot_maps(self.world_dr, self.world_opt, before, after, self.run_dir / "map_before_after.png",
                   f"{self.config.name}: map before and after loop closure")
         if cfg.write_ply:
-            write_ply(self.run_dir / "map_before.ply", self.world_dr)
-            write_ply(self.run_dir / "map_after.ply", self.world_opt)
+            write_map_ply(self.run_dir / "map_before.ply", self.data, self.world_dr, lines)
+            write_map_ply(self.run_dir / "map_after.ply", self.data, self.world_opt, lines)
         return {"survey_lines": int(lines.max()) + 1, "cell_m": cell,
                 "before": before.metrics(), "after": after.metrics()}
 

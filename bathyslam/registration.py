@@ -21,6 +21,7 @@ from scipy.signal import fftconvolve
 from scipy.spatial import cKDTree
 
 from bathyslam.config import VerificationConfig
+from bathyslam.extras import require
 
 _NORMAL_NEIGHBOURS = 10
 
@@ -198,8 +199,7 @@ def fine_register(target: Cloud, source: Cloud, T_init: np.ndarray, cfg: Verific
                                num_threads=cfg.threads, max_iterations=cfg.max_iterations)
         return np.asarray(res.T_target_source)
     if cfg.method == "open3d_gicp":
-        import open3d as o3d
-
+        o3d = require("open3d", "verification.method open3d_gicp")
         reg = o3d.pipelines.registration
 
         def cloud(p: np.ndarray):

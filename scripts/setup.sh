@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Set up .venv on a fresh machine: create it, install bathyslam with its test deps and the
-# optional benchmark baselines, and make
-# sure open3d can load its system libraries (installing them with apt-get when we are root).
+# optional benchmark baselines, and make sure open3d can load its system libraries (installing
+# them with apt-get when we are root). The main job does not need open3d; its GICP back end
+# and the tests do.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-python3}

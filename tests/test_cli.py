@@ -41,6 +41,12 @@ def test_help_and_version():
     for command in ("run", "simulate", "info", "dump-config"):
         assert command in out.stdout
     assert bathyslam("--version").stdout.startswith("bathyslam ")
+    assert "dump-config" in out.stdout.split("Options")[0]  # the intro points at dump-config
+    for command in ("run", "loops", "simulate", "info", "evaluate", "benchmark", "dump-config"):
+        text = bathyslam(command, "--help").stdout
+        assert "Example: python -m bathyslam " + command in " ".join(text.split()), command
+        arguments = text.split("Arguments")[1].split("╰")[0]
+        assert len(arguments.split("[required]")[0].split()) > 4, (command, arguments)  # has help
 
 
 def test_simulate_then_info(tmp_path):
@@ -76,6 +82,7 @@ def test_run_writes_every_output_and_evaluate_reproduces_it(tmp_path):
                  "graph.g2o", "recording.rrd", "map_before_after.png", "pr_curve.png"):
         assert (run / name).stat().st_size > 0, name
     assert "ATE RMSE" in out.stdout and "map consistency error" in out.stdout
+    assert "cli.py" not in out.stdout and "done in" in out.stdout  # no source-path column
     assert "no display here" in out.stderr  # --view on a headless machine says so, no crash
     # TUM: one line per ping at the ping's own time stamp, for every trajectory
     t_dr, dr = read_tum(run / "trajectory_dr.tum")

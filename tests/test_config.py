@@ -50,7 +50,10 @@ def test_dumped_config_reloads_identically(tmp_path):
 
 
 @pytest.mark.parametrize("override, fragment", [
-    ("simulation.mbes.n_beamz=3", "simulation.mbes.n_beamz: unknown key"),
+    ("simulation.mbes.n_beamz=3",
+     "simulation.mbes.n_beamz: unknown key (did you mean simulation.mbes.n_beams?)"),
+    ("pcss.score_treshold=3", "pcss.score_treshold: unknown key (did you mean pcss.score_threshold?)"),
+    ("submaps.score_threshold=3", "unknown key (did you mean pcss.score_threshold?)"),
     ("simulation.mbes.n_beams=many", "simulation.mbes.n_beams: Input should be a valid integer"),
     ("simulation.mbes.n_beams=-3", "simulation.mbes.n_beams: Input should be greater than"),
     ("simulation.preset=abyss", "simulation.preset"),

@@ -46,6 +46,38 @@ def test_seaward_interpolates_and_drops_pings_outside_odometry(short, tmp_path):
     assert err.max() < 0.05  # linear interpolation over 0.4 s of boat motion
 
 
+def test_pcd_reader_matches_open3d_and_checks_the_row_count(tmp_path):
+    import open3d as o3d
+
+    from bathyslam.io.pcd import read_pcd, write_pcd
+
+    pts = np.random.default_rng(0).normal(size=(250, 3)) * 50
+    for ascii_ in (True, False):  # files as open3d (and PCL) write them: float32
+        path = tmp_path / f"o3d_{ascii_}.pcd"
+        o3d.io.write_point_cloud(str(path), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)),
+                                 write_ascii=ascii_)
+        expected = np.asarray(o3d.io.read_point_cloud(str(path)).points)
+        assert np.allclose(read_pcd(path), expected, atol=1e-5)
+        raw = path.read_bytes()
+        (tmp_path / "cut.pcd").write_bytes(raw[: len(raw) - 40])  # truncated
+        with pytest.raises(SurveyFormatError, match="cut.pcd: header says 250 points"):
+            read_pcd(tmp_path / "cut.pcd")
+        (tmp_path / "more.pcd").write_bytes(raw.replace(b"POINTS 250", b"POINTS 100000"))
+        with pytest.raises(SurveyFormatError, match="header says 100000 points"):
+            read_pcd(tmp_path / "more.pcd")
+    assert np.array_equal(read_pcd(write_pcd(tmp_path / "a.pcd", pts)), pts)  # ASCII is exact
+    assert np.allclose(read_pcd(write_pcd(tmp_path / "b.pcd", pts, binary=True)), pts, atol=1e-5)
+    for bad, why in ((b"", "empty file"), (b"hello\n", "no DATA line"),
+                     (b"FIELDS x y\nSIZE 4 4\nTYPE F F\nPOINTS 0\nDATA ascii\n", "no 'z' field"),
+                     (b"FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 1\nDATA ascii\n1 2 x\n",
+                      "not a number"),
+                     (b"FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 1\nDATA binary_compressed\n",
+                      "not supported")):
+        (tmp_path / "bad.pcd").write_bytes(bad)
+        with pytest.raises(SurveyFormatError, match=why):
+            read_pcd(tmp_path / "bad.pcd")
+
+
 def test_seaward_errors(short, tmp_path):
     folder = write_seaward(tmp_path / "site", short, short.true_poses)
     odom = (folder / "odom.csv").read_text().splitlines()

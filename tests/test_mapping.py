@@ -8,7 +8,8 @@ import pytest
 
 from bathyslam.config import MappingConfig
 from bathyslam.geometry import euler_to_matrix, make_poses, se3_exp, travelled
-from bathyslam.mapping import consistency, correct_poses, plot_maps, survey_lines, write_ply
+from bathyslam.io.ply import write_ply
+from bathyslam.mapping import consistency, correct_poses, plot_maps, survey_lines
 
 
 def track(n=300):
@@ -107,5 +108,21 @@ def test_consistency_sees_a_vertical_offset_between_lines(tmp_path):
     assert png.stat().st_size > 10_000
     import open3d as o3d
 
-    ply = write_ply(tmp_path / "map.ply", a)
-    assert np.array_equal(np.asarray(o3d.io.read_point_cloud(str(ply)).points), a)
+    ply = write_ply(tmp_path / "map.ply", a, ping=np.arange(len(a), dtype=np.uint32))
+    assert np.array_equal(np.asarray(o3d.io.read_point_cloud(str(ply)).points), a)  # interop
+
+
+def test_ply_on_a_full_disk_raises_and_keeps_the_earlier_file(tmp_path):
+    """Under RLIMIT_FSIZE the write fails with OSError and the earlier PLY stays whole."""
+    import subprocess
+    import sys
+
+    good = write_ply(tmp_path / "map.ply", np.ones((10, 3)))
+    before = good.read_bytes()
+    code = ("import resource, numpy as np; from bathyslam.io.ply import write_ply\n"
+            "resource.setrlimit(resource.RLIMIT_FSIZE, (100_000, 100_000))\n"
+            f"write_ply({str(good)!r}, np.zeros((100_000, 3)))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode != 0 and "OSError" in out.stderr  # EFBIG: File too large
+    assert good.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["map.ply"]  # no temporary left

@@ -53,3 +53,11 @@ def test_failed_write_keeps_the_earlier_file(tiny_deep, tmp_path, monkeypatch):
         write_survey(tiny_deep.survey, tmp_path / "sim")
     assert path.read_bytes() == before
     assert [p.name for p in path.parent.iterdir()] == ["survey.npz"]
+
+
+def test_survey_names_come_from_the_folder_for_generic_file_names(tmp_path):
+    from bathyslam.io import survey_name
+
+    assert survey_name(tmp_path / "north_river" / "survey.npz") == "north_river"
+    assert survey_name(tmp_path / "north_river" / "data.cereal") == "north_river"
+    assert survey_name(tmp_path / "line_0003.cereal") == "line_0003"

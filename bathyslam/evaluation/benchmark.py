@@ -19,8 +19,7 @@ import numpy as np
 
 from bathyslam.compute import executor
 from bathyslam.config import BathySlamConfig
-from bathyslam.evaluation.baselines import MapClosuresBaseline, ScanContext, SiftKeypoints
-from bathyslam.evaluation.baselines.map_closures import INSTALL, available
+from bathyslam.evaluation.baselines import baselines
 from bathyslam.evaluation.loops import (average_precision, balanced_pairs, plot_pr,
                                         position_free_similarities)
 from bathyslam.outputs import write_json, write_text
@@ -105,9 +104,9 @@ def detector_table(run: Run, pairs: np.ndarray, pool, quick: bool) -> dict[str, 
         scores[ok], free[ok] = Sv.sum(axis=1), Fv.sum(axis=1)
         add(name, scores, free, tfv, tpv)
     d = run.d
-    for baseline in (ScanContext(d), SiftKeypoints(d), MapClosuresBaseline(d)):
-        if isinstance(baseline, MapClosuresBaseline) and not available():
-            out[baseline.name] = {"not_installed": INSTALL}
+    for baseline, install in baselines(d):
+        if install:
+            out[baseline.name] = {"not_installed": install}
             continue
         t0 = time.perf_counter()
         scores = baseline.score_pairs(run.keyframes, pairs)
@@ -148,8 +147,8 @@ def slam_table(run: Run, pool, out_dir: Path, quick: bool) -> dict[str, dict]:
     rows = {"PCSS": _slam_row(run, pcss_pairs, pool, out_dir / "slam-pcss")}
     cand = np.array([[p.match, p.query] for p in pcss_pairs], dtype=np.int64).reshape(-1, 2)
     d = run.d
-    for baseline in (ScanContext(d), SiftKeypoints(d), MapClosuresBaseline(d)):
-        if isinstance(baseline, MapClosuresBaseline) and not available():
+    for baseline, install in baselines(d):
+        if install:
             continue
         scores = baseline.score_pairs(run.keyframes, cand) if len(cand) else np.zeros(0)
         ranked = np.argsort(-scores, kind="stable")[:n_loops]

@@ -61,9 +61,22 @@ def detect_format(path: Path) -> str:
     raise BathyslamError(f"{path}: cannot tell the survey format; set dataset.format")
 
 
+GENERIC_STEMS = {"survey", "data", "soundings", "navigation", "odom"}
+
+
+def survey_name(path: str | Path) -> str:
+    """A survey's name from its path: the file's stem, or the folder's name for a file with a
+    generic one (`north_river/survey.npz` is "north_river", not "survey")."""
+    path = Path(path).resolve()
+    return path.parent.name if path.stem.lower() in GENERIC_STEMS and path.parent.name else path.stem
+
+
 def read_path(path: Path, fmt: str, **options) -> Survey:
     """Read a survey file of a known format (options go to readers that take them)."""
-    return READERS[fmt](Path(path), **options)
+    survey = READERS[fmt](Path(path), **options)
+    if str(survey.meta.get("name", "")).lower() in GENERIC_STEMS | {""}:
+        survey = replace(survey, meta={**survey.meta, "name": survey_name(path)})
+    return survey
 
 
 def attach_truth(survey: Survey, truth_path: Path) -> Survey:

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from bathyslam.errors import SurveyFormatError
+from bathyslam.io import survey_name
 from bathyslam.survey import DepthData, DvlData, ImuData, Survey
 
 FORMAT_NAME = "bathyslam-survey"
@@ -98,7 +99,7 @@ def read_survey(path: str | Path) -> Survey:
             if keys:
                 groups[group] = cls(**{k.split(".", 1)[1]: arrays.pop(k) for k in keys})
         meta = {k: v for k, v in meta.items() if k not in ("format", "version")}
-        meta.setdefault("name", path.parent.name if path.name == SURVEY_FILE else path.stem)
+        meta.setdefault("name", survey_name(path))
         return Survey(**arrays, **groups, meta=meta)
     except TypeError as err:
         raise SurveyFormatError(f"{path}: unexpected or missing members ({err})") from None

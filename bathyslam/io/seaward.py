@@ -19,6 +19,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from bathyslam.errors import SurveyFormatError
 from bathyslam.geometry import make_poses
+from bathyslam.io.pcd import read_pcd, write_pcd
 from bathyslam.survey import Survey
 
 log = logging.getLogger(__name__)
@@ -72,19 +73,6 @@ def read_odometry(path: Path) -> tuple[np.ndarray, np.ndarray, Rotation]:
     return t, table[:, 1:4], Rotation.from_quat(quat / norm[:, None])
 
 
-def read_pcd(path: Path) -> np.ndarray:
-    """Points (M, 3) float64 of one PCD file, via open3d; raises on unreadable files."""
-    import open3d as o3d
-
-    if path.stat().st_size == 0:
-        raise SurveyFormatError(f"{path}: empty file")
-    cloud = o3d.io.read_point_cloud(str(path), format="pcd")
-    points = np.asarray(cloud.points, dtype=np.float64)
-    if points.size == 0 and b"POINTS 0" not in path.read_bytes()[:2048]:
-        raise SurveyFormatError(f"{path}: not a readable PCD file")
-    return points
-
-
 def read_seaward(folder: str | Path) -> Survey:
     """Read a Seaward site folder into a Survey with provided poses."""
     folder = Path(folder)
@@ -135,8 +123,6 @@ def _is_float(text: str) -> bool:
 
 def write_seaward(folder: str | Path, survey: Survey, poses: np.ndarray) -> Path:
     """Write a survey as a Seaward site (odometry at the ping times), for tests and demos."""
-    import open3d as o3d
-
     folder = Path(folder)
     (folder / "pcds").mkdir(parents=True, exist_ok=True)
     q = Rotation.from_matrix(poses[:, :3, :3]).as_quat()
@@ -150,6 +136,5 @@ def write_seaward(folder: str | Path, survey: Survey, poses: np.ndarray) -> Path
             w.writerow([ns, k, ns, "odom", "base_link", *(repr(float(v)) for v in poses[k, :3, 3]),
                         *(repr(float(v)) for v in q[k])])
     for k, t in enumerate(survey.ping_time_s):
-        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(survey.ping_soundings(k)))
-        o3d.io.write_point_cloud(str(folder / "pcds" / f"{t:.6f}.pcd"), cloud, write_ascii=True)
+        write_pcd(folder / "pcds" / f"{t:.6f}.pcd", survey.ping_soundings(k))
     return folder

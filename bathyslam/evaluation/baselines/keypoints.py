@@ -7,6 +7,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.ndimage import distance_transform_edt
 
+from bathyslam.extras import require
+
 IMAGE_CELLS = 64  # depth image side over the crop: 2d / 64 per cell, ~2 of 8192 points per cell
 RATIO = 0.8
 RANSAC_PX = 3.0
@@ -39,13 +41,13 @@ class SiftKeypoints:
     """Baseline interface: keyframe crops in, one score (RANSAC inliers) per pair out."""
 
     name = "SIFT keypoints (Hammond 2015)"
+    requires = "cv2"
 
     def __init__(self, half_size_m: float) -> None:
         self.half_size_m = half_size_m
 
     def score_pairs(self, keyframes: list, pairs: np.ndarray) -> np.ndarray:
-        import cv2
-
+        cv2 = require(self.requires, f"the {self.name} baseline")
         sift = cv2.SIFT_create()
         feats = {}
         for k in np.unique(pairs):
@@ -57,7 +59,7 @@ class SiftKeypoints:
 
     @staticmethod
     def _inliers(matcher, a, b) -> int:
-        import cv2
+        import cv2  # loaded by score_pairs
 
         (kp_a, des_a), (kp_b, des_b) = a, b
         if des_a is None or des_b is None or len(kp_a) < 2 or len(kp_b) < 2:

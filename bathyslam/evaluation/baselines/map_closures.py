@@ -5,23 +5,16 @@ not among its closures). Optional: `pip install 'bathyslam[baselines]'`."""
 
 from __future__ import annotations
 
-import importlib.util
-
 import numpy as np
 
-INSTALL = "pip install 'bathyslam[baselines]'"
 LIDAR_RESOLUTION_M, LIDAR_RANGE_M = 0.5, 50.0  # the package's default density-map cell, for ~50 m maps
-
-
-def available() -> bool:
-    """Whether the optional package is installed."""
-    return importlib.util.find_spec("map_closures") is not None
 
 
 class MapClosuresBaseline:
     """Baseline interface: keyframe crops in, one score per candidate pair out."""
 
     name = "MapClosures"
+    requires = "map_closures"
 
     def __init__(self, half_size_m: float) -> None:
         self.resolution_m = LIDAR_RESOLUTION_M * half_size_m / LIDAR_RANGE_M

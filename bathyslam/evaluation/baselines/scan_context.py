@@ -45,6 +45,7 @@ class ScanContext:
     """Baseline interface: keyframe crops in, one score per candidate pair out."""
 
     name = "Scan Context"
+    requires = None  # numpy only
 
     def __init__(self, half_size_m: float) -> None:
         self.max_range_m = half_size_m

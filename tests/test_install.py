@@ -1,0 +1,107 @@
+"""The main job without the heavy optional libraries: open3d and OpenCV made unimportable.
+
+A folder of stand-in packages that raise ImportError is put first on PYTHONPATH of every
+process the command starts (pool workers too), so a single import on the main path fails.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from conftest import TINY
+from test_cli import ROOT, tiny_yaml
+
+BLOCKED = {"open3d": "No module named 'open3d' (blocked by the test)",
+           "cv2": "No module named 'cv2' (blocked by the test)"}
+
+
+def blocked_env(tmp_path: Path, messages: dict[str, str] = BLOCKED) -> dict[str, str]:
+    """Environment whose Python cannot import the modules in `messages` (each raises it)."""
+    stubs = tmp_path / "blocked"
+    for module, message in messages.items():
+        (stubs / module).mkdir(parents=True, exist_ok=True)
+        (stubs / module / "__init__.py").write_text(f"raise ImportError({message!r})\n")
+    return {**os.environ, "PYTHONPATH": os.pathsep.join([str(stubs), str(ROOT)])}
+
+
+def bathyslam(env: dict, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "bathyslam", *args], capture_output=True,
+                          text=True, cwd=ROOT, env=env)
+
+
+def read_ply(path: Path) -> tuple[list[str], np.ndarray]:
+    """Property names and vertices of a binary little-endian PLY (a reader independent of ours)."""
+    raw = path.read_bytes()
+    head, body = raw.split(b"end_header\n", 1)
+    lines = head.decode().splitlines()
+    assert "format binary_little_endian 1.0" in lines
+    types = {"double": "<f8", "uint": "<u4", "int": "<i4"}
+    props = [line.split()[1:] for line in lines if line.startswith("property")]
+    dtype = np.dtype([(name, types[t]) for t, name in props])
+    n = int(next(line for line in lines if line.startswith("element vertex")).split()[2])
+    assert len(body) == n * dtype.itemsize
+    return [name for _, name in props], np.frombuffer(body, dtype=dtype)
+
+
+def test_demo_runs_without_open3d_and_opencv(tmp_path):
+    env = blocked_env(tmp_path)
+    check = subprocess.run([sys.executable, "-c", "import open3d"], env=env, capture_output=True,
+                           text=True)
+    assert check.returncode != 0 and "blocked by the test" in check.stderr
+    demo = yaml.safe_load((ROOT / "configs/synthetic.yaml").read_text())  # the demo, smaller
+    demo["simulation"].update(TINY["deep"])
+    demo["submaps"]["half_window_pings"] = 50
+    demo["pcss"] = {"exclude_recent_pings": 120}
+    cfg = tmp_path / "demo.yaml"
+    cfg.write_text(yaml.safe_dump(demo))
+    sim = bathyslam(env, "simulate", str(cfg), "-o", str(tmp_path / "sim"))
+    assert sim.returncode == 0, sim.stderr
+    info = bathyslam(env, "info", str(tmp_path / "sim"), "--json")
+    assert info.returncode == 0, info.stderr
+    run_dir = tmp_path / "run"
+    out = bathyslam(env, "run", str(cfg), "-o", str(run_dir), "--set", "compute.workers=2")
+    assert out.returncode == 0, out.stderr
+    report = json.loads((run_dir / "report.json").read_text())
+    assert report["stages"]["verification"]["accepted"] > 0
+    assert (run_dir / "recording.rrd").stat().st_size > 0
+    names, vertices = read_ply(run_dir / "map_after.ply")
+    assert names == ["x", "y", "z", "ping", "line", "time"]
+    assert len(vertices) == report["survey"]["soundings"]
+    assert np.all(np.diff(vertices["ping"].astype(np.int64)) >= 0)
+    assert vertices["ping"].max() == report["survey"]["pings"] - 1
+    assert bathyslam(env, "evaluate", str(run_dir)).returncode == 0
+
+
+def test_open3d_back_end_without_its_system_library_is_one_line(tmp_path):
+    env = blocked_env(tmp_path, {"open3d": "libusb-1.0.so.0: cannot open shared object file: "
+                                           "No such file or directory"})
+    cfg = tiny_yaml(tmp_path)
+    out = bathyslam(env, "run", str(cfg), "-o", str(tmp_path / "run"), "--no-viz",
+                    "--set", "verification.method=open3d_gicp", "--set", "compute.workers=1")
+    assert out.returncode == 2
+    assert out.stderr.strip().splitlines() == [
+        "error: verification.method open3d_gicp needs open3d, which cannot load the system "
+        "library libusb-1.0 (Debian/Ubuntu: apt-get install libusb-1.0-0)"]
+
+
+def test_benchmark_without_opencv_names_the_extra(tmp_path):
+    sys.path.insert(0, str(tmp_path))
+    from bathyslam.extras import require
+    from bathyslam.errors import BathyslamError
+    import pytest
+
+    with pytest.raises(BathyslamError, match=r"needs no_such_module: pip install no_such_module"):
+        require("no_such_module", "this test")
+    env = blocked_env(tmp_path, {"cv2": "No module named 'cv2'"})
+    code = ("from bathyslam.evaluation.baselines import baselines\n"
+            "print({b.name: why for b, why in baselines(10.0)})")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert "'SIFT keypoints (Hammond 2015)': \"pip install 'bathyslam[baselines]'\"" in out.stdout
+    assert "'Scan Context': None" in out.stdout
