@@ -209,6 +209,9 @@ def _print_run(cfg, report: dict, run_dir: Path) -> None:
     console.print(_summary_table(report["survey"]))
     console.print(table)
     console.print(_results_table(cfg, report["stages"]))
+    why = report["stages"].get("submaps", {}).get("no_loops_because")
+    if why:
+        console.print(f"[yellow]no loops searched[/]: {why}")
     console.print(f"outputs in {run_dir}")
 
 

@@ -116,6 +116,9 @@ def _optimise(initial: np.ndarray, odometry: list[Edge], loops: list[Edge],
     from gtsam.symbol_shorthand import X
 
     n = len(initial)
+    if n == 0:  # no keyframes (a survey too short or too sparse): nothing to solve
+        none = np.zeros((0, 4, 4))
+        return GraphResult(none, none, 0.0, 0.0, np.zeros(0), np.zeros(0, dtype=bool))
     by_later: dict[int, list[Edge]] = {}
     for e in loops:
         by_later.setdefault(e.j, []).append(e)

@@ -47,7 +47,8 @@ def write_loops_csv(path: Path, pairs: list[ScoredPair], keyframes: list[Keyfram
                    _LABELS[int(labels[n])] if labels is not None else ""]
             v = verifications.get(n)
             if v is None:
-                row += ["loop" if p.is_loop else "no loop"] + [""] * 15
+                row += ["loop" if p.is_loop else "no loop"]
+                row += [""] * (len(HEADER) - len(row))
             else:
                 roll, pitch, yaw = (np.degrees(a) for a in matrix_to_euler(v.T[:3, :3]))
                 row += ["accepted" if v.accepted else "rejected", v.reason, _fmt(v.overlap),

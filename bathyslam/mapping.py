@@ -24,7 +24,10 @@ from bathyslam.survey import Survey
 
 def correct_poses(dr_poses: np.ndarray, distance_m: np.ndarray, kf_pings: np.ndarray,
                   kf_optimised: np.ndarray) -> np.ndarray:
-    """Optimised pose of every ping (P, 4, 4) from the keyframes' optimised poses."""
+    """Optimised pose of every ping (P, 4, 4) from the keyframes' optimised poses (the DR
+    poses when there are no keyframes)."""
+    if len(kf_pings) == 0:
+        return dr_poses.copy()
     C = kf_optimised @ np.linalg.inv(dr_poses[kf_pings])  # (K, 4, 4) left corrections
     p = np.arange(len(dr_poses))
     a = np.clip(np.searchsorted(kf_pings, p, side="right") - 1, 0, len(kf_pings) - 1)

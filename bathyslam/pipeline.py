@@ -18,6 +18,7 @@ import numpy as np
 
 from bathyslam.compute import executor
 from bathyslam.config import BathySlamConfig, dump_config
+from bathyslam.errors import BathyslamError
 from bathyslam.evaluation.drift import drift_metrics
 from bathyslam.evaluation.loops import (balanced_pairs, evaluate, pair_labels, plot_pr,
                                         position_free_scores)
@@ -87,6 +88,9 @@ class Run:
     def survey(self) -> None:
         with self.log.stage("survey") as entry:
             self.data = open_survey(self.config)
+            if self.data.n_soundings == 0:
+                raise BathyslamError(f"{self.data.meta.get('source', 'the survey')}: none of its "
+                                     f"{self.data.n_pings} pings has a sounding; nothing to map")
             self.report["survey"] = survey_summary(self.data)
             entry.update(pings=self.data.n_pings, soundings=self.data.n_soundings)
             self.truth = self.data.true_poses
@@ -109,6 +113,12 @@ class Run:
                                                       world=self.world_dr)
             self.pings = np.array([kf.ping for kf in self.keyframes], dtype=np.int64)
             entry.update(keyframes=len(self.keyframes), skipped_too_few_points=skipped)
+            if len(self.keyframes) < 2:
+                cfg = self.config.submaps
+                entry["no_loops_because"] = (
+                    f"{len(self.keyframes)} keyframe(s): {self.dr.distance_m[-1]:.0f} m of track, "
+                    f"keyframes every {cfg.keyframe_spacing_m:g} m need {cfg.min_points} soundings "
+                    f"each ({skipped} had fewer); the map is the dead-reckoned one")
 
     def detection(self, pool) -> None:
         """PCSS features once per keyframe, candidates, Gamma; with truth, labels, PR, AP."""

@@ -47,40 +47,43 @@ def _sample(points: np.ndarray, n: int, seed: int) -> np.ndarray:
 def write_recording(path: Path, before: np.ndarray, after: np.ndarray,
                     trajectories: dict[str, np.ndarray], kf_positions: np.ndarray,
                     loops: list[LoopEdge], max_points: int, seed: int) -> Path:
-    """Log everything into an .rrd file, written atomically."""
+    """Log everything into an .rrd file, written atomically.
+
+    The recording goes to rerun's in-memory sink and we write its bytes ourselves: rerun's file
+    sink never returns from `flush` on a full disk, and its writer thread then blocks the exit."""
     import rerun as rr
 
     rec = rr.RecordingStream("bathyslam", recording_id=f"bathyslam-{seed}")
-    with atomic_path(path) as tmp:
-        rec.save(str(tmp))
-        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-        lo, hi = np.percentile(before[:, 2], [1, 99])
-        for name, cloud in (("before", before), ("after", after)):
-            pts = _sample(cloud, max_points, seed)
-            rec.log(f"world/map/{name}", rr.Points3D(pts, colors=_depth_colours(pts[:, 2], lo, hi),
-                                                     radii=0.05), static=True)
-        colours = {"dr": (230, 120, 20), "optimised": (30, 120, 230), "truth": (240, 240, 240)}
-        for name, traj in trajectories.items():
-            rec.log(f"world/trajectory/{name}",
-                    rr.LineStrips3D([traj], colors=[colours.get(name, (200, 200, 200))], radii=0.5),
+    memory = rec.memory_recording()
+    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    lo, hi = np.percentile(before[:, 2], [1, 99])
+    for name, cloud in (("before", before), ("after", after)):
+        pts = _sample(cloud, max_points, seed)
+        rec.log(f"world/map/{name}", rr.Points3D(pts, colors=_depth_colours(pts[:, 2], lo, hi),
+                                                 radii=0.05), static=True)
+    colours = {"dr": (230, 120, 20), "optimised": (30, 120, 230), "truth": (240, 240, 240)}
+    for name, traj in trajectories.items():
+        rec.log(f"world/trajectory/{name}",
+                rr.LineStrips3D([traj], colors=[colours.get(name, (200, 200, 200))], radii=0.5),
+                static=True)
+    for verdict, colour in VERDICT_COLOURS.items():
+        segs = [[kf_positions[e.match], kf_positions[e.query]] for e in loops
+                if e.verdict == verdict]
+        if segs:
+            rec.log(f"world/loops/{verdict}", rr.LineStrips3D(segs, colors=[colour], radii=0.3),
                     static=True)
-        for verdict, colour in VERDICT_COLOURS.items():
-            segs = [[kf_positions[e.match], kf_positions[e.query]] for e in loops
-                    if e.verdict == verdict]
-            if segs:
-                rec.log(f"world/loops/{verdict}", rr.LineStrips3D(segs, colors=[colour], radii=0.3),
-                        static=True)
-        if loops:
-            times = rr.TimeColumn("keyframe", sequence=[e.query for e in loops])
-            rec.send_columns("plots/gamma", indexes=[times],
-                             columns=rr.Scalars.columns(scalars=[e.gamma for e in loops]))
-            reg = [e for e in loops if np.isfinite(e.fitness)]
-            if reg:
-                rec.send_columns("plots/icp_fitness",
-                                 indexes=[rr.TimeColumn("keyframe", sequence=[e.query for e in reg])],
-                                 columns=rr.Scalars.columns(scalars=[e.fitness for e in reg]))
-        rec.flush()
-        rec.disconnect()
+    if loops:
+        times = rr.TimeColumn("keyframe", sequence=[e.query for e in loops])
+        rec.send_columns("plots/gamma", indexes=[times],
+                         columns=rr.Scalars.columns(scalars=[e.gamma for e in loops]))
+        reg = [e for e in loops if np.isfinite(e.fitness)]
+        if reg:
+            rec.send_columns("plots/icp_fitness",
+                             indexes=[rr.TimeColumn("keyframe", sequence=[e.query for e in reg])],
+                             columns=rr.Scalars.columns(scalars=[e.fitness for e in reg]))
+    rec.flush()
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(memory.drain_as_bytes())
     return path
 
 

@@ -97,6 +97,13 @@ def test_run_writes_every_output_and_evaluate_reproduces_it(tmp_path):
     # loops.csv carries the verification of every registered pair
     with open(run / "loops.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
+    import pyarrow.csv
+
+    from bathyslam.loop_table import HEADER
+
+    table = pyarrow.csv.read_csv(run / "loops.csv")  # strict: every row as wide as the header
+    assert table.column_names == HEADER and table.num_rows == len(rows)
+    assert {r["decision"] for r in rows} >= {"no loop", "accepted"}
     ver = report["stages"]["verification"]
     assert sum(r["decision"] == "accepted" for r in rows) == ver["accepted"]
     assert sum(r["decision"] in ("accepted", "rejected") for r in rows) == ver["verified"]
@@ -218,3 +225,37 @@ def test_evaluate_rejects_what_is_not_a_run(tmp_path):
     (tmp_path / "loops.csv").write_text("garbage\n1\n")
     with pytest.raises(BathyslamError, match="not a bathyslam loops.csv"):
         loop_metrics(tmp_path / "loops.csv", 100.0)
+
+
+@pytest.mark.parametrize("case", ["two pings", "all pings empty", "min_points above every crop"])
+def test_a_survey_without_keyframes_still_writes_its_products(tmp_path, case):
+    """Too short or too sparse for keyframes: the run finishes with the DR map and says why."""
+    from bathyslam.geometry import make_poses
+    from bathyslam.io.auvlib import write_auvlib
+
+    n = 2 if case == "two pings" else 40
+    poses = make_poses(np.repeat(np.eye(3)[None], n, axis=0),
+                       np.column_stack([np.arange(n) * 2.0, np.zeros(n), np.full(n, -5.0)]))
+    beams = 0 if case == "all pings empty" else 32
+    rng = np.random.default_rng(0)
+    soundings = np.column_stack([rng.normal(size=n * beams), rng.uniform(-20, 20, n * beams),
+                                 np.full(n * beams, -30.0)])
+    path = write_auvlib(tmp_path / "short.cereal", 1.6e9 + np.arange(n) * 0.5, poses, soundings,
+                        np.arange(n + 1, dtype=np.int64) * beams)
+    args = ["--set", f"dataset.path={path}"]
+    if case == "min_points above every crop":
+        args += ["--set", "submaps.min_points=100000"]
+    out = bathyslam("run", str(ROOT / "configs/antarctica.yaml"), "-o", str(tmp_path / "run"),
+                    "--no-viz", *args)
+    if case == "all pings empty":  # nothing to map at all: one line, exit 2
+        assert out.returncode == 2
+        assert out.stderr.strip().splitlines() == [
+            "error: auvlib short.cereal: none of its 40 pings has a sounding; nothing to map"]
+        return
+    assert out.returncode == 0, out.stderr
+    report = json.loads((tmp_path / "run" / "report.json").read_text())
+    assert report["stages"]["submaps"]["keyframes"] < 2
+    assert "no loops searched" in out.stdout
+    t_dr, dr = read_tum(tmp_path / "run" / "trajectory_dr.tum")
+    t_opt, opt = read_tum(tmp_path / "run" / "trajectory_optimized.tum")
+    assert len(t_dr) == n and np.allclose(dr, opt)  # nothing to correct: the DR trajectory

@@ -54,3 +54,36 @@ def test_dask_needs_a_reachable_scheduler():
         with executor(ComputeConfig(executor="dask", scheduler="tcp://127.0.0.1:1",
                                     connect_timeout_s=1)):
             pass
+
+
+def test_feature_cache_recomputes_damaged_entries(tmp_path):
+    cloud = _clouds(1)[0]
+    cache = FeatureCache(PcssConfig(neighbours=16), tmp_path)
+    good = cache(cloud).maps
+    (entry,) = tmp_path.glob("*.npz")
+    for damage in (b"", b"PK\x03\x04garbage", entry.read_bytes()[:-100]):
+        entry.write_bytes(damage)
+        assert np.array_equal(cache(cloud).maps, good)
+    bad = good.copy()
+    bad[3, 2] = np.nan  # a whole file whose maps are not the ones its checksum names
+    np.savez(entry, maps=bad, digest=np.load(entry)["digest"])
+    assert np.array_equal(cache(cloud).maps, good)
+    assert [p.name for p in tmp_path.iterdir()] == [entry.name]  # no temporary left
+
+
+def test_two_processes_writing_one_cache_entry_never_collide(tmp_path):
+    import subprocess
+    import sys
+
+    np.save(tmp_path / "cloud.npy", _clouds(1)[0])
+    code = ("import numpy as np, sys; from pathlib import Path\n"
+            "from bathyslam.config import PcssConfig; from bathyslam.pcss.detector import FeatureCache\n"
+            "c = np.load(sys.argv[1]); d = Path(sys.argv[2])\n"
+            "for k in range(15):\n"
+            "    FeatureCache(PcssConfig(neighbours=16), d / str(k))(c)\n")
+    procs = [subprocess.Popen([sys.executable, "-c", code, str(tmp_path / "cloud.npy"),
+                               str(tmp_path / "cache")], stderr=subprocess.PIPE, text=True)
+             for _ in range(2)]
+    errors = [p.communicate()[1] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], errors
+    assert all(len(list((tmp_path / "cache" / str(k)).iterdir())) == 1 for k in range(15))

@@ -107,4 +107,24 @@ def test_loops_command_writes_csv_plot_and_ap(tmp_path):
     det = json.loads((run / "report.json").read_text())["stages"]["detection"]
     assert det["pairs_scored"] == len(rows) - 1
     assert 0.0 <= det["paper_protocol"]["ap"] <= 1.0
-    assert list((run / "cache" / "features").glob("*.npy"))
+    assert list((run / "cache" / "features").glob("*.npz"))
+
+
+def test_pairs_that_could_not_be_scored_rank_last():
+    from bathyslam.evaluation.loops import evaluate
+
+    labels = np.array([1, 0, 1, 0, 0, 1, 0, 0])
+    none = evaluate(np.full(8, np.nan), labels, 2.95)  # was AP 1.0 and best F1 1.0
+    assert none["ap"] == pytest.approx(3 / 8) and none["best_f1"] < 1.0
+    some = np.where(labels == 1, 5.0, np.nan)
+    assert evaluate(some, labels, 2.95)["ap"] == 1.0
+
+
+def test_report_json_stays_json_with_infinities(tmp_path):
+    import json
+
+    from bathyslam.outputs import write_json
+
+    path = write_json(tmp_path / "r.json", {"a": float("inf"), "b": [float("-inf"), 1.5]})
+    assert json.loads(path.read_text()) == {"a": None, "b": [None, 1.5]}
+    assert "Infinity" not in path.read_text()

@@ -26,10 +26,12 @@ def pair_labels(true_distance_m: np.ndarray, half_size_m: float) -> np.ndarray:
 
 
 def precision_recall(scores: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Precision, recall and thresholds, sweeping the threshold down over distinct scores."""
+    """Precision, recall and thresholds, sweeping the threshold down over distinct scores. A
+    pair that could not be scored (NaN) ranks last, tied with every other such pair."""
+    scores = np.where(np.isnan(scores), -np.inf, scores)
     order = np.argsort(-scores, kind="stable")
     s, y = scores[order], labels[order].astype(float)
-    last = np.r_[np.flatnonzero(np.diff(s)), len(s) - 1]  # last index of each distinct score
+    last = np.r_[np.flatnonzero(s[1:] != s[:-1]), len(s) - 1]  # last index of each distinct score
     tp = np.cumsum(y)[last]
     fp = (last + 1) - tp
     precision = tp / (tp + fp)

@@ -14,6 +14,8 @@ Blocks are scored by one function wherever they run, so every executor gives the
 from __future__ import annotations
 
 import hashlib
+import logging
+import zipfile
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -24,10 +26,13 @@ from scipy.spatial import cKDTree
 
 from bathyslam.compute import SerialExecutor
 from bathyslam.config import PcssConfig
+from bathyslam.outputs import atomic_path
 from bathyslam.pcss.features import FeatureMaps, feature_maps
 from bathyslam.pcss.similarity import (Similarity, all_pairs_similarity, nearest_similarity,
                                        sort_map)
 from bathyslam.submaps import Keyframe
+
+log = logging.getLogger(__name__)
 
 DESCRIPTOR_QUANTILES = (0.1, 0.25, 0.5, 0.75, 0.9)
 PAIRS_PER_BLOCK = 64
@@ -62,24 +67,37 @@ class FeatureCache:
 
     def key(self, points: np.ndarray) -> str:
         h = hashlib.sha1(np.ascontiguousarray(points).tobytes())
-        h.update(f"{self.cfg.neighbours}:{self.cfg.curvature}:v1".encode())
+        h.update(f"{self.cfg.neighbours}:{self.cfg.curvature}:v2".encode())
         return h.hexdigest()
 
     def __call__(self, points: np.ndarray) -> FeatureMaps:
-        path = self.folder / f"{self.key(points)}.npy" if self.folder is not None else None
+        path = self.folder / f"{self.key(points)}.npz" if self.folder is not None else None
         if path is not None and path.exists():
-            try:
-                maps = np.load(path)
-                if maps.shape == (len(points), 6):
-                    return FeatureMaps(points=points, maps=maps)
-            except (OSError, ValueError):
-                pass  # a damaged cache entry is recomputed
+            maps = self._load(path, len(points))
+            if maps is not None:
+                return FeatureMaps(points=points, maps=maps)
+            log.warning("%s: damaged feature cache entry; computing it again", path)
         fm = feature_maps(points, self.cfg)
         if path is not None:
-            tmp = path.with_suffix(".tmp.npy")
-            np.save(tmp, fm.maps)
-            tmp.replace(path)
+            with atomic_path(path) as tmp:  # a unique temporary name: writers never collide
+                np.savez(tmp, maps=fm.maps, digest=np.array(_digest(fm.maps)))
         return fm
+
+    @staticmethod
+    def _load(path: Path, n: int) -> np.ndarray | None:
+        """The cached maps if the entry is whole (shape, dtype and checksum), else None."""
+        try:
+            with np.load(path, allow_pickle=False) as entry:
+                maps, digest = entry["maps"], str(entry["digest"])
+        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile):
+            return None
+        if maps.shape != (n, 6) or maps.dtype != np.float64 or digest != _digest(maps):
+            return None
+        return maps
+
+
+def _digest(maps: np.ndarray) -> str:
+    return hashlib.sha1(np.ascontiguousarray(maps).tobytes()).hexdigest()
 
 
 class DescriptorIndex:
