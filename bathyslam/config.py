@@ -8,17 +8,26 @@ from __future__ import annotations
 
 import copy
 import difflib
+import reprlib
 import typing
 from pathlib import Path
-from typing import Any, Literal, Sequence
+from typing import Annotated, Any, Literal, Sequence
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, model_validator
+from pydantic import (AfterValidator, BaseModel, ConfigDict, Field, PrivateAttr, ValidationError,
+                      model_validator)
 
 from bathyslam.errors import ConfigError
 from bathyslam.sim.presets import SENSOR_QUALITY, SURVEY_PRESETS, deep_merge
 
-Range = tuple[float, float]
+def _ordered(value: tuple[float, float]) -> tuple[float, float]:
+    if value[0] > value[1]:
+        raise ValueError(f"range must be [low, high], got [{value[0]}, {value[1]}]")
+    return value
+
+
+Range = Annotated[tuple[float, float], AfterValidator(_ordered)]
+MAX_WORKERS = 1024
 
 
 def _with_preset(data: Any, key: str, default: str, presets: dict) -> Any:
@@ -30,9 +39,10 @@ def _with_preset(data: Any, key: str, default: str, presets: dict) -> Any:
 
 
 class StrictModel(BaseModel):
-    """Base model: unknown keys are errors, assignments are validated."""
+    """Base model: unknown keys are errors, assignments are validated, NaN and infinities are
+    refused (no setting here means anything with them)."""
 
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
 
 
 class DatasetConfig(StrictModel):
@@ -240,10 +250,10 @@ class VerificationConfig(StrictModel):
     coarse_cell_frac: float = Field(0.02, gt=0, description="height-grid cell of the coarse search / d")
     min_coarse_ncc: float = Field(0.85, ge=-1, le=1, description="least height-grid NCC to try ICP")
     voxel_frac: float = Field(0.02, gt=0, description="ICP down-sampling voxel / d")
-    correspondence_schedule: list[float] = Field(
+    correspondence_schedule: list[Annotated[float, Field(gt=0)]] = Field(
         [2.0, 0.5], min_length=1, description="ICP max correspondence distance per round / cell")
     max_iterations: int = Field(30, ge=1, description="ICP iterations per round")
-    threads: int = Field(1, ge=1, description="threads of the ICP back end")
+    threads: int = Field(1, ge=1, le=MAX_WORKERS, description="threads of the ICP back end")
     min_overlap: float = Field(0.3, gt=0, le=1, description="voxel intersection / smaller cloud")
     overlap_voxel_frac: float = Field(0.05, gt=0, description="voxel of the overlap measure / d")
     max_rmse_frac: float = Field(0.0035, gt=0, description="point-to-plane RMS limit / d (scale it "
@@ -291,7 +301,7 @@ class ComputeConfig(StrictModel):
 
     executor: Literal["serial", "processes", "dask"] = Field(
         "processes", description="serial, a local process pool, or a dask.distributed cluster")
-    workers: int = Field(0, ge=0, description="processes for per-keyframe work; 0 = all cores")
+    workers: int = Field(0, ge=0, le=MAX_WORKERS, description="processes for per-keyframe work; 0 = all cores")
     scheduler: str | None = Field(None, description="dask scheduler address, e.g. tcp://host:8786")
     connect_timeout_s: float = Field(10.0, gt=0, description="how long to wait for the scheduler")
 
@@ -390,6 +400,16 @@ def suggest_key(key: str) -> str | None:
     return close[0] if close else None
 
 
+_SHORT = reprlib.Repr()
+_SHORT.maxlevel, _SHORT.maxlist, _SHORT.maxdict, _SHORT.maxstring = 2, 4, 4, 60
+
+
+def _short(value: Any) -> str:
+    """A value's repr cut short, without building it whole (a YAML alias bomb expands to
+    hundreds of megabytes)."""
+    return _SHORT.repr(value)
+
+
 def _format_error(source: str, err: ValidationError) -> str:
     first = err.errors()[0]
     key = ".".join(str(p) for p in first["loc"]) or "(root)"
@@ -399,7 +419,7 @@ def _format_error(source: str, err: ValidationError) -> str:
     elif first["type"] == "missing":
         problem = "required key is missing"
     else:
-        problem = f"{first['msg']} (got {first.get('input')!r})"
+        problem = f"{first['msg']} (got {_short(first.get('input'))})"
     more = len(err.errors()) - 1
     tail = f" (and {more} more problem{'s' if more > 1 else ''})" if more else ""
     return f"{source}: {key}: {problem}{tail}"
@@ -422,6 +442,8 @@ def load_config(path: str | Path, overrides: Sequence[str] = ()) -> BathySlamCon
         raise ConfigError(f"{path}: config file not found") from None
     except OSError as err:
         raise ConfigError(f"{path}: cannot read config ({err.strerror})") from None
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {err.start})") from None
     try:
         data = yaml.safe_load(text) or {}
     except yaml.YAMLError as err:

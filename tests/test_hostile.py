@@ -49,3 +49,32 @@ def test_a_full_disk_fails_in_one_line_and_keeps_the_earlier_run(earlier_run, vi
     for name in ("map_before.ply", "map_after.ply", "recording.rrd"):
         assert after[name] == before[name], name  # the earlier outputs are whole
     assert not list(run.glob(".*tmp*"))
+
+
+BOMB = "a: &a [x, x, x, x, x, x, x, x, x]\n" + "".join(
+    f"{n}: &{n} [{', '.join(['*' + p] * 9)}]\n" for p, n in zip("abcde", "bcdef")) + "seed: *f\n"
+
+
+@pytest.mark.parametrize("override, fragment", [
+    ("pcss.score_threshold=.nan", "pcss.score_threshold: Input should be a finite number"),
+    ("submaps.crop_half_size_m=.inf", "submaps.crop_half_size_m: Input should be a finite number"),
+    ("simulation.terrain.depth_limits_m=[-10, -100]", "range must be [low, high]"),
+    ("verification.correspondence_schedule=[-1]", "correspondence_schedule.0: Input should be greater"),
+    ("compute.workers=10000", "compute.workers: Input should be less than or equal to 1024"),
+])
+def test_absurd_config_values_are_one_line(override, fragment):
+    out = bathyslam("dump-config", str(ROOT / "configs/synthetic.yaml"), "--set", override)
+    assert out.returncode == 2 and fragment in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("text, fragment", [
+    (BOMB.encode(), "seed: Input should be a valid integer (got [[[...]"),
+    (b"seed: 1\n\xff\xfe: x\n", "not UTF-8 text (byte 8)"),
+], ids=["yaml alias bomb", "not utf-8"])
+def test_hostile_config_files_are_one_short_line(tmp_path, text, fragment):
+    path = tmp_path / "hostile.yaml"
+    path.write_bytes(text)
+    out = bathyslam("dump-config", str(path))
+    assert out.returncode == 2 and fragment in out.stderr and "Traceback" not in out.stderr
+    assert len(out.stderr) < 400  # the value is cut, not printed whole (it expands to 59,049 items)
