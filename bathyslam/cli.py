@@ -121,6 +121,12 @@ def _summary_table(summary: dict) -> Table:
         parts.append(text + ")")
     add("sensors", ", ".join(parts) if parts else "none")
     add("navigation", "provided poses" if summary["provided_navigation"] else "none provided")
+    origin = summary.get("origin_wgs84")
+    add("coordinates", (f"{summary['crs']}, local origin at E {summary['origin_m'][0]:.0f} "
+                        f"N {summary['origin_m'][1]:.0f}" if summary.get("crs") else
+                        "local frame, no CRS (set dataset.crs for projected input)")
+        + (f"; first ping at lat {origin['lat_deg']:.6f}, lon {origin['lon_deg']:.6f}"
+           if origin else ""))
     add("ground truth", "yes" if summary["ground_truth"] else "no")
     for key in ("dropped", "mbes_stats"):
         if key in summary:

@@ -48,10 +48,15 @@ class StrictModel(BaseModel):
 class DatasetConfig(StrictModel):
     """Where the survey comes from."""
 
-    format: Literal["synthetic", "bathyslam", "auvlib", "seaward", "table"] = Field(
-        "synthetic", description="reader to use; 'synthetic' simulates from `simulation`"
-    )
+    format: Literal["auto", "synthetic", "bathyslam", "auvlib", "seaward", "table", "gsf",
+                    "kongsberg_all", "kmall"] = Field(
+        "auto", description="reader to use; 'auto' guesses it from `path` (no path: "
+        "synthetic); 'synthetic' simulates from `simulation`")
     path: Path | None = Field(None, description="survey file or folder (not for synthetic)")
+    crs: str = Field("auto", pattern=r"^(?i:auto|epsg:\d{4,6}|\d{4,6})$",
+                     description="projected CRS of the survey: 'auto' (UTM zone of the first fix "
+                     "for geographic positions; none for projected ones) or an EPSG code, e.g. "
+                     "EPSG:32631")
     truth: Path | None = Field(
         None, description="optional ground truth: a bathyslam survey with the same ping times")
     frame: Literal["vehicle", "world"] = Field(
@@ -292,7 +297,10 @@ class MappingConfig(StrictModel):
     line_turn_deg: float = Field(20.0, gt=0, description="heading change that ends a survey line")
     line_window_frac: float = Field(0.2, gt=0, description="track either side for that change / d")
     min_line_frac: float = Field(1.0, ge=0, description="shortest survey line kept / d")
+    grid_cell_m: float | None = Field(None, gt=0, description="cell of the GeoTIFF depth grids "
+                                      "(default: cell_frac * d)")
     write_ply: bool = Field(True, description="write map_before.ply and map_after.ply")
+    write_laz: bool = Field(True, description="write soundings_after.laz")
     recording_points: int = Field(1_000_000, ge=1000, description="points per map in recording.rrd")
 
 
@@ -331,6 +339,8 @@ class BathySlamConfig(StrictModel):
 
     @model_validator(mode="after")
     def _check_dataset(self) -> BathySlamConfig:
+        if self.dataset.format == "auto" and self.dataset.path is None:
+            self.dataset.format = "synthetic"
         if self.dataset.format == "synthetic" and self.simulation is None:
             self.simulation = SimulationConfig()
         return self

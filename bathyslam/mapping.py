@@ -165,6 +165,6 @@ def plot_maps(before: np.ndarray, after: np.ndarray, c_before: Consistency,
 
 def write_map_ply(path: Path, survey: Survey, world: np.ndarray, lines: np.ndarray) -> Path:
     """The georeferenced soundings as binary PLY, each with its ping, survey line and time."""
-    ping = np.repeat(np.arange(survey.n_pings, dtype=np.uint32), np.diff(survey.ping_offsets))
-    return write_ply(path, world, ping=ping, line=lines[ping].astype(np.int32),
+    ping = survey.ping_index()
+    return write_ply(path, world, ping=ping.astype(np.uint32), line=lines[ping].astype(np.int32),
                      time=survey.ping_time_s[ping])

@@ -29,6 +29,7 @@ from bathyslam.loop_table import write_loops_csv
 from bathyslam.mapping import consistency, correct_poses, plot_maps, survey_lines, write_map_ply
 from bathyslam.navigation import dead_reckon
 from bathyslam.outputs import write_json, write_text
+from bathyslam.products import write_products
 from bathyslam.pcss.detector import FeatureCache, detect, score_pairs
 from bathyslam.registration import verify_loops
 from bathyslam.submaps import build_keyframes, full_crop
@@ -366,7 +367,9 @@ class Run:
         if cfg.write_ply:
             write_map_ply(self.run_dir / "map_before.ply", self.data, self.world_dr, lines)
             write_map_ply(self.run_dir / "map_after.ply", self.data, self.world_opt, lines)
-        return {"survey_lines": int(lines.max()) + 1, "cell_m": cell,
+        products = write_products(self.run_dir, self.data, self.world_dr, self.world_opt, lines,
+                                  grid_cell_m=cfg.grid_cell_m or cell, laz=cfg.write_laz)
+        return {"survey_lines": int(lines.max()) + 1, "cell_m": cell, "products": products,
                 "before": before.metrics(), "after": after.metrics()}
 
     def _loop_edges(self):

@@ -30,7 +30,14 @@ def survey_summary(survey: Survey) -> dict[str, Any]:
         "ping_rate_hz": _rate(t),
         "ground_truth": survey.true_poses is not None,
         "provided_navigation": survey.provided_poses is not None,
+        "crs": survey.meta.get("crs"),
+        "origin_m": survey.meta.get("origin_m", [0.0, 0.0]),
     }
+    if "origin_wgs84" in survey.meta:
+        out["origin_wgs84"] = survey.meta["origin_wgs84"]
+    for key in ("byte_order", "datagrams"):
+        if key in survey.meta:
+            out[key] = survey.meta[key]
     poses = survey.true_poses if survey.true_poses is not None else survey.provided_poses
     if poses is not None and len(poses):
         out["poses_from"] = "ground truth" if survey.true_poses is not None else "provided navigation"

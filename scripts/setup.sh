@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# Set up .venv on a fresh machine: create it, install bathyslam with its test deps and the
-# optional benchmark baselines, and make sure open3d can load its system libraries (installing
-# them with apt-get when we are root). The main job does not need open3d; its GICP back end
-# and the tests do.
+# Set up .venv on a fresh machine: create it, install bathyslam with its test deps, the
+# optional benchmark baselines and the vendor-format readers, and make sure open3d can load
+# its system libraries (installing them with apt-get when we are root). The main job does not
+# need open3d; its GICP back end and the tests do.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-python3}
@@ -10,7 +10,7 @@ PYTHON=${PYTHON:-python3}
 stamp=.venv/.bathyslam-installed
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   .venv/bin/python -m pip install --quiet --disable-pip-version-check --upgrade pip
-  .venv/bin/python -m pip install --quiet --disable-pip-version-check -e '.[test,baselines]'
+  .venv/bin/python -m pip install --quiet --disable-pip-version-check -e '.[test,baselines,formats]'
   touch "$stamp"
 fi
 if ! .venv/bin/python -c "import open3d" >/dev/null 2>&1; then

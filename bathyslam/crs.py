@@ -1,0 +1,81 @@
+"""Coordinate reference systems: geographic fixes projected to a metric CRS, and the survey's
+local frame (projected minus an origin) that every stage works in.
+
+Float32 consumers (rerun, LAZ scales) lose nothing in the local frame; the CRS and the origin
+travel in the survey's meta (`crs`, `origin_m`, `origin_wgs84`) into report.json and every
+georeferenced product, which adds the origin back.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from bathyslam.errors import BathyslamError
+
+
+def utm_epsg(lat_deg: float, lon_deg: float) -> int:
+    """EPSG code of the WGS84 UTM zone holding a position (326xx north, 327xx south)."""
+    zone = int(np.floor((lon_deg + 180.0) / 6.0)) % 60 + 1
+    return (32600 if lat_deg >= 0 else 32700) + zone
+
+
+def parse_crs(crs: str) -> str:
+    """'EPSG:32631' from 'EPSG:32631', 'epsg:32631' or '32631'; raises one line otherwise."""
+    from pyproj import CRS
+    from pyproj.exceptions import CRSError
+
+    text = crs.strip()
+    try:
+        parsed = CRS.from_user_input(int(text) if text.isdigit() else text)
+    except CRSError:
+        raise BathyslamError(f"dataset.crs: {crs!r} is not a CRS pyproj knows") from None
+    code = parsed.to_epsg()
+    if code is None:
+        raise BathyslamError(f"dataset.crs: {crs!r} has no EPSG code")
+    if parsed.is_geographic:
+        raise BathyslamError(f"dataset.crs: {crs!r} is geographic; give a projected (metric) CRS")
+    return f"EPSG:{code}"
+
+
+@dataclass(frozen=True)
+class Georef:
+    """A projected CRS and the origin of the local frame in it (metres, easting/northing)."""
+
+    crs: str
+    origin_m: tuple[float, float]
+
+    @classmethod
+    def for_fixes(cls, lat_deg: np.ndarray, lon_deg: np.ndarray, crs: str = "auto") -> Georef:
+        """The configured CRS (or the UTM zone of the first fix) with the origin at the first
+        fix, rounded to the metre."""
+        lat0, lon0 = float(lat_deg[0]), float(lon_deg[0])
+        if not (-90 <= lat0 <= 90 and -180 <= lon0 <= 360):
+            raise BathyslamError(f"first position lat {lat0}, lon {lon0} is not on the Earth")
+        code = f"EPSG:{utm_epsg(lat0, lon0)}" if crs == "auto" else parse_crs(crs)
+        e, n = cls(code, (0.0, 0.0)).project(np.array([lat0]), np.array([lon0]))
+        return cls(code, (float(np.round(e[0])), float(np.round(n[0]))))
+
+    def project(self, lat_deg: np.ndarray, lon_deg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Local x (east) and y (north) in metres of geographic WGS84 positions."""
+        e, n = _transformer("EPSG:4326", self.crs).transform(lon_deg, lat_deg)
+        return np.asarray(e) - self.origin_m[0], np.asarray(n) - self.origin_m[1]
+
+    def to_wgs84(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(lat_deg, lon_deg) of local positions."""
+        lon, lat = _transformer(self.crs, "EPSG:4326").transform(
+            np.asarray(x) + self.origin_m[0], np.asarray(y) + self.origin_m[1])
+        return np.asarray(lat), np.asarray(lon)
+
+    def meta(self, first_xy: tuple[float, float]) -> dict:
+        """The survey-meta entries: CRS, origin, and the WGS84 position of `first_xy` (local)."""
+        lat, lon = self.to_wgs84(np.array([first_xy[0]]), np.array([first_xy[1]]))
+        return {"crs": self.crs, "origin_m": list(self.origin_m),
+                "origin_wgs84": {"lat_deg": float(lat[0]), "lon_deg": float(lon[0])}}
+
+
+def _transformer(src: str, dst: str):
+    from pyproj import Transformer
+
+    return Transformer.from_crs(src, dst, always_xy=True)

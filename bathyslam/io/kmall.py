@@ -1,0 +1,87 @@
+"""Kongsberg .kmall: a strict datagram index of our own, MRZ pings decoded by `pykmall`
+(the KMALL module; extra `formats`).
+
+Each MRZ ping carries the reference point's position and heading at the ping time (Kongsberg
+interpolates them from its position and attitude sensors) and soundings levelled in the
+surface coordinate system relative to the reference point (x forward, y starboard, z down);
+the reference point is `z_waterLevelReRefPoint_m` above the water line. Only main
+detections that were not rejected (detectionType 0) are kept. pykmall's own index skips
+damaged bytes silently, so the index here refuses them with the byte offset instead.
+"""
+
+from __future__ import annotations
+
+import struct
+from pathlib import Path
+
+import numpy as np
+
+from bathyslam.errors import SurveyFormatError
+from bathyslam.extras import require
+from bathyslam.io.swath import Swaths, swaths_to_survey
+from bathyslam.survey import Survey
+
+_HEADER = struct.Struct("<I4sBBHII")
+
+
+def index_kmall(path: Path, data: bytes) -> list[tuple[bytes, int, float]]:
+    """(type, byte offset, time) of every datagram; a length that does not close on its own
+    trailing copy is an error naming the offset."""
+    out, offset = [], 0
+    while offset < len(data):
+        if offset + _HEADER.size > len(data):
+            raise SurveyFormatError(f"{path}: byte {offset}: truncated datagram header")
+        size, kind, _, _, _, sec, nsec = _HEADER.unpack_from(data, offset)
+        end = offset + size
+        if size < _HEADER.size + 4 or end > len(data) or not kind.startswith(b"#"):
+            raise SurveyFormatError(f"{path}: byte {offset}: not a KMALL datagram or truncated "
+                                    f"({size} bytes, {len(data) - offset} left)")
+        if struct.unpack_from("<I", data, end - 4)[0] != size:
+            raise SurveyFormatError(f"{path}: byte {offset}: datagram length does not match its "
+                                    "trailing copy (corrupt)")
+        out.append((kind, offset, sec + nsec * 1e-9))
+        offset = end
+    return out
+
+
+def read_kmall(path: str | Path, crs: str = "auto") -> Survey:
+    """Read the MRZ pings of a .kmall file into a Survey with levelled soundings."""
+    path = Path(path)
+    kmall = require("KMALL.kmall", "reading .kmall")
+    try:
+        data = path.read_bytes()
+    except OSError as err:
+        raise SurveyFormatError(f"{path}: cannot read ({err.strerror})") from None
+    if not data:
+        raise SurveyFormatError(f"{path}: empty file")
+    mrz = [(o, t) for kind, o, t in index_kmall(path, data) if kind == b"#MRZ"]
+    reader = kmall.kmall(str(path))
+    reader.OpenFiletoRead()
+    times, lats, lons, heads, ups, beams = [], [], [], [], [], []
+    try:
+        for offset, t in mrz:
+            reader.FID.seek(offset)
+            dg = reader.read_EMdgmMRZ()
+            info, s = dg["pingInfo"], dg["sounding"]
+            keep = np.asarray(s["detectionType"]) == 0
+            beams.append(np.column_stack([np.asarray(s[f"{a}_reRefPoint_m"], np.float64)[keep]
+                                          for a in "xyz"]))
+            times.append(t)
+            lats.append(info["latitude_deg"])
+            lons.append(info["longitude_deg"])
+            heads.append(info["headingVessel_deg"])
+            ups.append(info["z_waterLevelReRefPoint_m"])
+    except (struct.error, KeyError, ValueError, IndexError) as err:
+        raise SurveyFormatError(f"{path}: byte {offset}: MRZ datagram cannot be decoded "
+                                f"({type(err).__name__})") from None
+    finally:
+        reader.closeFile()
+    counts = np.array([len(b) for b in beams], dtype=np.int64)
+    xyz = np.concatenate(beams) if beams else np.zeros((0, 3))
+    t = np.array(times)
+    sw = Swaths(time_s=t, offsets=np.concatenate([[0], np.cumsum(counts)]),
+                along_m=xyz[:, 0], across_m=xyz[:, 1], depth_m=xyz[:, 2],
+                heading_deg=np.array(heads, np.float64), ref_up_m=np.array(ups, np.float64),
+                fix_time_s=t, fix_lat_deg=np.array(lats, np.float64),
+                fix_lon_deg=np.array(lons, np.float64))
+    return swaths_to_survey(sw, path=path, source=f"kmall {path.name}", crs=crs)

@@ -1,0 +1,127 @@
+"""Georeferenced products of a run, in the survey's CRS: depth grids as GeoTIFF (rasterio)
+and the corrected soundings as LAZ (laspy + lazrs).
+
+Both add the survey origin back to the local frame, so GDAL, QGIS, PDAL and CloudCompare place
+them on the Earth; a survey without a CRS (simulated, or projected input with `dataset.crs:
+auto`) gets products in its own frame and no CRS.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from bathyslam.errors import BathyslamError
+from bathyslam.outputs import atomic_path
+
+NODATA = -9999.0
+MAX_CELLS = 200_000_000  # 2.4 GB of float32 bands: a grid this large means an outlier
+
+
+@dataclass(frozen=True)
+class DepthGrid:
+    """Per cell: mean depth (positive down), its standard deviation and the sounding count;
+    row 0 is the northern edge, as GeoTIFF stores it."""
+
+    mean: np.ndarray
+    std: np.ndarray
+    count: np.ndarray
+    west_m: float  # projected easting of the western edge
+    north_m: float  # projected northing of the northern edge
+    cell_m: float
+
+
+def grid_depth(world: np.ndarray, cell_m: float, origin_m: tuple[float, float]) -> DepthGrid:
+    """Grid local-frame soundings on cells aligned to multiples of `cell_m` in the CRS."""
+    e, n = world[:, 0] + origin_m[0], world[:, 1] + origin_m[1]
+    west, south = np.floor(e.min() / cell_m) * cell_m, np.floor(n.min() / cell_m) * cell_m
+    cols = int((e.max() - west) // cell_m) + 1
+    rows = int((n.max() - south) // cell_m) + 1
+    if rows * cols > MAX_CELLS:
+        raise BathyslamError(f"depth grid of {rows:,} x {cols:,} cells at {cell_m:g} m: the "
+                             "soundings span an implausible area (an outlier?); raise "
+                             "mapping.grid_cell_m")
+    i = rows - 1 - ((n - south) // cell_m).astype(np.int64)  # north up
+    j = ((e - west) // cell_m).astype(np.int64)
+    flat = i * cols + j
+    depth = -world[:, 2]
+    count = np.bincount(flat, minlength=rows * cols)
+    total = np.bincount(flat, weights=depth, minlength=rows * cols)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = total / count
+        var = np.bincount(flat, weights=(depth - mean[flat]) ** 2, minlength=rows * cols) / count
+    empty = count == 0
+    mean[empty], var[empty] = NODATA, NODATA
+    std = np.where(empty, NODATA, np.sqrt(np.maximum(var, 0)))
+    shape = (rows, cols)
+    return DepthGrid(mean.reshape(shape).astype(np.float32), std.reshape(shape).astype(np.float32),
+                     count.reshape(shape).astype(np.float32), float(west),
+                     float(south + rows * cell_m), float(cell_m))
+
+
+def write_geotiff(path: Path, grid: DepthGrid, crs: str | None) -> Path:
+    """Three float32 bands (mean depth, std, count; nodata -9999), deflate-compressed, tiled."""
+    import rasterio
+    from rasterio.transform import from_origin
+
+    rows, cols = grid.mean.shape
+    profile = dict(driver="GTiff", height=rows, width=cols, count=3, dtype="float32",
+                   nodata=NODATA, crs=crs, compress="deflate", tiled=cols >= 256 and rows >= 256,
+                   transform=from_origin(grid.west_m, grid.north_m, grid.cell_m, grid.cell_m))
+    with atomic_path(path) as tmp:
+        with rasterio.open(tmp, "w", **profile) as dst:
+            for band, (name, data) in enumerate((("mean depth (m, positive down)", grid.mean),
+                                                 ("depth standard deviation (m)", grid.std),
+                                                 ("soundings per cell", grid.count)), start=1):
+                dst.write(data, band)
+                dst.set_band_description(band, name)
+            dst.update_tags(units="m", depth="positive down", software="bathyslam")
+    return path
+
+
+def write_laz(path: Path, world: np.ndarray, *, origin_m: tuple[float, float], crs: str | None,
+              ping: np.ndarray, line: np.ndarray, time_s: np.ndarray) -> Path:
+    """LAS 1.4 point format 6, LAZ-compressed: millimetre coordinates in the CRS, GPS time
+    (adjusted standard GPS time when the pings carry POSIX stamps), the survey line as point
+    source (0 = in a turn) and the ping index as an extra dimension."""
+    import laspy
+
+    header = laspy.LasHeader(point_format=6, version="1.4")
+    header.add_extra_dim(laspy.ExtraBytesParams(name="ping", type=np.uint32,
+                                                description="ping index"))
+    header.scales = np.array([0.001, 0.001, 0.001])
+    header.offsets = np.array([origin_m[0], origin_m[1], 0.0])
+    if crs is not None:
+        from pyproj import CRS
+
+        header.add_crs(CRS.from_user_input(crs))
+    posix = len(time_s) and time_s.min() > 1e8
+    if posix:  # GPS epoch 1980-01-06, 18 leap seconds since, minus 1e9 (adjusted standard)
+        header.global_encoding.gps_time_type = laspy.header.GpsTimeType.STANDARD
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = world[:, 0] + origin_m[0], world[:, 1] + origin_m[1], world[:, 2]
+    las.gps_time = time_s - 315_964_800.0 + 18.0 - 1e9 if posix else time_s
+    las.point_source_id = np.clip(line + 1, 0, 65535).astype(np.uint16)
+    las.ping = ping.astype(np.uint32)
+    with atomic_path(path) as tmp:
+        las.write(str(tmp))
+    return path
+
+
+def write_products(run_dir: Path, survey, before: np.ndarray, after: np.ndarray,
+                   lines: np.ndarray, *, grid_cell_m: float, laz: bool = True) -> dict:
+    """map_before.tif, map_after.tif and (with `laz`) soundings_after.laz of a run; returns
+    what was written, in which CRS and at what cell size."""
+    crs, origin = survey.meta.get("crs"), tuple(survey.meta.get("origin_m", (0.0, 0.0)))
+    out = {"crs": crs, "origin_m": list(origin), "grid_cell_m": grid_cell_m, "files": []}
+    for name, world in (("map_before.tif", before), ("map_after.tif", after)):
+        write_geotiff(run_dir / name, grid_depth(world, grid_cell_m, origin), crs)
+        out["files"].append(name)
+    if laz:
+        ping = survey.ping_index()
+        write_laz(run_dir / "soundings_after.laz", after, origin_m=origin, crs=crs, ping=ping,
+                  line=lines[ping], time_s=survey.ping_time_s[ping])
+        out["files"].append("soundings_after.laz")
+    return out

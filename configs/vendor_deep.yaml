@@ -1,0 +1,15 @@
+# A survey file (or several) as acquisition and processing software write them: GSF, Kongsberg
+# .all (either byte order) / .kmall. The format is guessed from the suffix, geographic
+# positions go to the UTM zone of the first fix (or set dataset.crs, e.g. EPSG:32631), and the
+# products (GeoTIFF depth grids, LAZ soundings) come out in that CRS. Deep water (hundreds of
+# metres and more): d = 100 m as for the paper's Antarctica survey; for shallow water use
+# vendor_shallow.yaml.
+#   python -m bathyslam run configs/vendor_deep.yaml --set dataset.path=/data/line_0001.kmall
+seed: 0
+dataset:
+  format: auto
+  path: null                # FILL IN: the survey file
+  crs: auto
+submaps:
+  keyframe_spacing_m: 50.0
+  crop_half_size_m: 100.0
