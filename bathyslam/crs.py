@@ -54,8 +54,8 @@ class Georef:
         if not (-90 <= lat0 <= 90 and -180 <= lon0 <= 360):
             raise BathyslamError(f"first position lat {lat0}, lon {lon0} is not on the Earth")
         code = f"EPSG:{utm_epsg(lat0, lon0)}" if crs == "auto" else parse_crs(crs)
-        e, n = cls(code, (0.0, 0.0)).project(np.array([lat0]), np.array([lon0]))
-        return cls(code, (float(np.round(e[0])), float(np.round(n[0]))))
+        e, n = _transformer("EPSG:4326", code).transform(lon0, lat0)
+        return cls(code, (float(np.round(e)), float(np.round(n))))
 
     def project(self, lat_deg: np.ndarray, lon_deg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Local x (east) and y (north) in metres of geographic WGS84 positions."""
@@ -70,9 +70,10 @@ class Georef:
 
     def meta(self, first_xy: tuple[float, float]) -> dict:
         """The survey-meta entries: CRS, origin, and the WGS84 position of `first_xy` (local)."""
-        lat, lon = self.to_wgs84(np.array([first_xy[0]]), np.array([first_xy[1]]))
+        lon, lat = _transformer(self.crs, "EPSG:4326").transform(
+            float(first_xy[0]) + self.origin_m[0], float(first_xy[1]) + self.origin_m[1])
         return {"crs": self.crs, "origin_m": list(self.origin_m),
-                "origin_wgs84": {"lat_deg": float(lat[0]), "lon_deg": float(lon[0])}}
+                "origin_wgs84": {"lat_deg": float(lat), "lon_deg": float(lon)}}
 
 
 def _transformer(src: str, dst: str):

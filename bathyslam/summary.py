@@ -35,7 +35,7 @@ def survey_summary(survey: Survey) -> dict[str, Any]:
     }
     if "origin_wgs84" in survey.meta:
         out["origin_wgs84"] = survey.meta["origin_wgs84"]
-    for key in ("byte_order", "datagrams"):
+    for key in ("byte_order", "datagrams", "depth_datagrams"):
         if key in survey.meta:
             out[key] = survey.meta[key]
     poses = survey.true_poses if survey.true_poses is not None else survey.provided_poses

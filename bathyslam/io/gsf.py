@@ -57,8 +57,10 @@ def read_gsf(path: str | Path, crs: str = "auto") -> Survey:
                 heading_deg=np.array(heads, dtype=np.float64), ref_up_m=np.zeros(len(t)),
                 fix_time_s=t, fix_lat_deg=np.array(lats, dtype=np.float64),
                 fix_lon_deg=np.array(lons, dtype=np.float64))
-    return swaths_to_survey(sw, path=path, source=f"gsf {path.name}", crs=crs,
-                            dropped={"flagged_beams": flagged})
+    survey = swaths_to_survey(sw, path=path, source=f"gsf {path.name}", crs=crs,
+                              dropped={"flagged_beams": flagged})
+    survey.meta["depth_datagrams"] = len(times)
+    return survey
 
 
 def _beam(beams: dict, key: str, n: int) -> np.ndarray:

@@ -58,12 +58,14 @@ def read_kmall(path: str | Path, crs: str = "auto") -> Survey:
     reader = kmall.kmall(str(path))
     reader.OpenFiletoRead()
     times, lats, lons, heads, ups, beams = [], [], [], [], [], []
+    rejected = 0
     try:
         for offset, t in mrz:
             reader.FID.seek(offset)
             dg = reader.read_EMdgmMRZ()
             info, s = dg["pingInfo"], dg["sounding"]
             keep = np.asarray(s["detectionType"]) == 0
+            rejected += int((~keep).sum())
             beams.append(np.column_stack([np.asarray(s[f"{a}_reRefPoint_m"], np.float64)[keep]
                                           for a in "xyz"]))
             times.append(t)
@@ -84,4 +86,7 @@ def read_kmall(path: str | Path, crs: str = "auto") -> Survey:
                 heading_deg=np.array(heads, np.float64), ref_up_m=np.array(ups, np.float64),
                 fix_time_s=t, fix_lat_deg=np.array(lats, np.float64),
                 fix_lon_deg=np.array(lons, np.float64))
-    return swaths_to_survey(sw, path=path, source=f"kmall {path.name}", crs=crs)
+    survey = swaths_to_survey(sw, path=path, source=f"kmall {path.name}", crs=crs,
+                              dropped={"rejected_or_extra_detections": rejected})
+    survey.meta["depth_datagrams"] = len(mrz)
+    return survey

@@ -5,7 +5,8 @@ little- or big-endian by the system's era (detected from the first datagram). De
 from XYZ 88 (`X`, float32 metres) or the older depth datagram (`D`, scaled integers); both
 are levelled and heading-aligned (x forward, y starboard, z down from the transmit
 transducer), so pings get level poses (see `io/swath.py`). Positions come from `P`
-datagrams. Measured against themachinethatgoesping, which reads the little-endian file but
+datagrams (of the active system, bit 7 of the descriptor, when the file has several).
+Measured against themachinethatgoesping, which reads the little-endian file but
 refuses the big-endian one (docs/formats.md).
 """
 
@@ -59,13 +60,16 @@ def read_kongsberg_all(path: str | Path, crs: str = "auto") -> Survey:
             pings.append(_depth(path, offset, e, body, t, int(h["model"])))
         elif kind == "P":
             lat, lon = body[:8].view(e + "i4")
-            fixes.append((t, lat / 2e7, lon / 1e7))
+            fixes.append((t, lat / 2e7, lon / 1e7, int(body[16]) if body.size > 16 else 0))
         offset = end
     if not pings:
         raise SurveyFormatError(f"{path}: no depth datagrams (XYZ 88 'X' or depth 'D')")
     counts = np.array([len(p[1]) for p in pings])
     beams = np.concatenate([p[1] for p in pings]) if pings else np.zeros((0, 3))
-    fix = np.array(fixes).reshape(-1, 3)
+    fix = np.array(fixes).reshape(-1, 4)
+    active = (fix[:, 3].astype(np.int64) & 0x80) != 0  # bit 7: the system used in real time
+    if active.any():
+        fix = fix[active]
     sw = Swaths(time_s=np.array([p[0] for p in pings]),
                 offsets=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
                 along_m=beams[:, 0], across_m=beams[:, 1], depth_m=beams[:, 2],
@@ -73,14 +77,12 @@ def read_kongsberg_all(path: str | Path, crs: str = "auto") -> Survey:
                 ref_up_m=np.array([-p[3] for p in pings]),
                 fix_time_s=fix[:, 0], fix_lat_deg=fix[:, 1], fix_lon_deg=fix[:, 2])
     order = {"<": "little-endian", ">": "big-endian"}[e]
-    survey = swaths_to_survey(sw, path=path, source=f"kongsberg_all {path.name}", crs=crs)
-    survey.meta.update(byte_order=order, datagrams="XYZ 88" if kind_of(pings) else "depth (D)")
+    invalid = sum(p[4] for p in pings)
+    survey = swaths_to_survey(sw, path=path, source=f"kongsberg_all {path.name}", crs=crs,
+                              dropped={"invalid_beams": int(invalid)})
+    survey.meta.update(byte_order=order, depth_datagrams=len(pings),
+                       datagrams="XYZ 88" if pings[0][5] else "depth (D)")
     return survey
-
-
-def kind_of(pings: list) -> bool:
-    """True when the pings came from XYZ 88 datagrams."""
-    return bool(pings[0][4])
 
 
 def _byte_order(path: Path, raw: np.ndarray) -> str:
@@ -115,7 +117,7 @@ def _xyz88(path: Path, offset: int, e: str, body: np.ndarray, t: float):
     beams = _beams(path, offset, body, 20, n, 20).view(np.dtype([(k, e + v) for k, v in _XYZ_BEAM]))
     ok = (beams["detection"] & 0x80) == 0
     xyz = np.column_stack([beams["x"], beams["y"], beams["z"]]).astype(np.float64)[ok]
-    return t, xyz, float(heading), tx_depth, True
+    return t, xyz, float(heading), tx_depth, int((~ok).sum()), True
 
 
 def _depth(path: Path, offset: int, e: str, body: np.ndarray, t: float, model: int):
@@ -131,4 +133,5 @@ def _depth(path: Path, offset: int, e: str, body: np.ndarray, t: float, model: i
     beams = _beams(path, offset, body, 12, n, 16).view(dtype)
     multiplier = int(body[12 + n * 16:13 + n * 16].view("i1")[0]) if body.size > 12 + n * 16 else 0
     xyz = np.column_stack([beams["x"] * xy_res, beams["y"] * xy_res, beams["z"] * z_res])
-    return t, xyz.astype(np.float64), float(heading), tx_depth_cm / 100.0 + 655.36 * multiplier, False
+    depth = tx_depth_cm / 100.0 + 655.36 * multiplier
+    return t, xyz.astype(np.float64), float(heading), depth, 0, False

@@ -80,7 +80,7 @@ def swaths_to_survey(sw: Swaths, *, path, source: str, crs: str = "auto",
     dropped["non_finite_soundings"] = int((~finite).sum())
     ping_of = np.repeat(np.arange(len(t)), counts)[finite]
     counts = np.bincount(ping_of, minlength=len(t))
-    x, y = np.interp(t, ft, fx), np.interp(t, ft, fy)
+    x, y = _interp(t, ft, fx), _interp(t, ft, fy)
     yaw = np.radians(90.0 - sw.heading_deg[order])
     c, s = np.cos(yaw), np.sin(yaw)
     R = np.zeros((len(t), 3, 3))
@@ -91,3 +91,14 @@ def swaths_to_survey(sw: Swaths, *, path, source: str, crs: str = "auto",
     return Survey(ping_time_s=t, soundings=xyz[finite],
                   ping_offsets=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
                   provided_poses=poses, meta=meta)
+
+
+def _interp(t: np.ndarray, ft: np.ndarray, fv: np.ndarray) -> np.ndarray:
+    """Linear in time between fixes, and extrapolated with the first / last fixes' velocity
+    for pings just outside them (within FIX_SLACK_S)."""
+    out = np.interp(t, ft, fv)
+    if len(ft) > 1:
+        for end, (a, b) in ((t < ft[0], (0, 1)), (t > ft[-1], (-2, -1))):
+            rate = (fv[b] - fv[a]) / max(ft[b] - ft[a], 1e-9)
+            out[end] = fv[b if b == -1 else a] + rate * (t[end] - ft[b if b == -1 else a])
+    return out

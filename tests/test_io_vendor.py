@@ -1,0 +1,143 @@
+"""Vendor survey files: the real cut-outs in ../shared/data/real (skipped when absent), the
+frame convention of levelled swaths, and one-line errors on damaged files."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from bathyslam.errors import SurveyFormatError
+from bathyslam.io import detect_format, open_path
+from bathyslam.io.swath import Swaths, swaths_to_survey
+
+ROOT = Path(__file__).resolve().parents[1]
+REAL = ROOT.parent / "shared" / "data" / "real"
+needs_real = pytest.mark.skipif(not REAL.is_dir(), reason="../shared/data/real is absent")
+
+# what independent readers found in each file (its README), and what bathyslam keeps
+FILES = {
+    "GSF3_08_test_file.gsf": dict(fmt="gsf", datagrams=8, soundings=2369, dropped=1087,
+                                  lat=8.7115, lon=167.4759, epsg=32658, span=64.4,
+                                  depth=(3850, 4310), start="2016-03-23T18:55:53"),
+    "0077_20221109_123655_Belgica.all": dict(fmt="kongsberg_all", datagrams=9, soundings=9 * 256,
+                                             dropped=0, lat=51.3685, lon=3.1392, epsg=32631,
+                                             span=4.1, depth=(10, 20), start="2022-11-09T12:36:56",
+                                             order="little-endian"),
+    "OS01_sample.kmall": dict(fmt="kmall", datagrams=6, soundings=2294, dropped=666,
+                              lat=51.2396, lon=2.9222, epsg=32631, span=1.2, depth=(3, 7),
+                              start="2025-11-27"),  # README gives no time: the day
+    "mbf_em300raw.mb56": dict(fmt="kongsberg_all", datagrams=67, soundings=7537, dropped=0,
+                              lat=27.7594, lon=-82.6328, epsg=32617, span=4.4, depth=(3, 6),
+                              start="1999-02-17T15:26:42", order="big-endian"),
+}
+
+
+def _depths(survey) -> np.ndarray:
+    return -survey.world_soundings(survey.provided_poses)[:, 2]
+
+
+@needs_real
+@pytest.mark.parametrize("name", sorted(FILES))
+def test_real_files_read_as_independent_readers_found(name):
+    want = FILES[name]
+    path = REAL / name
+    assert detect_format(path) == want["fmt"]
+    s = open_path(path)
+    assert s.meta["depth_datagrams"] == want["datagrams"]
+    assert s.n_soundings == want["soundings"]
+    assert sum(v for k, v in s.meta["dropped"].items()) == want["dropped"]
+    origin = s.meta["origin_wgs84"]
+    assert abs(origin["lat_deg"] - want["lat"]) < 1e-4 and abs(origin["lon_deg"] - want["lon"]) < 1e-4
+    assert s.meta["crs"] == f"EPSG:{want['epsg']}"
+    assert s.ping_time_s[-1] - s.ping_time_s[0] == pytest.approx(want["span"], abs=0.1)
+    start = np.datetime64(want["start"], "ms").astype(np.int64) / 1e3
+    assert s.ping_time_s[0] == pytest.approx(start, abs=2.5 if "T" in want["start"] else 86400)
+    depth = _depths(s)
+    assert want["depth"][0] <= depth.min() and depth.max() <= want["depth"][1]
+    if "order" in want:
+        assert s.meta["byte_order"] == want["order"]
+    assert np.abs(s.provided_poses[:, :2, 3]).max() < 1e4  # the local frame, not raw UTM
+
+
+def test_levelled_soundings_stay_flat_whatever_the_heading():
+    """A flat bed 20 m down, seen on pings heading every way: one depth in the world frame,
+    and across-track starboard lands to the right of the track."""
+    n, beams = 12, 33
+    across = np.tile(np.linspace(-30, 30, beams), n)
+    heading = np.linspace(0, 330, n)
+    sw = Swaths(time_s=np.arange(n, dtype=float), offsets=np.arange(n + 1) * beams,
+                along_m=np.zeros(n * beams), across_m=across, depth_m=np.full(n * beams, 20.5),
+                heading_deg=heading, ref_up_m=np.full(n, 0.5), fix_time_s=np.arange(n, dtype=float),
+                fix_lat_deg=np.full(n, 51.0), fix_lon_deg=np.full(n, 3.0))
+    s = swaths_to_survey(sw, path="flat", source="test")
+    world = s.world_soundings(s.provided_poses)
+    assert np.allclose(world[:, 2], -20.0)
+    east_of_track = world[beams - 1, 0] - s.provided_poses[0, 0, 3]  # heading north: starboard = east
+    assert east_of_track == pytest.approx(30.0)
+
+
+@needs_real
+@pytest.mark.parametrize("name, config", [("OS01_sample.kmall", "vendor_shallow.yaml"),
+                                          ("mbf_em300raw.mb56", "vendor_shallow.yaml"),
+                                          ("GSF3_08_test_file.gsf", "vendor_deep.yaml")])
+def test_run_on_a_real_file_writes_georeferenced_products(tmp_path, name, config):
+    import laspy
+    import rasterio
+    from pyproj import Transformer
+
+    out = subprocess.run([sys.executable, "-m", "bathyslam", "run", str(ROOT / "configs" / config),
+                          "-o", str(tmp_path / "run"), "--no-viz",
+                          "--set", f"dataset.path={REAL / name}"],
+                         capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    want = FILES[name]
+    east, north = Transformer.from_crs("EPSG:4326", f"EPSG:{want['epsg']}", always_xy=True) \
+        .transform(want["lon"], want["lat"])
+    report = json.loads((tmp_path / "run" / "report.json").read_text())
+    assert report["survey"]["crs"] == f"EPSG:{want['epsg']}"
+    for tif in ("map_before.tif", "map_after.tif"):
+        with rasterio.open(tmp_path / "run" / tif) as src:
+            assert src.crs.to_epsg() == want["epsg"] and src.count == 3 and src.nodata == -9999
+            b = src.bounds
+            assert b.left - 50 <= east <= b.right + 50 and b.bottom - 50 <= north <= b.top + 50
+            depth = src.read(1, masked=True)
+            assert want["depth"][0] - 1 <= depth.min() and depth.max() <= want["depth"][1] + 1
+    las = laspy.read(tmp_path / "run" / "soundings_after.laz")
+    assert las.header.parse_crs().to_epsg() == want["epsg"]
+    assert las.header.point_count == want["soundings"]
+    assert abs(np.median(las.x) - east) < 3000 and abs(np.median(las.y) - north) < 3000
+    pings = report["survey"]["pings"]
+    seen = np.unique(las.ping)
+    assert seen.max() < pings and len(seen) == pings - report["survey"]["empty_pings"]
+
+
+def _damaged(data: bytes, cut: int, flips: list[tuple[int, int]]) -> bytes:
+    out = bytearray(data[: max(cut, 0)] if cut < len(data) else data)
+    for where, value in flips:
+        if out:
+            out[where % len(out)] = value
+    return bytes(out)
+
+
+@needs_real
+@pytest.mark.parametrize("name", ["0077_20221109_123655_Belgica.all", "mbf_em300raw.mb56",
+                                  "OS01_sample.kmall", "GSF3_08_test_file.gsf"])
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_damaged_vendor_files_are_one_line_errors(tmp_path, name, data):
+    raw = (REAL / name).read_bytes()
+    cut = data.draw(st.integers(0, len(raw)))
+    flips = data.draw(st.lists(st.tuples(st.integers(0, len(raw)), st.integers(0, 255)), max_size=4))
+    path = tmp_path / name
+    path.write_bytes(_damaged(raw, cut, flips))
+    try:
+        open_path(path)
+    except SurveyFormatError as err:
+        assert "\n" not in str(err) and str(path) in str(err)
