@@ -49,7 +49,7 @@ class DatasetConfig(StrictModel):
     """Where the survey comes from."""
 
     format: Literal["auto", "synthetic", "bathyslam", "auvlib", "seaward", "table", "gsf",
-                    "kongsberg_all", "kmall"] = Field(
+                    "kongsberg_all", "kmall", "xtf"] = Field(
         "auto", description="reader to use; 'auto' guesses it from `path` (no path: "
         "synthetic); 'synthetic' simulates from `simulation`")
     path: Path | None = Field(None, description="survey file or folder (not for synthetic)")

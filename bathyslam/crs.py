@@ -79,4 +79,21 @@ class Georef:
 def _transformer(src: str, dst: str):
     from pyproj import Transformer
 
-    return Transformer.from_crs(src, dst, always_xy=True)
+    return _Arrays(Transformer.from_crs(src, dst, always_xy=True))
+
+
+class _Arrays:
+    """A pyproj transformer that takes arrays of any size: pyproj sends one-element arrays
+    down its scalar path, which numpy >= 1.25 warns about."""
+
+    def __init__(self, transformer) -> None:
+        self._t = transformer
+
+    def transform(self, x, y):
+        if np.ndim(x) == 0:
+            return self._t.transform(float(x), float(y))
+        x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+        if x.size == 1:
+            a, b = self._t.transform(float(x.reshape(-1)[0]), float(y.reshape(-1)[0]))
+            return np.full(x.shape, a), np.full(y.shape, b)
+        return self._t.transform(x, y)

@@ -66,6 +66,47 @@ def test_real_files_read_as_independent_readers_found(name):
     assert np.abs(s.provided_poses[:, :2, 3]).max() < 1e4  # the local frame, not raw UTM
 
 
+@needs_real
+def test_real_xtf_r2sonic_pings_are_flat_once_rolled():
+    """923 R2Sonic pings x 256 beams over 48 s, ~10.5 m deep, ~32 m of track (its README);
+    the sonar's roll goes into the pose: each ping's seabed is then level across the track
+    (with the roll sign reversed the across-track slopes spread 20 times wider)."""
+    from bathyslam.geometry import track_length
+
+    path = REAL / "0009_150708_R2Testing_0001.xtf"
+    assert detect_format(path) == "xtf"
+    s = open_path(path)
+    assert s.n_pings == 923 and s.n_soundings == 923 * 256
+    assert s.ping_time_s[-1] - s.ping_time_s[0] == pytest.approx(48, abs=0.5)
+    assert track_length(s.provided_poses[:, :3, 3]) == pytest.approx(32, abs=3)
+    depth = _depths(s)
+    assert np.median(depth) == pytest.approx(10.5, abs=0.3)
+    ping = s.ping_index()
+    slopes = []
+    for k in range(0, s.n_pings, 7):
+        m = ping == k
+        slopes.append(np.polyfit(s.soundings[m, 1], depth[m], 1)[0])
+    assert np.std(slopes) < 0.005  # 0.0026 measured; 0.06 with roll reversed, 0.03 without
+    assert s.meta["crs"] == "EPSG:32610" and not s.meta["levelled_soundings"]
+
+
+def test_a_rolled_sonar_sees_a_flat_bed_flat():
+    """Raw beams (angles across the array) of a sonar rolled port-up by 10 deg over a flat bed
+    20 m down: with the roll in the pose, every sounding lands at -20 m."""
+    roll = np.radians(10.0)
+    angles = np.radians(np.linspace(-60, 60, 41))  # across the array, starboard positive
+    level = angles - roll  # port up: the keel, and the array's normal, swing to port
+    rng = 20.0 / np.cos(level)
+    n = len(angles)
+    sw = Swaths(time_s=np.array([0.0]), offsets=np.array([0, n]), along_m=np.zeros(n),
+                across_m=rng * np.sin(angles), depth_m=rng * np.cos(angles),
+                heading_deg=np.array([37.0]), ref_up_m=np.zeros(1), fix_time_s=np.array([0.0]),
+                fix_lat_deg=np.array([51.0]), fix_lon_deg=np.array([3.0]),
+                roll_deg=np.array([10.0]), pitch_deg=np.array([0.0]))
+    s = swaths_to_survey(sw, path="rolled", source="test")
+    assert np.allclose(s.world_soundings(s.provided_poses)[:, 2], -20.0)
+
+
 def test_levelled_soundings_stay_flat_whatever_the_heading():
     """A flat bed 20 m down, seen on pings heading every way: one depth in the world frame,
     and across-track starboard lands to the right of the track."""
@@ -86,6 +127,7 @@ def test_levelled_soundings_stay_flat_whatever_the_heading():
 @needs_real
 @pytest.mark.parametrize("name, config", [("OS01_sample.kmall", "vendor_shallow.yaml"),
                                           ("mbf_em300raw.mb56", "vendor_shallow.yaml"),
+                                          ("0077_20221109_123655_Belgica.all", "vendor_shallow.yaml"),
                                           ("GSF3_08_test_file.gsf", "vendor_deep.yaml")])
 def test_run_on_a_real_file_writes_georeferenced_products(tmp_path, name, config):
     import laspy
@@ -128,7 +170,8 @@ def _damaged(data: bytes, cut: int, flips: list[tuple[int, int]]) -> bytes:
 
 @needs_real
 @pytest.mark.parametrize("name", ["0077_20221109_123655_Belgica.all", "mbf_em300raw.mb56",
-                                  "OS01_sample.kmall", "GSF3_08_test_file.gsf"])
+                                  "OS01_sample.kmall", "GSF3_08_test_file.gsf",
+                                  "0009_150708_R2Testing_0001.xtf"])
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.data())
 def test_damaged_vendor_files_are_one_line_errors(tmp_path, name, data):

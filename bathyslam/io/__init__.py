@@ -19,11 +19,12 @@ from bathyslam.survey import Survey
 READERS: dict[str, str] = {  # format -> "module:function" under bathyslam.io, imported lazily
     "bathyslam": "native:read_survey", "auvlib": "auvlib:read_auvlib",
     "seaward": "seaward:read_seaward", "table": "table:read_table", "gsf": "gsf:read_gsf",
-    "kongsberg_all": "kongsberg_all:read_kongsberg_all", "kmall": "kmall:read_kmall"}
-GEOGRAPHIC = {"gsf", "kongsberg_all", "kmall"}  # readers that project fixes into a CRS
+    "kongsberg_all": "kongsberg_all:read_kongsberg_all", "kmall": "kmall:read_kmall",
+    "xtf": "xtf:read_xtf"}
+GEOGRAPHIC = {"gsf", "kongsberg_all", "kmall", "xtf"}  # readers that project fixes into a CRS
 SUFFIXES = {".npz": "bathyslam", ".cereal": "auvlib", ".csv": "table", ".parquet": "table",
             ".gsf": "gsf", ".all": "kongsberg_all", ".mb56": "kongsberg_all",
-            ".mb57": "kongsberg_all", ".mb58": "kongsberg_all", ".kmall": "kmall"}
+            ".mb57": "kongsberg_all", ".mb58": "kongsberg_all", ".kmall": "kmall", ".xtf": "xtf"}
 LOCAL_LIMIT_M = 1e4  # provided positions beyond this are projected coordinates: move the origin
 
 

@@ -1,11 +1,13 @@
-"""From the levelled swaths of vendor files (GSF, Kongsberg .all / .kmall) to a `Survey`.
+"""From the swaths of vendor files (GSF, Kongsberg .all / .kmall, XTF) to a `Survey`.
 
-Those formats give each sounding attitude-compensated: along-track (forward), across-track
-(starboard) and depth (down) in a level frame aligned with the heading, relative to a
-reference point whose position comes in geographic fixes. So a ping's pose is level (roll =
-pitch = 0) with the ENU yaw of its heading, at its reference point's projected position
-interpolated by time; its soundings go into the vehicle frame as (along, -across, -depth).
-A flat seabed stays flat however the vessel rolled.
+GSF and Kongsberg give each sounding attitude-compensated: along-track (forward),
+across-track (starboard) and depth (down) in a level frame aligned with the heading, relative
+to a reference point whose position comes in geographic fixes. So a ping's pose is level
+(roll = pitch = 0) with the ENU yaw of its heading, at its reference point's projected
+position interpolated by time; its soundings go into the vehicle frame as (along, -across,
+-depth). A flat seabed stays flat however the vessel rolled. Raw sonar data (XTF's R2Sonic
+packets) give the soundings in the sonar's own frame instead, with the ping's roll and pitch
+(roll positive port up, pitch positive bow up, as the files state them) put into its pose.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import numpy as np
 
 from bathyslam.crs import Georef
 from bathyslam.errors import SurveyFormatError
-from bathyslam.geometry import make_poses
+from bathyslam.geometry import euler_to_matrix, make_poses
 from bathyslam.survey import Survey
 
 log = logging.getLogger(__name__)
@@ -38,6 +40,8 @@ class Swaths:
     fix_time_s: np.ndarray  # position records (time order not required)
     fix_lat_deg: np.ndarray
     fix_lon_deg: np.ndarray
+    roll_deg: np.ndarray | None = None  # per ping; None: the soundings are levelled
+    pitch_deg: np.ndarray | None = None
 
 
 def swaths_to_survey(sw: Swaths, *, path, source: str, crs: str = "auto",
@@ -81,12 +85,12 @@ def swaths_to_survey(sw: Swaths, *, path, source: str, crs: str = "auto",
     ping_of = np.repeat(np.arange(len(t)), counts)[finite]
     counts = np.bincount(ping_of, minlength=len(t))
     x, y = _interp(t, ft, fx), _interp(t, ft, fy)
-    yaw = np.radians(90.0 - sw.heading_deg[order])
-    c, s = np.cos(yaw), np.sin(yaw)
-    R = np.zeros((len(t), 3, 3))
-    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
+    zero = np.zeros(len(t))
+    roll = zero if sw.roll_deg is None else np.radians(sw.roll_deg[order])
+    pitch = zero if sw.pitch_deg is None else -np.radians(sw.pitch_deg[order])  # y is port
+    R = euler_to_matrix(roll, pitch, np.radians(90.0 - sw.heading_deg[order]))
     poses = make_poses(R, np.column_stack([x, y, sw.ref_up_m[order]]))
-    meta = {"source": source, "dropped": dropped, "levelled_soundings": True,
+    meta = {"source": source, "dropped": dropped, "levelled_soundings": sw.roll_deg is None,
             **georef.meta((float(x[0]), float(y[0])))}
     return Survey(ping_time_s=t, soundings=xyz[finite],
                   ping_offsets=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
