@@ -56,6 +56,7 @@ def _load(config: Path, overrides: Optional[List[str]]):
 class SimFormat(str, Enum):
     bathyslam = "bathyslam"
     auvlib = "auvlib"
+    gsf = "gsf"
 
 
 @app.command()
@@ -65,8 +66,9 @@ def simulate(config: Path = typer.Argument(..., metavar="CONFIG",
              output: Path = typer.Option(..., "-o", "--output",
                                          help="folder to write into, e.g. runs/sim"),
              fmt: SimFormat = typer.Option(SimFormat.bathyslam, "--format",
-                                           help="bathyslam (own format) or auvlib (.cereal "
-                                                "with DR navigation, truth beside it)"),
+                                           help="bathyslam (own format), auvlib (.cereal "
+                                                "with DR navigation) or gsf (two GSF line "
+                                                "files placed off Belgium); truth beside them"),
              overrides: Optional[List[str]] = SetOption) -> None:
     """Simulate a survey with ground truth and write it.
 
@@ -85,6 +87,13 @@ def simulate(config: Path = typer.Argument(..., metavar="CONFIG",
         with console.status("dead reckoning and writing .cereal ..."):
             path, truth = export_auvlib(survey, cfg.navigation, output, cfg.name)
         console.print(f"ground truth in {truth}")
+    elif fmt is SimFormat.gsf:
+        from bathyslam.sim.export import export_gsf
+
+        with console.status("dead reckoning and writing GSF line files ..."):
+            files, truth = export_gsf(survey, cfg.navigation, output, cfg.name)
+        path = Path(output)
+        console.print(f"{len(files)} GSF line files; ground truth in {truth}")
     else:
         path = write_survey(survey, output)
     console.print(f"wrote {path} ({survey.n_pings} pings, {survey.n_soundings} soundings)")

@@ -52,7 +52,9 @@ class DatasetConfig(StrictModel):
                     "kongsberg_all", "kmall", "xtf"] = Field(
         "auto", description="reader to use; 'auto' guesses it from `path` (no path: "
         "synthetic); 'synthetic' simulates from `simulation`")
-    path: Path | None = Field(None, description="survey file or folder (not for synthetic)")
+    path: Path | list[Path] | None = Field(
+        None, description="survey file or folder, a glob ('lines/*.kmall') or a list of line "
+        "files merged in time order (not for synthetic)")
     crs: str = Field("auto", pattern=r"^(?i:auto|epsg:\d{4,6}|\d{4,6})$",
                      description="projected CRS of the survey: 'auto' (UTM zone of the first fix "
                      "for geographic positions; none for projected ones) or an EPSG code, e.g. "

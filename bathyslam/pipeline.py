@@ -359,7 +359,8 @@ class Run:
     def _map_outputs(self) -> dict:
         cfg = self.config.mapping
         cell = cfg.cell_frac * self.d
-        lines = survey_lines(self.dr.poses, self.dr.distance_m, cfg, self.d)
+        lines = survey_lines(self.dr.poses, self.dr.distance_m, cfg, self.d) \
+            if self.data.ping_file is None else self.data.ping_file  # line files: one line each
         before = consistency(self.world_dr, lines, self.data.ping_offsets, cell)
         after = consistency(self.world_opt, lines, self.data.ping_offsets, cell)
         plot_maps(self.world_dr, self.world_opt, before, after, self.run_dir / "map_before_after.png",

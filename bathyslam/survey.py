@@ -54,6 +54,7 @@ class Survey:
     depth: DepthData | None = None
     provided_poses: np.ndarray | None = None  # (P, 4, 4) navigation carried by the file
     true_poses: np.ndarray | None = None  # (P, 4, 4) ground truth, when known
+    ping_file: np.ndarray | None = None  # (P,) int, index into meta["files"] (many line files)
     meta: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -70,6 +71,21 @@ class Survey:
     def ping_soundings(self, k: int) -> np.ndarray:
         """Vehicle-frame soundings of ping k, a view (M, 3)."""
         return self.soundings[self.ping_offsets[k] : self.ping_offsets[k + 1]]
+
+    def ping_subset(self, pings: np.ndarray) -> Survey:
+        """The pings at the indices `pings` (increasing) with their soundings and poses; the
+        sensor streams (IMU, DVL, depth) are left out."""
+        counts = self.beams_per_ping()[pings]
+        before = np.r_[0, np.cumsum(counts)[:-1]]
+        index = np.arange(counts.sum()) + np.repeat(self.ping_offsets[pings] - before, counts)
+
+        def pick(a):
+            return None if a is None else a[pings]
+
+        return Survey(ping_time_s=self.ping_time_s[pings], soundings=self.soundings[index],
+                      ping_offsets=np.r_[0, np.cumsum(counts)].astype(np.int64),
+                      provided_poses=pick(self.provided_poses), true_poses=pick(self.true_poses),
+                      ping_file=pick(self.ping_file), meta=dict(self.meta))
 
     def beams_per_ping(self) -> np.ndarray:
         """Number of soundings in each ping, (P,)."""
@@ -126,3 +142,5 @@ def validate(s: Survey) -> None:
             _fail(name, f"{label} must be ({p}, 4, 4), got {poses.shape}")
         if not np.all(np.isfinite(poses)):
             _fail(name, f"{label} contain NaN or inf")
+    if s.ping_file is not None and s.ping_file.shape != (p,):
+        _fail(name, f"ping_file must be ({p},), got {s.ping_file.shape}")

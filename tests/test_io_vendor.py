@@ -184,3 +184,62 @@ def test_damaged_vendor_files_are_one_line_errors(tmp_path, name, data):
         open_path(path)
     except SurveyFormatError as err:
         assert "\n" not in str(err) and str(path) in str(err)
+
+
+def test_a_simulated_survey_round_trips_through_gsf_line_files(tmp_path):
+    """`simulate --format gsf` writes two line files; `run` on their folder merges them in time
+    order, reads the soundings back where the navigation put them, and writes products in the
+    files' CRS with each line as a LAZ point source."""
+    import laspy
+
+    from test_cli import tiny_yaml
+
+    cfg = tiny_yaml(tmp_path)
+    sim = tmp_path / "sim"
+    out = subprocess.run([sys.executable, "-m", "bathyslam", "simulate", str(cfg), "-o", str(sim),
+                          "--format", "gsf"], capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    assert sorted(p.name for p in sim.glob("*.gsf")) == ["tiny_line1.gsf", "tiny_line2.gsf"]
+    s = open_path(sim)
+    assert s.meta["crs"] == "EPSG:32631" and s.meta["source"].startswith("2 files")
+    assert np.all(np.diff(s.ping_time_s) > 0) and set(np.unique(s.ping_file)) == {0, 1}
+    from bathyslam.io.native import read_survey
+
+    truth = read_survey(sim / "truth")
+    assert s.n_pings == truth.n_pings and s.n_soundings == truth.n_soundings
+    run = tmp_path / "run"
+    out = subprocess.run([sys.executable, "-m", "bathyslam", "run", str(cfg), "-o", str(run),
+                          "--no-viz", "--set", "dataset.format=auto", "--set", f"dataset.path={sim}",
+                          "--set", f"dataset.truth={sim / 'truth'}"],
+                         capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    report = json.loads((run / "report.json").read_text())
+    assert report["survey"]["crs"] == "EPSG:32631"
+    assert report["stages"]["mapping"]["dr"]["ate_rmse_m"] < 2.0  # the truth lines up
+    las = laspy.read(run / "soundings_after.laz")
+    assert set(np.unique(las.point_source_id)) == {1, 2}
+    assert las.header.parse_crs().to_epsg() == 32631
+
+
+def test_gsf_keeps_the_soundings_where_the_navigation_put_them(tmp_path, tiny_clean):
+    from bathyslam.crs import Georef
+    from bathyslam.io.gsf import read_gsf, write_gsf
+
+    s = tiny_clean["shallow"].survey.ping_subset(np.arange(60))
+    s = _posix_times(s)
+    georef = Georef.for_fixes(np.array([51.37]), np.array([3.14]))
+    path = write_gsf(tmp_path / "a.gsf", s, s.true_poses, georef)
+    back = read_gsf(path, crs=georef.crs)
+    shift = np.array(back.meta["origin_m"]) - np.array(georef.origin_m)
+    a = s.world_soundings(s.true_poses)
+    b = back.world_soundings(back.provided_poses)
+    b[:, :2] += shift
+    assert back.n_soundings == s.n_soundings
+    assert np.abs(a - b).max() < 0.02  # GSF keeps 1 cm across/along, 1 mm depth, 1e-7 deg
+
+
+def _posix_times(s):
+    """The survey with POSIX-like ping times (GSF stores seconds since 1970)."""
+    from dataclasses import replace
+
+    return replace(s, ping_time_s=s.ping_time_s + 1.6e9)

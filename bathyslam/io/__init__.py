@@ -6,9 +6,11 @@ the format from the path alone (used by `info`). Reader modules are imported laz
 
 from __future__ import annotations
 
+import glob
 import importlib
 from dataclasses import replace
 from pathlib import Path
+
 import numpy as np
 
 from bathyslam.config import BathySlamConfig
@@ -93,7 +95,10 @@ def attach_truth(survey: Survey, truth_path: Path) -> Survey:
         raise BathyslamError(f"{truth_path}: has no true poses")
     true_poses = truth.true_poses.copy()
     true_poses[:, :2, 3] -= survey.meta.get("origin_m", (0.0, 0.0))  # into the survey's frame
-    k = np.clip(np.searchsorted(truth.ping_time_s, survey.ping_time_s), 0, truth.n_pings - 1)
+    after = np.clip(np.searchsorted(truth.ping_time_s, survey.ping_time_s), 1, truth.n_pings - 1)
+    nearer_before = (np.abs(truth.ping_time_s[after - 1] - survey.ping_time_s)
+                     < np.abs(truth.ping_time_s[after] - survey.ping_time_s))
+    k = np.where(nearer_before | (truth.n_pings == 1), after - 1, after)  # the nearest time
     matched = np.abs(truth.ping_time_s[k] - survey.ping_time_s) < 5e-4
     if not matched.all():
         raise BathyslamError(f"{truth_path}: no true pose for ping time "
@@ -101,21 +106,88 @@ def attach_truth(survey: Survey, truth_path: Path) -> Survey:
     return replace(survey, true_poses=true_poses[k])
 
 
-def open_path(path: str | Path) -> Survey:
-    """Open a survey file or folder, choosing the reader from the path."""
-    return read_path(Path(path), detect_format(Path(path)))
+def open_path(path: str | Path | list, fmt: str = "auto", *, crs: str = "auto",
+              frame: str = "vehicle") -> Survey:
+    """Open a survey file or folder, a glob or a list of line files (merged into one survey,
+    all in the first file's CRS), choosing each reader from its path unless `fmt` is given."""
+    files = survey_paths(path)
+    surveys: list[Survey] = []
+    for f in files:
+        label = surveys[0].meta.get("crs") if surveys else None
+        surveys.append(read_path(f, detect_format(f) if fmt == "auto" else fmt,
+                                 crs=label or crs, frame=frame))
+    return surveys[0] if len(surveys) == 1 else merge_lines(surveys, files)
+
+
+def survey_paths(path: Path | list[Path]) -> list[Path]:
+    """The files a `dataset.path` names: a list, a glob, a folder of vendor line files, or
+    one file or survey folder."""
+    if isinstance(path, list):
+        return [Path(p) for p in path]
+    text = str(path)
+    if any(c in text for c in "*?["):
+        found = sorted(Path(p) for p in glob.glob(text))
+        if not found:
+            raise BathyslamError(f"{text}: the glob matches no file")
+        return found
+    path = Path(path)
+    if path.is_dir() and not any((path / f).exists() for f in ("survey.npz", "odom.csv")) \
+            and not any(path.glob("navigation.*")):
+        lines = sorted(p for p in path.iterdir() if SUFFIXES.get(p.suffix.lower()) in GEOGRAPHIC)
+        if lines:
+            return lines
+    return [path]
+
+
+def merge_lines(surveys: list[Survey], files: list[Path]) -> Survey:
+    """Line files of one survey into one, pings in time order, all in the first file's CRS
+    and local frame; `ping_file` keeps each ping's file (its survey line)."""
+    crs = {s.meta.get("crs") for s in surveys}
+    if len(crs) > 1:
+        raise BathyslamError(f"{files[0].parent}: the files are in different CRSs {sorted(map(str, crs))}")
+    if any(s.provided_poses is None for s in surveys):
+        raise BathyslamError(f"{files[0].parent}: only files with their own navigation can be merged")
+    origin = np.array(surveys[0].meta.get("origin_m", (0.0, 0.0)))
+    poses = []
+    for s in surveys:
+        p = s.provided_poses.copy()
+        p[:, :2, 3] += np.array(s.meta.get("origin_m", (0.0, 0.0))) - origin
+        poses.append(p)
+    t = np.concatenate([s.ping_time_s for s in surveys])
+    order = np.argsort(t, kind="stable")
+    if np.any(np.diff(t[order]) <= 0):
+        k = int(np.argmax(np.diff(t[order]) <= 0))
+        raise BathyslamError(f"{files[0].parent}: two files have a ping at t = {t[order][k]:.3f} s "
+                             "(the same line twice?)")
+    ping_file = np.concatenate([np.full(s.n_pings, i) for i, s in enumerate(surveys)])[order]
+    counts = np.concatenate([s.beams_per_ping() for s in surveys])[order]
+    starts = np.concatenate([s.ping_offsets[:-1] + sum(x.n_soundings for x in surveys[:i])
+                             for i, s in enumerate(surveys)])[order]
+    soundings = np.concatenate([s.soundings for s in surveys])
+    before = np.r_[0, np.cumsum(counts)[:-1]]
+    index = np.arange(counts.sum()) + np.repeat(starts - before, counts)
+    dropped: dict[str, int] = {}
+    for s in surveys:
+        for key, value in s.meta.get("dropped", {}).items():
+            dropped[key] = dropped.get(key, 0) + value
+    meta = {**surveys[0].meta, "name": files[0].parent.name or surveys[0].meta.get("name"),
+            "source": f"{len(files)} files in {files[0].parent}", "dropped": dropped,
+            "files": [str(f) for f in files]}
+    return Survey(ping_time_s=t[order], soundings=soundings[index],
+                  ping_offsets=np.r_[0, np.cumsum(counts)].astype(np.int64),
+                  provided_poses=np.concatenate(poses)[order], ping_file=ping_file, meta=meta)
 
 
 def open_survey(config: BathySlamConfig) -> Survey:
-    """The survey a config describes: simulated, or read with the configured reader."""
+    """The survey a config describes: simulated, or read with the configured reader (many
+    line files merged into one survey)."""
     ds = config.dataset
     if ds.format == "synthetic":
         from bathyslam.sim.simulate import simulate
 
         return localise(simulate(config.simulation, config.seed, name=config.name).survey)
-    if ds.path is None:
+    if ds.path is None or ds.path == []:
         src = config._source or "the config"
         raise BathyslamError(f"{src}: dataset.path is not set (edit it or pass --set dataset.path=...)")
-    fmt = detect_format(ds.path) if ds.format == "auto" else ds.format
-    survey = read_path(ds.path, fmt, crs=ds.crs, frame=ds.frame)
+    survey = open_path(ds.path, ds.format, crs=ds.crs, frame=ds.frame)
     return attach_truth(survey, ds.truth) if ds.truth is not None else survey

@@ -29,7 +29,7 @@ def survey_arrays(survey: Survey) -> dict[str, np.ndarray]:
     """Flatten a survey into named arrays (groups as `imu.t_s`, ...)."""
     arrays = {"ping_time_s": survey.ping_time_s, "soundings": survey.soundings,
               "ping_offsets": survey.ping_offsets}
-    for label in ("provided_poses", "true_poses"):
+    for label in ("provided_poses", "true_poses", "ping_file"):
         if getattr(survey, label) is not None:
             arrays[label] = getattr(survey, label)
     for group in _GROUPS:

@@ -3,12 +3,16 @@
 As `.cereal` (auvlib): pos_/attitude are the dead-reckoned navigation computed from the
 simulated sensors, beams are georeferenced with it, times are POSIX milliseconds from
 `EPOCH_S`; the ground truth goes beside it in bathyslam's own format with the same times.
+As GSF line files: the same navigation placed on the Earth at `ANCHOR` (the simulator's
+origin), soundings levelled per ping; the truth beside them in projected coordinates.
 """
 
 from __future__ import annotations
 
 from dataclasses import replace
 from pathlib import Path
+
+import numpy as np
 
 from bathyslam.config import NavigationConfig
 from bathyslam.io.auvlib import write_survey_auvlib
@@ -17,6 +21,7 @@ from bathyslam.navigation import dead_reckon
 from bathyslam.survey import Survey
 
 EPOCH_S = 1_546_300_800.0  # 2019-01-01T00:00:00Z, so time stamps look like a real survey's
+ANCHOR = (51.37, 3.14)  # lat, lon of the simulator's origin in GSF exports (off Belgium)
 
 
 def export_auvlib(survey: Survey, nav: NavigationConfig, folder: str | Path,
@@ -29,3 +34,26 @@ def export_auvlib(survey: Survey, nav: NavigationConfig, folder: str | Path,
     cereal = write_survey_auvlib(shifted, folder / f"{name}.cereal", dr.poses)
     truth = write_survey(replace(shifted, imu=None, dvl=None, depth=None), folder / "truth")
     return cereal, truth
+
+
+def export_gsf(survey: Survey, nav: NavigationConfig, folder: str | Path, name: str,
+               lines: int = 2) -> tuple[list[Path], Path]:
+    """Write `<folder>/<name>_line<k>.gsf` (the pings split into `lines` files) and the truth
+    `<folder>/truth/survey.npz` (projected coordinates of the files' CRS)."""
+    from bathyslam.crs import Georef
+    from bathyslam.io.gsf import write_gsf
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    georef = Georef.for_fixes(np.array([ANCHOR[0]]), np.array([ANCHOR[1]]))
+    dr = dead_reckon(survey, nav)
+    shifted = replace(survey, ping_time_s=survey.ping_time_s + EPOCH_S)
+    files = []
+    for k, pings in enumerate(np.array_split(np.arange(survey.n_pings), lines)):
+        part = shifted.ping_subset(pings)
+        files.append(write_gsf(folder / f"{name}_line{k + 1}.gsf", part, dr.poses[pings], georef))
+    truth = shifted.true_poses.copy()
+    truth[:, :2, 3] += georef.origin_m
+    truth_path = write_survey(replace(shifted, imu=None, dvl=None, depth=None, true_poses=truth),
+                              folder / "truth")
+    return files, truth_path
