@@ -292,6 +292,25 @@ def evaluate(run_dir: Path = typer.Argument(..., metavar="RUN_DIR",
     console.print(f"written to {run_dir / 'evaluation.json'}")
 
 
+@app.command()
+def export(run_dir: Path = typer.Argument(..., metavar="RUN_DIR",
+                                          help="a folder written by `run`, e.g. runs/demo"),
+           crs: Optional[str] = typer.Option(None, "--crs",
+                                             help="reproject into this CRS, e.g. EPSG:32631 (for "
+                                                  "a run without a CRS: the one it is in)")
+           ) -> None:
+    """Write a run's georeferenced products again (map_before.tif, map_after.tif,
+    soundings_after.laz) from its PLY maps, in its CRS or another.
+
+    Example: python -m bathyslam export runs/demo --crs EPSG:25831"""
+    from bathyslam.products import export_run
+
+    with console.status(f"exporting {run_dir} ..."):
+        out = export_run(run_dir, crs)
+    console.print(f"wrote {', '.join(out['files'])} in {out['crs'] or 'the local frame (no CRS)'}"
+                  f" at {out['grid_cell_m']:g} m cells into {run_dir}")
+
+
 def _flatten(d: dict, prefix: str = "") -> dict:
     out = {}
     for k, v in d.items():

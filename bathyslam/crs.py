@@ -76,6 +76,12 @@ class Georef:
                 "origin_wgs84": {"lat_deg": float(lat), "lon_deg": float(lon)}}
 
 
+def reproject(x: np.ndarray, y: np.ndarray, src: str, dst: str) -> tuple[np.ndarray, np.ndarray]:
+    """Projected coordinates from one CRS to another."""
+    a, b = _transformer(src, dst).transform(x, y)
+    return np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+
+
 def _transformer(src: str, dst: str):
     from pyproj import Transformer
 

@@ -125,3 +125,47 @@ def write_products(run_dir: Path, survey, before: np.ndarray, after: np.ndarray,
                   line=lines[ping], time_s=survey.ping_time_s[ping])
         out["files"].append("soundings_after.laz")
     return out
+
+
+def export_run(run_dir: Path, crs: str | None = None) -> dict:
+    """Write a run's GeoTIFFs and LAZ again from its PLY maps and report.json, in its CRS or
+    reprojected to `crs` (for a run without a CRS, `crs` names the one its coordinates are in)."""
+    import json
+
+    from bathyslam.crs import parse_crs, reproject
+    from bathyslam.io.ply import read_ply
+
+    run_dir = Path(run_dir)
+    try:
+        report = json.loads((run_dir / "report.json").read_text())
+        products = report["stages"]["mapping"]["products"]
+    except (OSError, ValueError, KeyError):
+        raise BathyslamError(f"{run_dir}: not a finished bathyslam run (no report.json with "
+                             "mapping products)") from None
+    src, origin = products["crs"], tuple(products["origin_m"])
+    dst = parse_crs(crs) if crs else src
+    maps = {}
+    for name in ("map_before", "map_after"):
+        if not (run_dir / f"{name}.ply").exists():
+            raise BathyslamError(f"{run_dir / (name + '.ply')}: missing (the run had "
+                                 "mapping.write_ply: false)")
+        v = read_ply(run_dir / f"{name}.ply")
+        maps[name] = v
+    first = maps["map_after"]
+    if src is not None and dst != src:
+        for v in maps.values():
+            v["x"], v["y"] = reproject(v["x"] + origin[0], v["y"] + origin[1], src, dst)
+        origin = (float(np.round(first["x"][0])), float(np.round(first["y"][0])))
+        for v in maps.values():
+            v["x"], v["y"] = v["x"] - origin[0], v["y"] - origin[1]
+    cell = products["grid_cell_m"]
+    out = {"crs": dst, "origin_m": list(origin), "grid_cell_m": cell, "files": []}
+    for name, v in maps.items():
+        world = np.column_stack([v["x"], v["y"], v["z"]])
+        write_geotiff(run_dir / f"{name}.tif", grid_depth(world, cell, origin), dst)
+        out["files"].append(f"{name}.tif")
+    world = np.column_stack([first["x"], first["y"], first["z"]])
+    write_laz(run_dir / "soundings_after.laz", world, origin_m=origin, crs=dst, ping=first["ping"],
+              line=first["line"], time_s=first["time"])
+    out["files"].append("soundings_after.laz")
+    return out

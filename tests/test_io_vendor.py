@@ -219,6 +219,19 @@ def test_a_simulated_survey_round_trips_through_gsf_line_files(tmp_path):
     las = laspy.read(run / "soundings_after.laz")
     assert set(np.unique(las.point_source_id)) == {1, 2}
     assert las.header.parse_crs().to_epsg() == 32631
+    # `export` writes the products again, here reprojected to web Mercator
+    import rasterio
+    from pyproj import Transformer
+
+    out = subprocess.run([sys.executable, "-m", "bathyslam", "export", str(run), "--crs", "3857"],
+                         capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    x, y = Transformer.from_crs("EPSG:4326", "EPSG:3857", always_xy=True).transform(3.14, 51.37)
+    with rasterio.open(run / "map_after.tif") as src:
+        b = src.bounds
+        assert src.crs.to_epsg() == 3857 and b.left - 300 < x < b.right + 300
+        assert b.bottom - 300 < y < b.top + 300
+    assert laspy.read(run / "soundings_after.laz").header.parse_crs().to_epsg() == 3857
 
 
 def test_gsf_keeps_the_soundings_where_the_navigation_put_them(tmp_path, tiny_clean):

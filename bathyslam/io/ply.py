@@ -43,3 +43,33 @@ def write_ply(path: str | Path, points: np.ndarray, **fields: np.ndarray) -> Pat
                     vertices[name] = values[rows]
                 fh.write(vertices.tobytes())
     return Path(path)
+
+
+_NUMPY_TYPES = {v: k for k, v in _PLY_TYPES.items()}
+
+
+def read_ply(path: str | Path) -> dict[str, np.ndarray]:
+    """The vertex properties of a binary little-endian PLY (as `write_ply` writes), by name."""
+    from bathyslam.errors import BathyslamError
+
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except OSError as err:
+        raise BathyslamError(f"{path}: cannot read ({err.strerror})") from None
+    head, sep, body = raw.partition(b"end_header\n")
+    lines = head.decode("ascii", errors="replace").splitlines()
+    if not sep or not lines or lines[0] != "ply" or "format binary_little_endian 1.0" not in lines:
+        raise BathyslamError(f"{path}: not a binary little-endian PLY file")
+    try:
+        n = int(next(line for line in lines if line.startswith("element vertex")).split()[2])
+        fields = [(name, "<" + _NUMPY_TYPES[kind]) for kind, name in
+                  (line.split()[1:3] for line in lines if line.startswith("property "))]
+    except (StopIteration, KeyError, ValueError, IndexError):
+        raise BathyslamError(f"{path}: unsupported PLY header") from None
+    dtype = np.dtype(fields)
+    if len(body) != n * dtype.itemsize:
+        raise BathyslamError(f"{path}: {n} vertices of {dtype.itemsize} bytes announced, "
+                             f"{len(body)} bytes present (truncated?)")
+    vertices = np.frombuffer(body, dtype=dtype)
+    return {name: vertices[name] for name in dtype.names}
