@@ -8,6 +8,7 @@ georeferenced product, which adds the origin back.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -82,7 +83,9 @@ def reproject(x: np.ndarray, y: np.ndarray, src: str, dst: str) -> tuple[np.ndar
     return np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
 
 
+@functools.lru_cache(maxsize=16)
 def _transformer(src: str, dst: str):
+    """A (cached: pyproj takes ~10 ms to build one) transformer between two CRSs."""
     from pyproj import Transformer
 
     return _Arrays(Transformer.from_crs(src, dst, always_xy=True))

@@ -1,12 +1,13 @@
-"""Kongsberg .kmall: a strict datagram index of our own, MRZ pings decoded by `pykmall`
-(the KMALL module; extra `formats`).
+"""Kongsberg .kmall: a strict datagram index of our own, MRZ ping headers decoded by
+`pykmall` (the KMALL module; extra `formats`), the soundings read in one vectorised step.
 
 Each MRZ ping carries the reference point's position and heading at the ping time (Kongsberg
 interpolates them from its position and attitude sensors) and soundings levelled in the
 surface coordinate system relative to the reference point (x forward, y starboard, z down);
 the reference point is `z_waterLevelReRefPoint_m` above the water line. Only main
 detections that were not rejected (detectionType 0) are kept. pykmall's own index skips
-damaged bytes silently, so the index here refuses them with the byte offset instead.
+damaged bytes silently, so the index here refuses them with the byte offset instead; its
+per-sounding struct loop read 31,000 soundings/s, the vectorised read here is far faster.
 """
 
 from __future__ import annotations
@@ -22,6 +23,9 @@ from bathyslam.io.swath import Swaths, swaths_to_survey
 from bathyslam.survey import Survey
 
 _HEADER = struct.Struct("<I4sBBHII")
+# EMdgmMRZ_sounding: the fields used, at their byte offsets (the record is numBytesPerSounding)
+_SOUNDING = {"names": ["detectionType", "z", "y", "x"], "formats": ["u1", "<f4", "<f4", "<f4"],
+             "offsets": [3, 96, 100, 104]}
 
 
 def index_kmall(path: Path, data: bytes) -> list[tuple[bytes, int, float]]:
@@ -62,12 +66,10 @@ def read_kmall(path: str | Path, crs: str = "auto") -> Survey:
     try:
         for offset, t in mrz:
             reader.FID.seek(offset)
-            dg = reader.read_EMdgmMRZ()
-            info, s = dg["pingInfo"], dg["sounding"]
-            keep = np.asarray(s["detectionType"]) == 0
+            info, soundings = _mrz(reader)
+            keep = soundings["detectionType"] == 0
             rejected += int((~keep).sum())
-            beams.append(np.column_stack([np.asarray(s[f"{a}_reRefPoint_m"], np.float64)[keep]
-                                          for a in "xyz"]))
+            beams.append(np.column_stack([soundings[a][keep].astype(np.float64) for a in "xyz"]))
             times.append(t)
             lats.append(info["latitude_deg"])
             lons.append(info["longitude_deg"])
@@ -90,3 +92,25 @@ def read_kmall(path: str | Path, crs: str = "auto") -> Survey:
                               dropped={"rejected_or_extra_detections": rejected})
     survey.meta["depth_datagrams"] = len(mrz)
     return survey
+
+
+def _mrz(reader) -> tuple[dict, np.ndarray]:
+    """pingInfo and the soundings (detection type, x, y, z) of the MRZ datagram at the
+    reader's position: headers through pykmall, the soundings in one np.frombuffer."""
+    reader.read_EMdgmHeader()
+    reader.read_EMdgmMpartition()
+    reader.read_EMdgmMbody()
+    info = reader.read_EMdgmMRZ_pingInfo()
+    for _ in range(info["numTxSectors"]):
+        reader.read_EMdgmMRZ_txSectorInfo()
+    rx = reader.read_EMdgmMRZ_rxInfo()
+    for _ in range(rx["numExtraDetectionClasses"]):
+        reader.read_EMdgmMRZ_extraDetClassInfo()
+    n = rx["numSoundingsMaxMain"] + rx["numExtraDetections"]
+    size = rx["numBytesPerSounding"]
+    if size < 108:
+        raise ValueError(f"{size}-byte soundings")
+    raw = reader.FID.read(n * size)
+    if len(raw) != n * size:
+        raise ValueError("soundings run past the end")
+    return info, np.frombuffer(raw, np.dtype({**_SOUNDING, "itemsize": size}), n)
