@@ -164,7 +164,11 @@ def plot_maps(before: np.ndarray, after: np.ndarray, c_before: Consistency,
 
 
 def write_map_ply(path: Path, survey: Survey, world: np.ndarray, lines: np.ndarray) -> Path:
-    """The georeferenced soundings as binary PLY, each with its ping, survey line and time."""
+    """The georeferenced soundings as binary PLY, each with its ping, survey line and time; the
+    header names the CRS and the origin the local coordinates are relative to."""
     ping = survey.ping_index()
-    return write_ply(path, world, ping=ping.astype(np.uint32), line=lines[ping].astype(np.int32),
+    e, n = survey.meta.get("origin_m", (0.0, 0.0))
+    comments = (f"crs {survey.meta.get('crs') or 'none (local frame)'}",
+                f"origin_m {e:.3f} {n:.3f} (add to x, y for the CRS coordinates)")
+    return write_ply(path, world, comments, ping=ping.astype(np.uint32), line=lines[ping].astype(np.int32),
                      time=survey.ping_time_s[ping])

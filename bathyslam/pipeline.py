@@ -89,7 +89,7 @@ class Run:
     def survey(self) -> None:
         with self.log.stage("survey") as entry:
             self.data = open_survey(self.config)
-            if self.data.n_soundings == 0:
+            if self.data.n_soundings == 0 and self.data.n_pings >= 2:
                 raise BathyslamError(f"{self.data.meta.get('source', 'the survey')}: none of its "
                                      f"{self.data.n_pings} pings has a sounding; nothing to map")
             self.report["survey"] = survey_summary(self.data)

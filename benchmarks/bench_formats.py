@@ -13,15 +13,13 @@ benchmarks/results/formats.md.
 from __future__ import annotations
 
 import argparse
-import statistics
 import subprocess
 import sys
 import tempfile
-import time
 import warnings
 from pathlib import Path
 
-from results_table import save_table
+from results_table import median_time, save_table
 
 ROOT = Path(__file__).resolve().parents[1]
 REAL = ROOT.parent / "shared" / "data" / "real"
@@ -62,16 +60,6 @@ PLAIN = {"gsf": ("gsfu iter_records", plain_gsf), "kmall": ("pykmall index + MRZ
          "kongsberg_all": ("(bathyslam's own parser)", None)}
 
 
-def median_time(fn, repeat: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
-
-
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--repeat", type=int, default=5)
@@ -91,8 +79,10 @@ def main() -> None:
         for f in files:
             fmt = detect_format(f)
             s = open_path(f)
-            t = median_time(lambda: open_path(f), args.repeat)
+            t = median_time(lambda: open_path(f), args.repeat)  # open_path above warmed it up
             label, plain = PLAIN[fmt]
+            if plain:
+                plain(f)
             tp = f"{median_time(lambda: plain(f), args.repeat):.3f}" if plain else "-"
             name = f.name if f.parent == REAL else f"{f.name} (simulated demo, one line)"
             rows.append(f"| {name} | {fmt} | {s.n_pings:,} | {s.n_soundings:,} | {t:.3f} | "

@@ -11,8 +11,6 @@ Writes benchmarks/results/pcss_timing.md.
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 from pathlib import Path
 
 import numpy as np
@@ -24,18 +22,9 @@ from bathyslam.pcss.features import compute_maps
 from bathyslam.sim.simulate import simulate
 from bathyslam.submaps import build_keyframes
 
-from results_table import save_table
+from results_table import median_time, save_table
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def median_time(fn, repeat: int) -> float:
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
 
 
 def main() -> None:

@@ -19,9 +19,9 @@ from conftest import TINY
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def bathyslam(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess:
+def bathyslam(*args: str, cwd: Path = ROOT, env: dict | None = None) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "bathyslam", *args], capture_output=True,
-                          text=True, cwd=cwd)
+                          text=True, cwd=cwd, env=env)
 
 
 def tiny_yaml(tmp_path: Path, preset: str = "shallow") -> Path:
@@ -68,10 +68,17 @@ def test_simulate_then_info(tmp_path):
 
 
 def test_run_writes_every_output_and_evaluate_reproduces_it(tmp_path):
+    """The whole run, with open3d and OpenCV unimportable: the main job needs neither."""
+    from test_install import blocked_env, read_ply
+
+    env = blocked_env(tmp_path)
     cfg = tiny_yaml(tmp_path)
     run = tmp_path / "run"
-    out = bathyslam("run", str(cfg), "-o", str(run), "--view")
+    out = bathyslam("run", str(cfg), "-o", str(run), "--view", env=env)
     assert out.returncode == 0, out.stderr
+    names, vertices = read_ply(run / "map_after.ply")  # binary PLY written with numpy
+    assert names == ["x", "y", "z", "ping", "line", "time"]
+    assert np.all(np.diff(vertices["ping"].astype(np.int64)) >= 0)
     report = json.loads((run / "report.json").read_text())
     assert all(report["stages"][s]["status"] == "done" for s in
                ("survey", "navigation", "submaps", "detection", "verification", "graph",
@@ -103,7 +110,8 @@ def test_run_writes_every_output_and_evaluate_reproduces_it(tmp_path):
 
     table = pyarrow.csv.read_csv(run / "loops.csv")  # strict: every row as wide as the header
     assert table.column_names == HEADER and table.num_rows == len(rows)
-    assert {r["decision"] for r in rows} >= {"no loop", "accepted"}
+    decisions = {r["decision"] for r in rows}
+    assert "no loop" in decisions and decisions & {"accepted", "rejected"}  # both row widths
     ver = report["stages"]["verification"]
     assert sum(r["decision"] == "accepted" for r in rows) == ver["accepted"]
     assert sum(r["decision"] in ("accepted", "rejected") for r in rows) == ver["verified"]

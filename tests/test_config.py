@@ -57,7 +57,7 @@ def test_dumped_config_reloads_identically(tmp_path):
     ("simulation.mbes.n_beams=many", "simulation.mbes.n_beams: Input should be a valid integer"),
     ("simulation.mbes.n_beams=-3", "simulation.mbes.n_beams: Input should be greater than"),
     ("simulation.preset=abyss", "simulation.preset"),
-    ("dataset.format=xtf", "dataset.format"),
+    ("dataset.format=s7k", "dataset.format"),
     ("submaps.crop_half_size_m=0", "submaps.crop_half_size_m"),
     ("nosection.key=1", "nosection: unknown key"),
 ])

@@ -24,8 +24,11 @@ def digests(folder: Path) -> dict[str, str]:
 
 @pytest.fixture(scope="module")
 def earlier_run(tmp_path_factory):
+    """A finished run of the tiny survey; no keyframes (min_points above every crop), so it
+    skips loop search but writes every map, which is all these tests need (and fast)."""
     tmp = tmp_path_factory.mktemp("hostile")
     cfg = tiny_yaml(tmp)
+    cfg.write_text(cfg.read_text().replace("submaps:", "submaps:\n  min_points: 10000000", 1))
     out = bathyslam("run", str(cfg), "-o", str(tmp / "run"))
     assert out.returncode == 0, out.stderr
     return cfg, tmp / "run"

@@ -13,9 +13,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import yaml
 
-from conftest import TINY
 from test_cli import ROOT, tiny_yaml
 
 BLOCKED = {"open3d": "No module named 'open3d' (blocked by the test)",
@@ -50,45 +48,44 @@ def read_ply(path: Path) -> tuple[list[str], np.ndarray]:
     return [name for _, name in props], np.frombuffer(body, dtype=dtype)
 
 
-def test_demo_runs_without_open3d_and_opencv(tmp_path):
+def test_simulate_and_info_run_without_open3d_and_opencv(tmp_path):
+    """`run` itself is tested this way in test_cli (test_run_writes_every_output...)."""
     env = blocked_env(tmp_path)
     check = subprocess.run([sys.executable, "-c", "import open3d"], env=env, capture_output=True,
                            text=True)
     assert check.returncode != 0 and "blocked by the test" in check.stderr
-    demo = yaml.safe_load((ROOT / "configs/synthetic.yaml").read_text())  # the demo, smaller
-    demo["simulation"].update(TINY["deep"])
-    demo["submaps"]["half_window_pings"] = 50
-    demo["pcss"] = {"exclude_recent_pings": 120}
-    cfg = tmp_path / "demo.yaml"
-    cfg.write_text(yaml.safe_dump(demo))
-    sim = bathyslam(env, "simulate", str(cfg), "-o", str(tmp_path / "sim"))
+    sim = bathyslam(env, "simulate", str(tiny_yaml(tmp_path)), "-o", str(tmp_path / "sim"))
     assert sim.returncode == 0, sim.stderr
     info = bathyslam(env, "info", str(tmp_path / "sim"), "--json")
     assert info.returncode == 0, info.stderr
-    run_dir = tmp_path / "run"
-    out = bathyslam(env, "run", str(cfg), "-o", str(run_dir), "--set", "compute.workers=2")
-    assert out.returncode == 0, out.stderr
-    report = json.loads((run_dir / "report.json").read_text())
-    assert report["stages"]["verification"]["accepted"] > 0
-    assert (run_dir / "recording.rrd").stat().st_size > 0
-    names, vertices = read_ply(run_dir / "map_after.ply")
-    assert names == ["x", "y", "z", "ping", "line", "time"]
-    assert len(vertices) == report["survey"]["soundings"]
-    assert np.all(np.diff(vertices["ping"].astype(np.int64)) >= 0)
-    assert vertices["ping"].max() == report["survey"]["pings"] - 1
-    assert bathyslam(env, "evaluate", str(run_dir)).returncode == 0
 
 
-def test_open3d_back_end_without_its_system_library_is_one_line(tmp_path):
-    env = blocked_env(tmp_path, {"open3d": "libusb-1.0.so.0: cannot open shared object file: "
-                                           "No such file or directory"})
-    cfg = tiny_yaml(tmp_path)
-    out = bathyslam(env, "run", str(cfg), "-o", str(tmp_path / "run"), "--no-viz",
-                    "--set", "verification.method=open3d_gicp", "--set", "compute.workers=1")
-    assert out.returncode == 2
-    assert out.stderr.strip().splitlines() == [
-        "error: verification.method open3d_gicp needs open3d, which cannot load the system "
-        "library libusb-1.0 (Debian/Ubuntu: apt-get install libusb-1.0-0)"]
+def test_open3d_back_end_without_its_system_library_is_one_line(monkeypatch):
+    """open3d's wheel failing to load libusb gives one line naming the Debian package, raised
+    where the open3d GICP back end needs it."""
+    import importlib
+
+    import pytest
+
+    from bathyslam import extras
+    from bathyslam.config import VerificationConfig
+    from bathyslam.errors import BathyslamError
+    from bathyslam.registration import fine_register
+
+    real = importlib.import_module
+
+    def broken(name, *args):
+        if name == "open3d":
+            raise ImportError("libusb-1.0.so.0: cannot open shared object file: No such file or "
+                              "directory")
+        return real(name, *args)
+
+    monkeypatch.setattr(extras.importlib, "import_module", broken)
+    with pytest.raises(BathyslamError) as err:
+        fine_register(None, None, np.eye(4), VerificationConfig(method="open3d_gicp"), 1.0, 1.0)
+    assert str(err.value) == ("verification.method open3d_gicp needs open3d, which cannot load the "
+                              "system library libusb-1.0 (Debian/Ubuntu: apt-get install "
+                              "libusb-1.0-0)")
 
 
 def test_benchmark_without_opencv_names_the_extra(tmp_path):

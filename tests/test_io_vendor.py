@@ -33,6 +33,9 @@ FILES = {
     "OS01_sample.kmall": dict(fmt="kmall", datagrams=6, soundings=2294, dropped=666,
                               lat=51.2396, lon=2.9222, epsg=32631, span=1.2, depth=(3, 7),
                               start="2025-11-27"),  # README gives no time: the day
+    "0009_150708_R2Testing_0001.xtf": dict(fmt="xtf", datagrams=923, soundings=923 * 256,
+                                           dropped=0, lat=37.7568, lon=-122.3775, epsg=32610,
+                                           span=48.1, depth=(8, 12), start="2015-07-08T23:52:15"),
     "mbf_em300raw.mb56": dict(fmt="kongsberg_all", datagrams=67, soundings=7537, dropped=0,
                               lat=27.7594, lon=-82.6328, epsg=32617, span=4.4, depth=(3, 6),
                               start="1999-02-17T15:26:42", order="big-endian"),
@@ -128,6 +131,7 @@ def test_levelled_soundings_stay_flat_whatever_the_heading():
 @pytest.mark.parametrize("name, config", [("OS01_sample.kmall", "vendor_shallow.yaml"),
                                           ("mbf_em300raw.mb56", "vendor_shallow.yaml"),
                                           ("0077_20221109_123655_Belgica.all", "vendor_shallow.yaml"),
+                                          ("0009_150708_R2Testing_0001.xtf", "vendor_shallow.yaml"),
                                           ("GSF3_08_test_file.gsf", "vendor_deep.yaml")])
 def test_run_on_a_real_file_writes_georeferenced_products(tmp_path, name, config):
     import laspy
@@ -154,6 +158,8 @@ def test_run_on_a_real_file_writes_georeferenced_products(tmp_path, name, config
     las = laspy.read(tmp_path / "run" / "soundings_after.laz")
     assert las.header.parse_crs().to_epsg() == want["epsg"]
     assert las.header.point_count == want["soundings"]
+    ply = (tmp_path / "run" / "map_after.ply").read_bytes()[:400]
+    assert f"comment crs EPSG:{want['epsg']}".encode() in ply
     assert abs(np.median(las.x) - east) < 3000 and abs(np.median(las.y) - north) < 3000
     pings = report["survey"]["pings"]
     seen = np.unique(las.ping)
@@ -256,3 +262,43 @@ def _posix_times(s):
     from dataclasses import replace
 
     return replace(s, ping_time_s=s.ping_time_s + 1.6e9)
+
+
+@needs_real
+def test_info_json_reports_crs_and_origin():
+    out = subprocess.run([sys.executable, "-m", "bathyslam", "info", str(REAL / "mbf_em300raw.mb56"),
+                          "--json"], capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    info = json.loads(out.stdout)
+    assert info["pings"] == 67 and info["crs"] == "EPSG:32617"
+    assert info["origin_wgs84"]["lat_deg"] == pytest.approx(27.7594, abs=1e-4)
+    assert info["origin_wgs84"]["lon_deg"] == pytest.approx(-82.6328, abs=1e-4)
+    assert info["byte_order"] == "big-endian"
+
+
+def test_export_of_what_is_not_a_run_is_one_line(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "bathyslam", "export", str(tmp_path)],
+                         capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 2 and "not a finished bathyslam run" in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
+
+
+def test_projected_surveys_move_to_a_local_frame_with_their_crs():
+    """.cereal and tables carry projected coordinates: a large first position becomes the
+    origin, and `dataset.crs` labels them (what GeoTIFF and LAZ then carry)."""
+    from bathyslam.geometry import make_poses
+    from bathyslam.io import localise
+    from bathyslam.survey import Survey
+
+    n = 5
+    xyz = np.column_stack([500_000.4 + np.arange(n), np.full(n, 5_690_000.6), np.full(n, -3.0)])
+    s = Survey(ping_time_s=np.arange(n, dtype=float), soundings=np.zeros((n, 3)),
+               ping_offsets=np.arange(n + 1), provided_poses=make_poses(np.repeat(np.eye(3)[None], n, 0), xyz))
+    local = localise(s, "EPSG:32631")
+    assert local.meta["origin_m"] == [500_000.0, 5_690_001.0] and local.meta["crs"] == "EPSG:32631"
+    assert np.allclose(local.provided_poses[:, :2, 3] + [500_000.0, 5_690_001.0], xyz[:, :2])
+    assert local.meta["origin_wgs84"]["lat_deg"] == pytest.approx(51.36, abs=0.01)
+    assert localise(s).meta["crs"] is None  # auto: a projected frame nobody named
+    small = Survey(ping_time_s=s.ping_time_s, soundings=s.soundings, ping_offsets=s.ping_offsets,
+                   provided_poses=make_poses(np.repeat(np.eye(3)[None], n, 0), xyz - xyz[0]))
+    assert localise(small).meta["origin_m"] == [0.0, 0.0]  # already local: left alone

@@ -18,9 +18,11 @@ _PLY_TYPES = {"f8": "double", "f4": "float", "u4": "uint", "i4": "int", "u2": "u
 _CHUNK = 1 << 20
 
 
-def write_ply(path: str | Path, points: np.ndarray, **fields: np.ndarray) -> Path:
+def write_ply(path: str | Path, points: np.ndarray, comments: tuple[str, ...] = (),
+              **fields: np.ndarray) -> Path:
     """Write `points` (N, 3) and per-point `fields` (each (N,), e.g. ping=, line=, time=) as a
-    binary little-endian PLY, atomically; a full disk raises OSError and leaves `path` as it was."""
+    binary little-endian PLY, atomically, with header `comments` (one line each); a full disk
+    raises OSError and leaves `path` as it was."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     columns = {"x": points[:, 0], "y": points[:, 1], "z": points[:, 2]}
     for name, values in fields.items():
@@ -30,7 +32,7 @@ def write_ply(path: str | Path, points: np.ndarray, **fields: np.ndarray) -> Pat
         columns[name] = values
     dtype = np.dtype([(name, v.dtype.newbyteorder("<")) for name, v in columns.items()])
     header = ["ply", "format binary_little_endian 1.0", "comment written by bathyslam",
-              f"element vertex {len(points)}"]
+              *(f"comment {c}" for c in comments), f"element vertex {len(points)}"]
     header += [f"property {_PLY_TYPES[dtype[name].str[1:]]} {name}" for name in columns]
     header.append("end_header\n")
     with atomic_path(path) as tmp:
