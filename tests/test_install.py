@@ -6,7 +6,6 @@ process the command starts (pool workers too), so a single import on the main pa
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
