@@ -391,7 +391,8 @@ def main() -> None:
     try:
         code = app(standalone_mode=False)
     except BathyslamError as err:
-        err_console.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)
+        one_line = " ".join(str(err).split())  # a library's message may span lines
+        err_console.print(f"error: {one_line}", markup=False, highlight=False, soft_wrap=True)
         sys.exit(2)
     except OSError as err:  # e.g. an output that cannot be written
         where = f"{err.filename}: " if err.filename else ""

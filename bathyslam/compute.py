@@ -73,6 +73,20 @@ class DaskExecutor:
         return self.client.gather(futures)
 
 
+def _die_with_parent(parent: int) -> None:
+    """Pool worker start: on Linux, ask the kernel for SIGKILL when the parent dies (kill -9
+    of a run left its workers computing for minutes); elsewhere nothing."""
+    import ctypes
+    import signal
+    import sys
+
+    if sys.platform.startswith("linux"):
+        pr_set_pdeathsig = 1
+        ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGKILL)
+        if os.getppid() != parent:  # the parent died before the call
+            os._exit(1)
+
+
 @contextmanager
 def executor(cfg: ComputeConfig) -> Iterator[Any]:
     """The configured executor, shut down (or disconnected) on exit."""
@@ -81,7 +95,8 @@ def executor(cfg: ComputeConfig) -> Iterator[Any]:
     elif cfg.executor == "processes":
         from concurrent.futures import ProcessPoolExecutor
 
-        with ProcessPoolExecutor(max_workers=_workers(cfg)) as pool:
+        with ProcessPoolExecutor(max_workers=_workers(cfg), initializer=_die_with_parent,
+                                 initargs=(os.getpid(),)) as pool:
             yield ProcessExecutor(pool, _workers(cfg))
     else:
         try:

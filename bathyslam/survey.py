@@ -116,12 +116,21 @@ def _fail(name: str, problem: str) -> None:
     raise SurveyFormatError(f"survey {name}: {problem}")
 
 
+MAX_COORDINATE_M = 1e8  # no pose of a survey on (or under) the Earth lies farther out
+
+
 def validate(s: Survey) -> None:
-    """Check shapes, offsets and finiteness; raise SurveyFormatError on the first problem."""
+    """Check dtypes, shapes, offsets, finiteness, rotations and sensor lengths; raise
+    SurveyFormatError on the first problem."""
     name = s.meta.get("name", "<survey>")
     p = s.ping_time_s.shape[0] if s.ping_time_s.ndim == 1 else -1
     if p < 0:
         _fail(name, "ping_time_s must be 1-D")
+    for label, array, kinds in (("ping_time_s", s.ping_time_s, "f"), ("soundings", s.soundings, "f"),
+                                ("ping_offsets", s.ping_offsets, "iu")):
+        if array.dtype.kind not in kinds:
+            _fail(name, f"{label} must be {'real numbers' if kinds == 'f' else 'integers'}, "
+                        f"got {array.dtype}")
     if s.soundings.ndim != 2 or s.soundings.shape[1] != 3:
         _fail(name, f"soundings must be (N, 3), got {s.soundings.shape}")
     off = s.ping_offsets
@@ -138,9 +147,31 @@ def validate(s: Survey) -> None:
         poses = getattr(s, label)
         if poses is None:
             continue
-        if poses.shape != (p, 4, 4):
-            _fail(name, f"{label} must be ({p}, 4, 4), got {poses.shape}")
+        if poses.dtype.kind != "f" or poses.shape != (p, 4, 4):
+            _fail(name, f"{label} must be ({p}, 4, 4) real numbers, got {poses.shape} {poses.dtype}")
         if not np.all(np.isfinite(poses)):
             _fail(name, f"{label} contain NaN or inf")
+        far = np.abs(poses[:, :3, 3]).max(axis=1) > MAX_COORDINATE_M
+        if far.any():
+            k = int(np.argmax(far))
+            _fail(name, f"{label}: ping {k} lies {np.abs(poses[k, :3, 3]).max():.3g} m out, "
+                        f"beyond any place on Earth")
+        R = poses[:, :3, :3]
+        bad = np.abs(np.einsum("pji,pjk->pik", R, R) - np.eye(3)).max(axis=(1, 2)) > 1e-4
+        bad |= np.linalg.det(R) < 0
+        if bad.any():
+            _fail(name, f"{label}: ping {int(np.argmax(bad))} has no rotation (not orthonormal "
+                        "with determinant 1)")
     if s.ping_file is not None and s.ping_file.shape != (p,):
         _fail(name, f"ping_file must be ({p},), got {s.ping_file.shape}")
+    for group in ("imu", "dvl", "depth"):
+        data = getattr(s, group)
+        if data is None:
+            continue
+        n = len(data.t_s)
+        for key, value in vars(data).items():
+            value = np.asarray(value)
+            if value.shape[:1] != (n,) or (value.ndim == 2 and value.shape[1] != 3):
+                _fail(name, f"{group}.{key} has shape {value.shape}; {group}.t_s has {n} samples")
+            if key != "valid" and value.dtype.kind != "f":
+                _fail(name, f"{group}.{key} must be real numbers, got {value.dtype}")

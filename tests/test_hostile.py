@@ -9,6 +9,8 @@ import sys
 from pathlib import Path
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from test_cli import ROOT, bathyslam, tiny_yaml
 
@@ -81,3 +83,162 @@ def test_hostile_config_files_are_one_short_line(tmp_path, text, fragment):
     out = bathyslam("dump-config", str(path))
     assert out.returncode == 2 and fragment in out.stderr and "Traceback" not in out.stderr
     assert len(out.stderr) < 400  # the value is cut, not printed whole (it expands to 59,049 items)
+
+
+NULL = object()  # a change returning it writes JSON null as the meta
+
+
+def _npz_variant(tmp_path: Path, survey, change) -> Path:
+    """The survey written as .npz with `change(arrays, meta)` applied; a change may return a
+    new meta (NULL for JSON null)."""
+    import json
+
+    import numpy as np
+
+    from bathyslam.io.native import FORMAT_NAME, FORMAT_VERSION, survey_arrays, write_npz_atomic
+
+    arrays = {k: v.copy() for k, v in survey_arrays(survey).items()}
+    meta = dict(survey.meta, format=FORMAT_NAME, version=FORMAT_VERSION)
+    new_meta = change(arrays, meta)
+    meta = meta if new_meta is None else None if new_meta is NULL else new_meta
+    arrays["meta"] = np.array(json.dumps(meta))
+    path = tmp_path / "hostile.npz"
+    write_npz_atomic(path, arrays)
+    return path
+
+
+NPZ_CASES = {  # what was a traceback (issue: hostile files), and the one line it is now
+    "meta is a list": (lambda a, m: [1, 2], "'meta' member is not a JSON object"),
+    "meta is null": (lambda a, m: NULL, "'meta' member is not a JSON object"),
+    "float offsets": (lambda a, m: a.update(ping_offsets=a["ping_offsets"].astype(float)),
+                      "ping_offsets must be integers, got float64"),
+    "int soundings": (lambda a, m: a.update(soundings=a["soundings"].astype("i4")),
+                      "soundings must be real numbers, got int32"),
+    "bool soundings": (lambda a, m: a.update(soundings=a["soundings"] > 0),
+                       "soundings must be real numbers, got bool"),
+    "complex soundings": (lambda a, m: a.update(soundings=a["soundings"].astype(complex)),
+                          "soundings must be real numbers, got complex128"),
+    "IMU arrays of different lengths": (lambda a, m: a.update(**{"imu.gyro_rps": a["imu.gyro_rps"][:-3]}),
+                                        "imu.gyro_rps has shape"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(NPZ_CASES))
+def test_hostile_npz_surveys_are_one_line(tmp_path, tiny_deep, case):
+    change, fragment = NPZ_CASES[case]
+    out = bathyslam("info", str(_npz_variant(tmp_path, tiny_deep.survey, change)))
+    assert out.returncode == 2, out.stdout
+    assert len(out.stderr.strip().splitlines()) == 1 and fragment in out.stderr, out.stderr
+
+
+def test_non_rotation_and_far_poses_are_one_line_and_a_far_sounding_is_dropped(tmp_path, tiny_deep):
+    import numpy as np
+
+    from bathyslam.errors import SurveyFormatError
+    from bathyslam.io import drop_far_soundings
+    from bathyslam.survey import Survey
+
+    s = tiny_deep.survey
+    poses = s.true_poses.copy()
+    poses[3, :3, :3] *= 2.0
+    with pytest.raises(SurveyFormatError, match="ping 3 has no rotation"):
+        Survey(ping_time_s=s.ping_time_s, soundings=s.soundings, ping_offsets=s.ping_offsets,
+               provided_poses=poses)
+    poses = s.true_poses.copy()
+    poses[7, 0, 3] = 1e300
+    with pytest.raises(SurveyFormatError, match="ping 7 lies 1e\\+300 m out"):
+        Survey(ping_time_s=s.ping_time_s, soundings=s.soundings, ping_offsets=s.ping_offsets,
+               provided_poses=poses)
+    far = s.soundings.copy()
+    far[5, 0] = 1e9  # one sounding 1e9 m away: was a 183 GiB grid
+    kept = drop_far_soundings(Survey(ping_time_s=s.ping_time_s, soundings=far,
+                                     ping_offsets=s.ping_offsets, meta={"dropped": {}}))
+    assert kept.n_soundings == s.n_soundings - 1 and kept.meta["dropped"]["beyond_15_km"] == 1
+    assert np.array_equal(kept.soundings, np.delete(far, 5, axis=0))
+
+
+@pytest.mark.parametrize("case, fragment", [
+    ("empty soundings.csv", "soundings.csv: empty file"),
+    ("empty navigation.csv", "navigation.csv: empty file"),
+    ("text column in parquet", "navigation.parquet: column x_m is not numeric"),
+])
+def test_hostile_tables_are_one_line(tmp_path, case, fragment):
+    import pyarrow as pa
+    import pyarrow.csv
+    import pyarrow.parquet
+
+    made = subprocess.run([sys.executable, str(ROOT / "examples/table_survey.py"), str(tmp_path / "t")],
+                          capture_output=True, text=True, cwd=ROOT)
+    assert made.returncode == 0, made.stderr
+    folder = tmp_path / "t"
+    if case == "empty soundings.csv":
+        (folder / "soundings.csv").write_text("")
+    elif case == "empty navigation.csv":
+        (folder / "navigation.csv").write_text("")
+    else:
+        table = pyarrow.csv.read_csv(folder / "navigation.csv")
+        table = table.set_column(1, "x_m", pa.array(["a"] * table.num_rows))
+        pyarrow.parquet.write_table(table, folder / "navigation.parquet")
+        (folder / "navigation.csv").unlink()
+    out = bathyslam("info", str(folder))
+    assert out.returncode == 2 and fragment in out.stderr, out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_damaged_npz_and_table_files_never_raise_anything_else(tmp_path, tiny_deep, data):
+    """Truncations and byte flips of a bathyslam .npz and of a table survey's CSV files."""
+    import numpy as np
+
+    from bathyslam.errors import BathyslamError
+    from bathyslam.io import open_path
+    from bathyslam.io.native import write_survey
+    from bathyslam.io.table import write_table
+
+    small = tiny_deep.survey.ping_subset(np.arange(30))
+    kind = data.draw(st.sampled_from(["npz", "navigation.csv", "soundings.csv"]))
+    if kind == "npz":
+        path = write_survey(small, tmp_path / "s.npz")
+    else:
+        folder = tmp_path / "table"
+        write_table(folder, small, small.true_poses)
+        path = folder / kind
+    raw = path.read_bytes()
+    cut = data.draw(st.integers(0, len(raw)))
+    damaged = bytearray(raw[:cut])
+    for where, value in data.draw(st.lists(st.tuples(st.integers(0, 10**6), st.integers(0, 255)),
+                                           max_size=4)):
+        if damaged:
+            damaged[where % len(damaged)] = value
+    path.write_bytes(bytes(damaged))
+    try:
+        open_path(path if kind == "npz" else path.parent)
+    except BathyslamError as err:
+        assert "\n" not in str(err)
+
+
+def test_kill_9_of_a_run_takes_its_pool_workers_with_it(tmp_path):
+    """The workers ask for SIGKILL when their parent dies (they lived on for minutes)."""
+    import os
+    import signal
+    import time
+
+    code = ("import time\nfrom bathyslam.compute import executor\nfrom bathyslam.config import "
+            "ComputeConfig\nwith executor(ComputeConfig(workers=2)) as pool:\n"
+            "    pool.map(time.sleep, [60, 60])\n")
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT)
+    children = []
+    for _ in range(100):  # wait until both workers run
+        time.sleep(0.1)
+        children = [int(p) for p in subprocess.run(["pgrep", "-P", str(proc.pid)],
+                                                   capture_output=True, text=True).stdout.split()]
+        if len(children) >= 2:
+            break
+    assert len(children) >= 2
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    time.sleep(1.0)
+    alive = [c for c in children if os.path.exists(f"/proc/{c}") and
+             "Z" not in open(f"/proc/{c}/stat").read().split()[2]]
+    assert alive == []

@@ -138,3 +138,14 @@ def test_table_errors(short, tmp_path):
     (folder / "soundings.csv").unlink()
     with pytest.raises(SurveyFormatError, match="no soundings.csv"):
         read_table(folder)
+
+
+def test_seaward_odometry_without_header_or_with_repeated_stamps_warns(short, tmp_path, caplog):
+    folder = write_seaward(tmp_path / "site", short, short.true_poses)
+    lines = (folder / "odom.csv").read_text().splitlines()
+    (folder / "odom.csv").write_text("\n".join(lines[1:]) + "\n")  # no header row
+    s = read_seaward(folder)
+    assert s.n_pings == short.n_pings and "no ROS column names" in caplog.text
+    (folder / "odom.csv").write_text("\n".join([lines[0], *lines[1:], lines[-1]]) + "\n")
+    assert read_seaward(folder).n_pings == short.n_pings
+    assert "1 odometry rows repeat an earlier time stamp" in caplog.text

@@ -28,6 +28,7 @@ SUFFIXES = {".npz": "bathyslam", ".cereal": "auvlib", ".csv": "table", ".parquet
             ".gsf": "gsf", ".all": "kongsberg_all", ".mb56": "kongsberg_all",
             ".mb57": "kongsberg_all", ".mb58": "kongsberg_all", ".kmall": "kmall", ".xtf": "xtf"}
 LOCAL_LIMIT_M = 1e4  # provided positions beyond this are projected coordinates: move the origin
+MAX_RANGE_M = 15_000.0  # no sounding lies farther from its sonar (the deepest sea is 11 km)
 
 
 def detect_format(path: Path) -> str:
@@ -62,10 +63,26 @@ def read_path(path: Path, fmt: str, *, crs: str = "auto", frame: str = "vehicle"
     module, function = READERS[fmt].split(":")
     reader = getattr(importlib.import_module(f"bathyslam.io.{module}"), function)
     options = {"crs": crs} if fmt in GEOGRAPHIC else {"frame": frame} if fmt == "table" else {}
-    survey = reader(Path(path), **options)
+    survey = drop_far_soundings(reader(Path(path), **options))
     if str(survey.meta.get("name", "")).lower() in GENERIC_STEMS | {""}:
         survey = replace(survey, meta={**survey.meta, "name": survey_name(path)})
     return survey if fmt in GEOGRAPHIC else localise(survey, crs)
+
+
+def drop_far_soundings(survey: Survey) -> Survey:
+    """The survey without soundings beyond `MAX_RANGE_M` of their sonar, counted in
+    meta["dropped"]: one far outlier would otherwise size every grid (and the memory)."""
+    far = np.zeros(survey.n_soundings, dtype=bool)
+    for a in range(0, survey.n_soundings, 1 << 22):
+        block = survey.soundings[a:a + (1 << 22)]
+        far[a:a + len(block)] = np.einsum("ij,ij->i", block, block) > MAX_RANGE_M**2
+    if not far.any():
+        return survey
+    counts = np.bincount(survey.ping_index()[~far], minlength=survey.n_pings)
+    dropped = {**survey.meta.get("dropped", {}), "beyond_15_km": int(far.sum())}
+    return replace(survey, soundings=survey.soundings[~far],
+                   ping_offsets=np.r_[0, np.cumsum(counts)].astype(np.int64),
+                   meta={**survey.meta, "dropped": dropped})
 
 
 def localise(survey: Survey, crs: str = "auto") -> Survey:

@@ -83,11 +83,16 @@ def read_survey(path: str | Path) -> Survey:
         with np.load(path, allow_pickle=False) as npz:
             arrays = {key: npz[key] for key in npz.files}
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
-        raise SurveyFormatError(f"{path}: not a readable bathyslam survey ({err})") from None
+        raise SurveyFormatError(f"{path}: not a readable bathyslam survey ({err})"[:300]) from None
+    except MemoryError:
+        raise SurveyFormatError(f"{path}: a member's header claims more data than memory holds "
+                                "(corrupt)") from None
     try:
         meta = json.loads(str(arrays.pop("meta")))
     except (KeyError, json.JSONDecodeError):
         raise SurveyFormatError(f"{path}: missing or corrupt 'meta' member") from None
+    if not isinstance(meta, dict):
+        raise SurveyFormatError(f"{path}: 'meta' member is not a JSON object")
     if meta.get("format") != FORMAT_NAME:
         raise SurveyFormatError(f"{path}: not a bathyslam survey file")
     if meta.get("version") != FORMAT_VERSION:
@@ -101,5 +106,5 @@ def read_survey(path: str | Path) -> Survey:
         meta = {k: v for k, v in meta.items() if k not in ("format", "version")}
         meta.setdefault("name", survey_name(path))
         return Survey(**arrays, **groups, meta=meta)
-    except TypeError as err:
-        raise SurveyFormatError(f"{path}: unexpected or missing members ({err})") from None
+    except (TypeError, ValueError, IndexError) as err:
+        raise SurveyFormatError(f"{path}: unexpected or missing members ({err})"[:300]) from None

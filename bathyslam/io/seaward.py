@@ -50,14 +50,20 @@ def read_odometry(path: Path) -> tuple[np.ndarray, np.ndarray, Rotation]:
             cols[key] = index
         else:
             raise SurveyFormatError(f"{path}: missing column {name!r} (or index {index})")
+    first = 2  # file line of the first data row
+    if not any(name in header for name, _ in _NAMES.values()):
+        if _is_float(header[0]):  # no header row at all: the first row is data
+            rows, first = [[], *rows], 1
+        log.warning("%s: no ROS column names in the first row; using the authors' column "
+                    "indices (2 = stamp, 5-7 position, 8-11 quaternion)", path)
     table = np.empty((len(rows) - 1, len(_NAMES)))
-    for r, row in enumerate(rows[1:], start=2):
+    for r, row in enumerate(rows[1:], start=first):
         try:
-            table[r - 2] = [float(row[cols[k]]) for k in _NAMES]
+            table[r - first] = [float(row[cols[k]]) for k in _NAMES]
         except (ValueError, IndexError):
             raise SurveyFormatError(f"{path}: line {r}: not a complete numeric odometry row") from None
     if not np.all(np.isfinite(table)):
-        bad = int(np.argmax(~np.isfinite(table).all(axis=1))) + 2
+        bad = int(np.argmax(~np.isfinite(table).all(axis=1))) + first
         raise SurveyFormatError(f"{path}: line {bad}: NaN or infinite odometry value")
     t = table[:, 0] * 1e-9
     order = np.argsort(t, kind="stable")
@@ -65,6 +71,9 @@ def read_odometry(path: Path) -> tuple[np.ndarray, np.ndarray, Rotation]:
         log.warning("%s: odometry rows are not in time order; sorted them", path)
     table, t = table[order], t[order]
     keep = np.concatenate([[True], np.diff(t) > 0])
+    if not keep.all():
+        log.warning("%s: %d odometry rows repeat an earlier time stamp; kept the first of each",
+                    path, int((~keep).sum()))
     table, t = table[keep], t[keep]
     quat = table[:, 4:8]
     norm = np.linalg.norm(quat, axis=1)

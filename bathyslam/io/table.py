@@ -34,6 +34,8 @@ def _find(folder: Path, stem: str) -> Path:
 def read_columns(path: Path, required: tuple[str, ...], optional: tuple[str, ...] = ()
                  ) -> dict[str, np.ndarray]:
     """Numeric columns of a CSV (header row) or Parquet file, by name."""
+    if path.stat().st_size == 0:
+        raise SurveyFormatError(f"{path}: empty file (expected a header row)")
     if path.suffix == ".parquet":
         import pyarrow.parquet as pq
 
@@ -47,15 +49,23 @@ def read_columns(path: Path, required: tuple[str, ...], optional: tuple[str, ...
         try:
             data = np.genfromtxt(path, delimiter=",", names=True, dtype=np.float64,
                                  deletechars="", autostrip=True, invalid_raise=True)
-        except (ValueError, OSError, StopIteration) as err:
-            raise SurveyFormatError(f"{path}: not a readable CSV table ({err})") from None
+        except (ValueError, OSError, StopIteration, IndexError) as err:
+            why = " ".join(str(err).split())  # numpy's message spans several lines
+            raise SurveyFormatError(f"{path}: not a readable CSV table ({why})"[:300]) from None
         names = data.dtype.names or ()
         get = lambda name: np.atleast_1d(data[name])  # noqa: E731
     missing = [c for c in required if c not in names]
     if missing:
         raise SurveyFormatError(f"{path}: missing column(s) {', '.join(missing)} "
                                 f"(has {', '.join(names)})")
-    return {c: np.asarray(get(c), dtype=np.float64) for c in (*required, *optional) if c in names}
+    out = {}
+    for c in (*required, *optional):
+        if c in names:
+            try:
+                out[c] = np.asarray(get(c), dtype=np.float64)
+            except (ValueError, TypeError):
+                raise SurveyFormatError(f"{path}: column {c} is not numeric") from None
+    return out
 
 
 def read_table(folder: str | Path, frame: str = "vehicle") -> Survey:
