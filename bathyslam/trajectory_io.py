@@ -29,5 +29,11 @@ def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         raise BathyslamError(f"{path}: not a readable TUM trajectory ({err})") from None
     if table.shape[1] != 8:
         raise BathyslamError(f"{path}: TUM lines need 8 columns, found {table.shape[1]}")
-    R = Rotation.from_quat(table[:, 4:8]).as_matrix()
+    if not np.isfinite(table).all():
+        raise BathyslamError(f"{path}: line {int(np.argmax(~np.isfinite(table).all(axis=1))) + 1}: "
+                             "NaN or infinite value")
+    norm = np.linalg.norm(table[:, 4:8], axis=1)
+    if np.any(norm < 1e-6):
+        raise BathyslamError(f"{path}: line {int(np.argmax(norm < 1e-6)) + 1}: zero quaternion")
+    R = Rotation.from_quat(table[:, 4:8] / norm[:, None]).as_matrix()
     return table[:, 0], make_poses(R, table[:, 1:4])

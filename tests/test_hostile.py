@@ -242,3 +242,32 @@ def test_kill_9_of_a_run_takes_its_pool_workers_with_it(tmp_path):
     alive = [c for c in children if os.path.exists(f"/proc/{c}") and
              "Z" not in open(f"/proc/{c}/stat").read().split()[2]]
     assert alive == []
+
+
+@pytest.mark.parametrize("damage, fragment", [
+    ("zero quaternion", "trajectory_optimized.tum: line 3: zero quaternion"),
+    ("garbled loops.csv", "loops.csv: line 2: the row is not as wide as the header"),
+    ("non-numeric loops.csv", "loops.csv: line 2: true_pose_error_m is not a number"),
+])
+def test_evaluate_on_damaged_run_files_is_one_line(earlier_run, tmp_path, damage, fragment):
+    import shutil
+
+    _, run = earlier_run
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    if damage == "zero quaternion":
+        lines = (copy / "trajectory_optimized.tum").read_text().splitlines()
+        lines[2] = " ".join(lines[2].split()[:4] + ["0", "0", "0", "0"])
+        (copy / "trajectory_optimized.tum").write_text("\n".join(lines) + "\n")
+    else:
+        lines = (copy / "loops.csv").read_text().splitlines()
+        header = lines[0].split(",")
+        row = ["1"] * len(header)
+        if damage == "garbled loops.csv":
+            row = row[:5]
+        else:
+            row[header.index("true_pose_error_m")] = "abc"
+        (copy / "loops.csv").write_text("\n".join([lines[0], ",".join(row)]) + "\n")
+    out = bathyslam("evaluate", str(copy))
+    assert out.returncode == 2 and fragment in out.stderr, out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1

@@ -30,12 +30,23 @@ def _require(path: Path) -> Path:
 
 def loop_metrics(loops_csv: Path, half_size_m: float) -> dict:
     """Counts of proposed / verified / accepted loops and, with labels, their precision."""
-    with open(loops_csv, newline="") as fh:
-        reader = csv.DictReader(fh)
-        missing = {"decision", "label", "true_pose_error_m"} - set(reader.fieldnames or ())
-        if missing:
-            raise BathyslamError(f"{loops_csv}: not a bathyslam loops.csv (no {', '.join(sorted(missing))} column)")
-        rows = list(reader)
+    try:
+        with open(loops_csv, newline="") as fh:
+            reader = csv.DictReader(fh)
+            missing = {"decision", "label", "true_pose_error_m"} - set(reader.fieldnames or ())
+            if missing:
+                raise BathyslamError(f"{loops_csv}: not a bathyslam loops.csv (no "
+                                     f"{', '.join(sorted(missing))} column)")
+            rows = list(reader)
+    except (UnicodeDecodeError, csv.Error) as err:
+        raise BathyslamError(f"{loops_csv}: not a readable CSV file ({err})"[:300]) from None
+    for n, r in enumerate(rows, start=2):
+        if None in r or any(v is None for v in r.values()):
+            raise BathyslamError(f"{loops_csv}: line {n}: the row is not as wide as the header")
+        try:
+            float(r["true_pose_error_m"] or 0.0)
+        except ValueError:
+            raise BathyslamError(f"{loops_csv}: line {n}: true_pose_error_m is not a number") from None
     accepted = [r for r in rows if r.get("decision") == "accepted"]
     out = {"pairs_scored": len(rows),
            "proposed": sum(r["decision"] != "no loop" for r in rows),

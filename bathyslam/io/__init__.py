@@ -1,7 +1,10 @@
 """Survey readers and writers, one module per format, behind one registry.
 
 `open_survey(config)` returns a `Survey` for any configured dataset; `open_path(path)` guesses
-the format from the path alone (used by `info`). Reader modules are imported lazily.
+the format from the path alone (used by `info`), and merges a folder, glob or list of line
+files into one survey. Every survey comes out in its local frame (`localise`, or the vendor
+readers' own projection) with soundings beyond `MAX_RANGE_M` dropped and counted. Reader
+modules are imported lazily.
 """
 
 from __future__ import annotations
