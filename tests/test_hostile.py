@@ -271,3 +271,10 @@ def test_evaluate_on_damaged_run_files_is_one_line(earlier_run, tmp_path, damage
     out = bathyslam("evaluate", str(copy))
     assert out.returncode == 2 and fragment in out.stderr, out.stderr
     assert len(out.stderr.strip().splitlines()) == 1
+
+
+def test_benchmark_on_a_survey_without_revisits_is_one_line(tmp_path):
+    out = bathyslam("benchmark", str(tiny_yaml(tmp_path)), "--quick", "-o", str(tmp_path / "b"),
+                    "--set", "pcss.exclude_recent_pings=100000")
+    assert out.returncode == 2 and "nothing to benchmark: tiny: no revisit" in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1

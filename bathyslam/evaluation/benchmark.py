@@ -19,6 +19,7 @@ import numpy as np
 
 from bathyslam.compute import executor
 from bathyslam.config import BathySlamConfig
+from bathyslam.errors import BathyslamError
 from bathyslam.evaluation.baselines import baselines
 from bathyslam.evaluation.loops import (average_precision, balanced_pairs, plot_pr,
                                         position_free_similarities)
@@ -181,6 +182,11 @@ def benchmark(configs: list[BathySlamConfig], out_dir: Path, quick: bool = False
         pairs, labels = balanced_pairs(run.truth[run.pings, :2, 3], run.pings, run.d,
                                        config.pcss.exclude_recent_pings, rng,
                                        max_per_class=QUICK_PAIRS if quick else FULL_PAIRS)
+        if not len(pairs):
+            results["surveys"][name] = {"error": "no revisit: no keyframe pair satisfies the "
+                                        "paper's protocol (positive < 0.5 d, "
+                                        f"{config.pcss.exclude_recent_pings} pings apart)"}
+            continue
         with executor(config.compute) as pool:
             methods = detector_table(run, pairs, pool, quick)
             slam = slam_table(run, pool, out_dir / name, quick)
@@ -196,6 +202,9 @@ def benchmark(configs: list[BathySlamConfig], out_dir: Path, quick: bool = False
         results["surveys"][name] = {"positives": int(labels.sum()),
                                     "negatives": int((labels == 0).sum()),
                                     "methods": methods, "slam": slam}
+    if not any("methods" in v for v in results["surveys"].values()):
+        raise BathyslamError("nothing to benchmark: " + "; ".join(
+            f"{name}: {v['error']}" for name, v in results["surveys"].items()))
     write_json(out_dir / "benchmark.json", results)
     write_text(out_dir / "benchmark.md", report_markdown(results))
     return results
@@ -208,6 +217,8 @@ def report_markdown(results: dict) -> str:
     lines = ["# Loop detection benchmark" + (" (quick)" if results["quick"] else ""), ""]
     if results.get("command"):
         lines += [f"`{results['command']}` (AP and SLAM numbers are deterministic; timings are not)", ""]
+    lines += [f"Not benchmarked: {name} ({v['error']})." for name, v in results["surveys"].items()
+              if "error" in v]
     lines += ["## Average precision, the paper's balanced protocol", "",
               "paper: pairs scored as the paper does (PCSS's nearest pairing compares the crops",
               "in the DR frame, so it sees the DR positions); position-free: every crop shifted",
