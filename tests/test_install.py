@@ -101,3 +101,27 @@ def test_benchmark_without_opencv_names_the_extra(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert "'SIFT keypoints (Hammond 2015)': \"pip install 'bathyslam[baselines]'\"" in out.stdout
     assert "'Scan Context': None" in out.stdout
+
+
+def test_a_vendor_reader_without_the_formats_extra_names_it(monkeypatch, tmp_path):
+    import importlib
+
+    import pytest
+
+    from bathyslam import extras
+    from bathyslam.errors import BathyslamError
+    from bathyslam.io import open_path
+
+    real = importlib.import_module
+
+    def missing(name, *args):
+        if name in ("GSFU.gsfu", "KMALL.kmall", "pyxtf"):
+            raise ImportError(f"No module named {name!r}")
+        return real(name, *args)
+
+    monkeypatch.setattr(extras.importlib, "import_module", missing)
+    for suffix, what in ((".gsf", "reading GSF"), (".kmall", "reading .kmall"), (".xtf", "reading XTF")):
+        path = tmp_path / f"line{suffix}"
+        path.write_bytes(b"\0" * 64)
+        with pytest.raises(BathyslamError, match=rf"{what} needs .*: pip install 'bathyslam\[formats\]'"):
+            open_path(path)
