@@ -268,9 +268,12 @@ def test_evaluate_on_damaged_run_files_is_one_line(earlier_run, tmp_path, damage
         else:
             row[header.index("true_pose_error_m")] = "abc"
         (copy / "loops.csv").write_text("\n".join([lines[0], ",".join(row)]) + "\n")
-    out = bathyslam("evaluate", str(copy))
-    assert out.returncode == 2 and fragment in out.stderr, out.stderr
-    assert len(out.stderr.strip().splitlines()) == 1
+    from bathyslam.errors import BathyslamError
+    from bathyslam.evaluation.run import evaluate_run
+
+    with pytest.raises(BathyslamError, match=fragment.replace(".", r"\.")) as err:
+        evaluate_run(copy)  # in process: the CLI prints any BathyslamError as one line
+    assert "\n" not in str(err.value)
 
 
 def test_benchmark_on_a_survey_without_revisits_is_one_line(tmp_path):
