@@ -71,8 +71,7 @@ class Georef:
 
     def meta(self, first_xy: tuple[float, float]) -> dict:
         """The survey-meta entries: CRS, origin, and the WGS84 position of `first_xy` (local)."""
-        lon, lat = _transformer(self.crs, "EPSG:4326").transform(
-            float(first_xy[0]) + self.origin_m[0], float(first_xy[1]) + self.origin_m[1])
+        lat, lon = self.to_wgs84(float(first_xy[0]), float(first_xy[1]))
         return {"crs": self.crs, "origin_m": list(self.origin_m),
                 "origin_wgs84": {"lat_deg": float(lat), "lon_deg": float(lon)}}
 

@@ -76,8 +76,7 @@ class Survey:
         """The pings at the indices `pings` (increasing) with their soundings and poses; the
         sensor streams (IMU, DVL, depth) are left out."""
         counts = self.beams_per_ping()[pings]
-        before = np.r_[0, np.cumsum(counts)[:-1]]
-        index = np.arange(counts.sum()) + np.repeat(self.ping_offsets[pings] - before, counts)
+        index = sounding_index(self.ping_offsets[pings], counts)
 
         def pick(a):
             return None if a is None else a[pings]
@@ -110,6 +109,13 @@ class Survey:
             out[a:b] = np.einsum("nij,nj->ni", block[idx, :3, :3], self.soundings[a:b])
             out[a:b] += block[idx, :3, 3]
         return out
+
+
+def sounding_index(starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Indices of the soundings of pings that start at `starts` with `counts` soundings each,
+    ping after ping: the gather that reorders or subsets the pings of a flat sounding array."""
+    before = np.r_[0, np.cumsum(counts)[:-1]]
+    return np.arange(int(np.sum(counts))) + np.repeat(starts - before, counts)
 
 
 def _fail(name: str, problem: str) -> None:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from test_cli import ROOT, tiny_yaml
+from test_cli import ROOT, bathyslam, tiny_yaml
 
 BLOCKED = {"open3d": "No module named 'open3d' (blocked by the test)",
            "cv2": "No module named 'cv2' (blocked by the test)"}
@@ -26,11 +26,6 @@ def blocked_env(tmp_path: Path, messages: dict[str, str] = BLOCKED) -> dict[str,
         (stubs / module).mkdir(parents=True, exist_ok=True)
         (stubs / module / "__init__.py").write_text(f"raise ImportError({message!r})\n")
     return {**os.environ, "PYTHONPATH": os.pathsep.join([str(stubs), str(ROOT)])}
-
-
-def bathyslam(env: dict, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "bathyslam", *args], capture_output=True,
-                          text=True, cwd=ROOT, env=env)
 
 
 def read_ply(path: Path) -> tuple[list[str], np.ndarray]:
@@ -53,9 +48,9 @@ def test_simulate_and_info_run_without_open3d_and_opencv(tmp_path):
     check = subprocess.run([sys.executable, "-c", "import open3d"], env=env, capture_output=True,
                            text=True)
     assert check.returncode != 0 and "blocked by the test" in check.stderr
-    sim = bathyslam(env, "simulate", str(tiny_yaml(tmp_path)), "-o", str(tmp_path / "sim"))
+    sim = bathyslam("simulate", str(tiny_yaml(tmp_path)), "-o", str(tmp_path / "sim"), env=env)
     assert sim.returncode == 0, sim.stderr
-    info = bathyslam(env, "info", str(tmp_path / "sim"), "--json")
+    info = bathyslam("info", str(tmp_path / "sim"), "--json", env=env)
     assert info.returncode == 0, info.stderr
 
 

@@ -18,7 +18,7 @@ import numpy as np
 
 from bathyslam.config import BathySlamConfig
 from bathyslam.errors import BathyslamError
-from bathyslam.survey import Survey
+from bathyslam.survey import Survey, sounding_index
 
 
 READERS: dict[str, str] = {  # format -> "module:function" under bathyslam.io, imported lazily
@@ -181,11 +181,10 @@ def merge_lines(surveys: list[Survey], files: list[Path]) -> Survey:
                              "(the same line twice?)")
     ping_file = np.concatenate([np.full(s.n_pings, i) for i, s in enumerate(surveys)])[order]
     counts = np.concatenate([s.beams_per_ping() for s in surveys])[order]
-    starts = np.concatenate([s.ping_offsets[:-1] + sum(x.n_soundings for x in surveys[:i])
-                             for i, s in enumerate(surveys)])[order]
+    first = np.cumsum([0] + [s.n_soundings for s in surveys[:-1]])  # of each file, in the concat
+    starts = np.concatenate([s.ping_offsets[:-1] + f for s, f in zip(surveys, first)])[order]
     soundings = np.concatenate([s.soundings for s in surveys])
-    before = np.r_[0, np.cumsum(counts)[:-1]]
-    index = np.arange(counts.sum()) + np.repeat(starts - before, counts)
+    index = sounding_index(starts, counts)
     dropped: dict[str, int] = {}
     for s in surveys:
         for key, value in s.meta.get("dropped", {}).items():

@@ -12,6 +12,7 @@ per-sounding struct loop read 31,000 soundings/s, the vectorised read here is fa
 
 from __future__ import annotations
 
+import mmap
 import struct
 from pathlib import Path
 
@@ -28,7 +29,7 @@ _SOUNDING = {"names": ["detectionType", "z", "y", "x"], "formats": ["u1", "<f4",
              "offsets": [3, 96, 100, 104]}
 
 
-def index_kmall(path: Path, data: bytes) -> list[tuple[bytes, int, float]]:
+def index_kmall(path: Path, data) -> list[tuple[bytes, int, float]]:
     """(type, byte offset, time) of every datagram; a length that does not close on its own
     trailing copy is an error naming the offset."""
     out, offset = [], 0
@@ -53,12 +54,12 @@ def read_kmall(path: str | Path, crs: str = "auto") -> Survey:
     path = Path(path)
     kmall = require("KMALL.kmall", "reading .kmall")
     try:
-        data = path.read_bytes()
+        if path.stat().st_size == 0:
+            raise SurveyFormatError(f"{path}: empty file")
+        with open(path, "rb") as fh, mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as data:
+            mrz = [(o, t) for kind, o, t in index_kmall(path, data) if kind == b"#MRZ"]
     except OSError as err:
         raise SurveyFormatError(f"{path}: cannot read ({err.strerror})") from None
-    if not data:
-        raise SurveyFormatError(f"{path}: empty file")
-    mrz = [(o, t) for kind, o, t in index_kmall(path, data) if kind == b"#MRZ"]
     reader = kmall.kmall(str(path))
     reader.OpenFiletoRead()
     times, lats, lons, heads, ups, beams = [], [], [], [], [], []

@@ -13,6 +13,7 @@ refuses the big-endian one (docs/formats.md).
 from __future__ import annotations
 
 import calendar
+import mmap
 from pathlib import Path
 
 import numpy as np
@@ -33,11 +34,12 @@ def read_kongsberg_all(path: str | Path, crs: str = "auto") -> Survey:
     """Read a .all file (either byte order) into a Survey with levelled soundings."""
     path = Path(path)
     try:
-        raw = np.fromfile(path, dtype=np.uint8)
+        if path.stat().st_size < 24:
+            raise SurveyFormatError(f"{path}: empty or too short for a Kongsberg .all file")
+        with open(path, "rb") as fh:  # mapped: pages in what is read, not the whole file
+            raw = np.frombuffer(mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ), np.uint8)
     except OSError as err:
         raise SurveyFormatError(f"{path}: cannot read ({err.strerror})") from None
-    if raw.size < 24:
-        raise SurveyFormatError(f"{path}: empty or too short for a Kongsberg .all file")
     e = _byte_order(path, raw)
     header = np.dtype([(n, e + t) for n, t in _HEADER])
     pings, fixes = [], []

@@ -20,7 +20,7 @@ import numpy as np
 from bathyslam.crs import Georef
 from bathyslam.errors import SurveyFormatError
 from bathyslam.geometry import euler_to_matrix, make_poses
-from bathyslam.survey import Survey
+from bathyslam.survey import Survey, sounding_index
 
 log = logging.getLogger(__name__)
 FIX_SLACK_S = 2.0  # a ping this far outside the position records still takes the nearest fix
@@ -65,8 +65,7 @@ def swaths_to_survey(sw: Swaths, *, path, source: str, crs: str = "auto",
     if np.any(np.diff(order) < 0):
         log.warning("%s: pings are not in time order; sorted them", path)
     counts = np.diff(sw.offsets)[order]
-    before = np.r_[0, np.cumsum(counts)[:-1]]
-    beam = np.arange(counts.sum()) + np.repeat(sw.offsets[order] - before, counts)
+    beam = sounding_index(sw.offsets[order], counts)
     t = sw.time_s[order]
     inside = (t >= ft[0] - FIX_SLACK_S) & (t <= ft[-1] + FIX_SLACK_S)
     dropped["outside_position_records"] = int((~inside).sum())
