@@ -223,49 +223,46 @@ def _print_run(cfg, report: dict, run_dir: Path) -> None:
         table.add_row(name, "[yellow]skipped[/]", "-")
     console.print(_summary_table(report["survey"]))
     console.print(table)
-    console.print(_results_table(cfg, report["stages"]))
+    console.print(_results_table(cfg, report))
     why = report["stages"].get("submaps", {}).get("no_loops_because")
     if why:
         console.print(f"[yellow]no loops searched[/]: {why}")
     console.print(f"outputs in {run_dir}")
 
 
-def _results_table(cfg, stages: dict) -> Table:
+def _results_table(cfg, report: dict) -> Table:
     """Loops proposed / accepted, ATE and consistency before and after, what DR drifted."""
     table = Table(title="results")
     table.add_column("metric")
     table.add_column("dead reckoning", justify="right")
     table.add_column("optimised", justify="right")
-    nav, det = stages.get("navigation", {}), stages.get("detection", {})
-    ver, mp = stages.get("verification", {}), stages.get("mapping", {})
+    stages, ev = report["stages"], report.get("evaluation", {})
+    det, ver, graph = stages.get("detection", {}), stages.get("verification", {}), stages.get("graph", {})
+    mp, nav, loops = stages.get("mapping", {}), ev.get("navigation", {}), ev.get("loops", {})
     if "max_drift_pct" in nav:
         table.add_row("DR max drift (% of distance)", f"{nav['max_drift_pct']:.2f}", "")
     if det:
         table.add_row(f"loops proposed (Gamma > {cfg.pcss.score_threshold})",
                       f"{det['loops']:,} of {det['pairs_scored']:,} pairs", "")
-        for key in ("paper_protocol", "position_free_protocol"):
-            if key in det and "ap" in det[key]:
-                table.add_row(f"detector AP, {key.replace('_', ' ')}", f"{det[key]['ap']:.3f}", "")
-    graph, ref = stages.get("graph", {}), stages.get("refinement", {})
-    if "rounds" in ref:
-        table.add_row(f"refinement: loops accepted in {len(ref['rounds'])} round(s)", "",
-                      f"{ref['accepted']:,} (of {sum(r['verified'] for r in ref['rounds']):,} "
-                      f"verified, {ref['pairs_scored']:,} new pairs)")
-    for label, entry, count in (("loops accepted by ICP", ver, "accepted"),
-                                ("loops kept by the graph", graph, "loops_kept")):
+    for key in ("paper_protocol", "position_free_protocol"):
+        if "ap" in ev.get(key, {}):
+            table.add_row(f"detector AP, {key.replace('_', ' ')}", f"{ev[key]['ap']:.3f}", "")
+    for label, entry, count, total, truth in (
+            ("loops accepted by verification", ver, "accepted", "verified", loops.get("verified")),
+            ("loops kept by the graph", graph, "loops_kept", "loop_factors", loops.get("kept"))):
         if count not in entry:
             continue
-        row = f"{entry[count]:,} of {entry['verified'] if entry is ver else entry['loop_factors']:,}"
-        if "accepted_error_over_0p1d" in entry:
-            precision = entry["accepted_precision"]
+        row = f"{entry[count]:,} of {entry[total]:,}"
+        if truth:
+            precision = truth["precision"]
             row += (f" (precision {'n/a' if precision is None else f'{precision:.2f}'}, "
-                    f"pose error max {entry['pose_error_max_m']:.2f} m)")
+                    f"pose error max {truth['pose_error_max_m']:.2f} m)")
         table.add_row(label, "", row)
-    if "dr" in mp:
-        table.add_row("ATE RMSE (m)", f"{mp['dr']['ate_rmse_m']:.2f}",
-                      f"{mp['optimised']['ate_rmse_m']:.2f}")
-        table.add_row(f"RPE per {mp['dr']['rpe_delta_m']:.0f} m (m)",
-                      f"{mp['dr']['rpe_trans_rmse_m']:.3f}", f"{mp['optimised']['rpe_trans_rmse_m']:.3f}")
+    if "dr" in ev:
+        table.add_row("ATE RMSE (m)", f"{ev['dr']['ate_rmse_m']:.2f}",
+                      f"{ev['optimised']['ate_rmse_m']:.2f}")
+        table.add_row(f"RPE per {ev['dr']['rpe_delta_m']:.0f} m (m)",
+                      f"{ev['dr']['rpe_trans_rmse_m']:.3f}", f"{ev['optimised']['rpe_trans_rmse_m']:.3f}")
     if "before" in mp:
         table.add_row("map consistency error (m)", f"{mp['before']['consistency_mean_m']:.3f}",
                       f"{mp['after']['consistency_mean_m']:.3f}")

@@ -10,7 +10,7 @@ from __future__ import annotations
 import os
 from contextlib import contextmanager
 from functools import partial
-from typing import Any, Callable, Iterable, Iterator, Sequence
+from typing import Any, Callable, Iterable, Iterator, Protocol, Sequence
 
 from threadpoolctl import threadpool_limits
 
@@ -18,6 +18,12 @@ from bathyslam.config import ComputeConfig
 from bathyslam.errors import BathyslamError
 
 Progress = Callable[[int, int], None]
+
+
+class Executor(Protocol):
+    """What every backend offers: `fn` over `items`, results in input order."""
+
+    def map(self, fn: Callable, items: Sequence, progress: Progress | None = None) -> list: ...
 
 
 def _collect(results: Iterable, total: int, progress: Progress | None) -> list:
@@ -88,7 +94,7 @@ def _die_with_parent(parent: int) -> None:
 
 
 @contextmanager
-def executor(cfg: ComputeConfig) -> Iterator[Any]:
+def executor(cfg: ComputeConfig) -> Iterator[Executor]:
     """The configured executor, shut down (or disconnected) on exit."""
     if cfg.executor == "serial" or (cfg.executor == "processes" and _workers(cfg) <= 1):
         yield SerialExecutor()

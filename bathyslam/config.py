@@ -283,9 +283,9 @@ class GraphConfig(StrictModel):
     reject_weight: float = Field(0.1, ge=0, lt=1, description="drop loops whose robust weight at "
                                  "the solution is below this, then solve again (0 = keep all)")
     relinearize_threshold: float = Field(0.01, gt=0, description="iSAM2 relinearisation threshold")
-    refine_rounds: int = Field(0, ge=0, description="after solving, search for loops again up to "
-                               "this many times with the keyframes at their optimised poses "
-                               "(long surveys whose DR has drifted beyond d at the revisits)")
+    window_keyframes: int = Field(8, ge=1, le=4096, description="keyframes searched, scored and "
+                                  "verified together in one estimate (in parallel), before "
+                                  "their loops update it")
     prior_sigma_deg: float = Field(0.01, gt=0, description="prior on the first keyframe: rotation")
     prior_sigma_m: float = Field(0.01, gt=0, description="prior on the first keyframe: position")
     odometry_sigma_floor_deg: float = Field(0.01, ge=0, description="least odometry rotation sigma")

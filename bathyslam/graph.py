@@ -1,17 +1,17 @@
 """The pose graph (DESIGN.md, Pose graph): keyframe poses in gtsam, solved by iSAM2.
 
 A prior on the first keyframe, BetweenFactorPose3 odometry with the DR relative covariance,
-and BetweenFactorPose3 loop factors under a robust kernel (Cauchy by default). iSAM2 is
-updated keyframe by keyframe in survey order, each loop entering when its later keyframe
-does, as an online system would; an optional batch solve (Levenberg-Marquardt, or GNC)
-polishes the result. Loops whose robust weight at the solution falls below `reject_weight` (they
+and BetweenFactorPose3 loop factors under a robust kernel (Cauchy by default). `PoseGraph`
+grows in survey order and iSAM2 gets only the new factors at each update, as an online
+system's would (the SLAM core searches the next keyframes in that estimate); an optional
+batch solve (Levenberg-Marquardt, or GNC) polishes the result. Loops whose robust weight at the solution falls below `reject_weight` (they
 disagree with the odometry and the other loops) are dropped and the graph solved once more.
 Covariances are in gtsam's Pose3 tangent order [rot, trans].
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +19,10 @@ import numpy as np
 from bathyslam.config import GraphConfig
 from bathyslam.errors import BathyslamError
 from bathyslam.outputs import atomic_path
+
+
+LOOP_ITERATIONS = 20  # most extra iSAM2 iterations after an update that added loops
+SETTLED_M = 0.01  # ... stopping once no keyframe moves more than this
 
 
 @dataclass(frozen=True)
@@ -94,78 +98,185 @@ def _prior(pose: np.ndarray, cfg: GraphConfig):
 
 
 def _poses(values, n: int) -> np.ndarray:
+    """The n keyframe poses (n, 4, 4) of `values` (keys X(0)..X(n-1), in key order)."""
+    import gtsam
+
+    flat = gtsam.utilities.extractPose3(values)  # (n, 12): rotation row by row, translation
+    if len(flat) != n:
+        raise ValueError(f"{len(flat)} poses in the values, expected {n}")
+    out = np.tile(np.eye(4), (n, 1, 1))
+    out[:, :3, :3] = flat[:, :9].reshape(-1, 3, 3)
+    out[:, :3, 3] = flat[:, 9:]
+    return out
+
+
+class PoseGraph:
+    """The keyframe graph as it grows: `add_keyframe` / `add_loop` queue factors, `update`
+    hands only the new ones to iSAM2 (VisualISAM2Example style), `estimate` reads the
+    current solution, `solve` polishes it and disowns loops."""
+
+    def __init__(self, cfg: GraphConfig) -> None:
+        import gtsam
+
+        self.cfg = cfg
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(cfg.relinearize_threshold)
+        params.relinearizeSkip = 1
+        params.setFactorization("QR")  # Cholesky met "indeterminate system" on DR chains; QR did not
+        self._isam = gtsam.ISAM2(params)
+        self._new, self._values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        self.initial: list[np.ndarray] = []  # DR pose of each keyframe
+        self.odometry: list[Edge] = []
+        self.loops: list[Edge] = []
+        self._estimate = np.zeros((0, 4, 4))
+        self._new_loops = False
+
+    @classmethod
+    def from_config(cls, cfg: GraphConfig) -> "PoseGraph":
+        return cls(cfg)
+
+    def __len__(self) -> int:
+        return len(self.initial)
+
+    def add_keyframe(self, dr_pose: np.ndarray, odometry: Edge | None = None) -> int:
+        """Keyframe k (the next id) at its DR pose: a prior for the first, else the odometry
+        edge from k - 1, with the guess k - 1's current estimate composed with it."""
+        from gtsam.symbol_shorthand import X
+
+        k = len(self.initial)
+        if k == 0:
+            self._new.add(_prior(dr_pose, self.cfg))
+            guess = clean_pose(dr_pose)
+        else:
+            if odometry is None or (odometry.i, odometry.j) != (k - 1, k):
+                raise ValueError(f"keyframe {k} needs the odometry edge ({k - 1}, {k})")
+            self.odometry.append(odometry)
+            self._new.add(_factor(odometry, None))
+            last = (self._values.atPose3(X(k - 1)) if self._values.exists(X(k - 1))
+                    else clean_pose(self._estimate[k - 1]))
+            guess = last.compose(clean_pose(odometry.T))
+        self._values.insert(X(k), guess)
+        self.initial.append(np.asarray(dr_pose, dtype=float))
+        return k
+
+    def add_loop(self, edge: Edge) -> None:
+        """A loop factor (robust kernel) between two keyframes already added."""
+        if not 0 <= edge.i < edge.j < len(self.initial):
+            raise ValueError(f"loop ({edge.i}, {edge.j}) between keyframes not in the graph")
+        self.loops.append(edge)
+        self._new.add(_factor(edge, self.cfg))
+        self._new_loops = True
+
+    def update(self) -> None:
+        """iSAM2 with the factors and keyframes added since the last update (more iterations
+        after loops, which can move the solution far)."""
+        import gtsam
+
+        if self._new.size() == 0 and self._values.size() == 0:
+            return
+        n = len(self.initial)
+        try:
+            self._isam.update(self._new, self._values)
+            self._estimate = _poses(self._isam.calculateEstimate(), n)
+            for _ in range(LOOP_ITERATIONS if self._new_loops else 0):
+                # a loop that closes a large drift starts far out in its robust kernel, whose
+                # weight then is tiny: iterate (iSAM2 relinearises) until the poses settle
+                self._isam.update()
+                before, self._estimate = self._estimate, _poses(self._isam.calculateEstimate(), n)
+                if np.abs(self._estimate[:, :3, 3] - before[:, :3, 3]).max() < SETTLED_M:
+                    break
+        except RuntimeError as err:
+            raise _graph_error(err) from None
+        self._new, self._values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        self._new_loops = False
+
+    def estimate(self) -> np.ndarray:
+        """The keyframe poses (K, 4, 4) at the last update."""
+        return self._estimate
+
+    def solve(self) -> GraphResult:
+        """The optional batch polish of iSAM2's estimate, then the robust weight of each
+        loop; loops below `reject_weight` are dropped and the graph solved once more."""
+        try:
+            return self._solve()
+        except RuntimeError as err:
+            raise _graph_error(err) from None
+
+    def _solve(self) -> GraphResult:
+        import gtsam
+
+        self.update()
+        cfg, n, loops = self.cfg, len(self.initial), self.loops
+        if n == 0:  # no keyframes (a survey too short or too sparse): nothing to solve
+            none = np.zeros((0, 4, 4))
+            return GraphResult(none, none, 0.0, 0.0, np.zeros(0), np.zeros(0, dtype=bool))
+        online = self._isam.calculateEstimate()
+        full = self._graph(loops)
+        estimate = online
+        if cfg.batch == "lm":
+            estimate = gtsam.LevenbergMarquardtOptimizer(full, online,
+                                                         gtsam.LevenbergMarquardtParams()).optimize()
+        elif cfg.batch == "gnc":
+            estimate = _gnc(self.initial, self.odometry, loops, online, cfg)
+        weights = np.array([_weight(_factor(e, cfg), estimate, cfg) for e in loops])
+        kept = weights >= cfg.reject_weight
+        if not kept.all():  # drop the loops the solution disowns and solve once more without them
+            full = self._graph([e for e, k in zip(loops, kept) if k])
+            estimate = gtsam.LevenbergMarquardtOptimizer(full, estimate,
+                                                         gtsam.LevenbergMarquardtParams()).optimize()
+            weights = np.where(kept, [_weight(_factor(e, cfg), estimate, cfg) for e in loops],
+                               weights)
+        return GraphResult(poses=_poses(estimate, n), online_poses=_poses(online, n),
+                           initial_error=float(full.error(_values(self.initial))),
+                           final_error=float(full.error(estimate)), loop_weights=weights,
+                           kept=kept)
+
+    def _graph(self, loops: list[Edge]):
+        """Prior, odometry and `loops` as one factor graph (for the batch solves)."""
+        import gtsam
+
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(_prior(self.initial[0], self.cfg))
+        for e in self.odometry:
+            graph.add(_factor(e, None))
+        for e in loops:
+            graph.add(_factor(e, self.cfg))
+        return graph
+
+
+def _values(poses) -> "gtsam.Values":
+    import gtsam
     from gtsam.symbol_shorthand import X
 
-    return np.array([values.atPose3(X(k)).matrix() for k in range(n)])
+    values = gtsam.Values()
+    for k, T in enumerate(poses):
+        values.insert(X(k), clean_pose(T))
+    return values
+
+
+def _graph_error(err: RuntimeError) -> BathyslamError:
+    """gtsam's errors on an ill-posed graph as one line."""
+    lines = [line for line in str(err).splitlines() if line.strip()]
+    return BathyslamError(f"pose graph: gtsam could not solve it ({' '.join(lines[:2])})")
 
 
 def optimise(initial: np.ndarray, odometry: list[Edge], loops: list[Edge],
              cfg: GraphConfig) -> GraphResult:
-    """iSAM2 over the keyframes in survey order, then the optional batch solve; gtsam's
-    errors on an ill-posed graph become one-line `BathyslamError`s."""
-    try:
-        return _optimise(initial, odometry, loops, cfg)
-    except RuntimeError as err:
-        lines = [line for line in str(err).splitlines() if line.strip()]
-        raise BathyslamError(f"pose graph: gtsam could not solve it ({' '.join(lines[:2])})") from None
-
-
-def _optimise(initial: np.ndarray, odometry: list[Edge], loops: list[Edge],
-              cfg: GraphConfig) -> GraphResult:
-    import gtsam
-    from gtsam.symbol_shorthand import X
-
-    n = len(initial)
-    if n == 0:  # no keyframes (a survey too short or too sparse): nothing to solve
-        none = np.zeros((0, 4, 4))
-        return GraphResult(none, none, 0.0, 0.0, np.zeros(0), np.zeros(0, dtype=bool))
-    by_later: dict[int, list[Edge]] = {}
-    for e in loops:
-        by_later.setdefault(e.j, []).append(e)
-    params = gtsam.ISAM2Params()
-    params.setRelinearizeThreshold(cfg.relinearize_threshold)
-    params.relinearizeSkip = 1
-    params.setFactorization("QR")  # Cholesky met "indeterminate system" on DR chains; QR did not
-    isam = gtsam.ISAM2(params)
-    full = gtsam.NonlinearFactorGraph()
-    dr_values = gtsam.Values()
-    estimate = None
-    for k in range(n):
-        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        if k == 0:
-            graph.add(_prior(initial[0], cfg))
-            guess = clean_pose(initial[0])
-        else:
-            graph.add(_factor(odometry[k - 1], None))
-            guess = estimate.atPose3(X(k - 1)).compose(clean_pose(odometry[k - 1].T))
-        for e in by_later.get(k, ()):
-            graph.add(_factor(e, cfg))
-        values.insert(X(k), guess)
-        dr_values.insert(X(k), clean_pose(initial[k]))
-        isam.update(graph, values)
-        estimate = isam.calculateEstimate()
-        full.push_back(graph)
-    online = estimate
-    if cfg.batch == "lm":
-        estimate = gtsam.LevenbergMarquardtOptimizer(full, online, gtsam.LevenbergMarquardtParams()
-                                                     ).optimize()
-    elif cfg.batch == "gnc":
-        estimate = _gnc(initial, odometry, loops, online, cfg)
-    weights = np.array([_weight(_factor(e, cfg), estimate, cfg) for e in loops])
-    kept = weights >= cfg.reject_weight
-    if not kept.all():  # drop the loops the solution disowns and solve once more without them
-        full = gtsam.NonlinearFactorGraph()
-        full.add(_prior(initial[0], cfg))
-        for e in odometry:
-            full.add(_factor(e, None))
-        for e in (e for e, k in zip(loops, kept) if k):
-            full.add(_factor(e, cfg))
-        estimate = gtsam.LevenbergMarquardtOptimizer(full, estimate,
-                                                     gtsam.LevenbergMarquardtParams()).optimize()
-        weights = np.where(kept, [_weight(_factor(e, cfg), estimate, cfg) for e in loops], weights)
-    return GraphResult(poses=_poses(estimate, n), online_poses=_poses(online, n),
-                       initial_error=float(full.error(dr_values)),
-                       final_error=float(full.error(estimate)), loop_weights=weights, kept=kept)
+    """The whole graph at once: keyframes in survey order, each loop entering with its later
+    keyframe, one iSAM2 update per keyframe, then `PoseGraph.solve`; loop weights in the
+    order of `loops`."""
+    graph = PoseGraph(cfg)
+    order = sorted(range(len(loops)), key=lambda n: loops[n].j)
+    at = 0
+    for k in range(len(initial)):
+        graph.add_keyframe(initial[k], odometry[k - 1] if k else None)
+        while at < len(order) and loops[order[at]].j == k:
+            graph.add_loop(loops[order[at]])
+            at += 1
+        graph.update()
+    result = graph.solve()
+    back = np.argsort(order)
+    return replace(result, loop_weights=result.loop_weights[back], kept=result.kept[back])
 
 
 def _gnc(initial, odometry, loops, start, cfg: GraphConfig):
@@ -196,13 +307,11 @@ def write_g2o(path: Path, odometry: list[Edge], loops: list[Edge], poses: np.nda
     """graph.g2o with the base Gaussians (gtsam.writeG2o rejects robust models; it also
     drops the prior and writes keys as bare indices)."""
     import gtsam
-    from gtsam.symbol_shorthand import X
 
-    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    graph = gtsam.NonlinearFactorGraph()
     for e in [*odometry, *loops]:
         graph.add(_factor(e, None))
-    for k, T in enumerate(poses):
-        values.insert(X(k), clean_pose(T))
+    values = _values(poses)
     with atomic_path(path) as tmp:
         gtsam.writeG2o(graph, values, str(tmp))
     return path

@@ -64,11 +64,12 @@ class DeadReckoning:
         """
         return _to_body(self._world_covariance(i, j), self.poses[j, :3, :3])
 
-    def relative_horizontal_sigma(self, i: np.ndarray, j: int) -> np.ndarray:
-        """sqrt of the world-frame horizontal variance (xx + yy) of ping j relative to each
-        ping in `i`: the same model as `relative_covariance`, vectorised for gating."""
+    def relative_horizontal_sigma(self, i: np.ndarray, j: np.ndarray | int) -> np.ndarray:
+        """sqrt of the world-frame horizontal variance (xx + yy) of ping j relative to ping i,
+        element by element (j one ping or an array like i, never earlier than i): the same
+        model as `relative_covariance`, vectorised for gating."""
         cfg = self.config
-        i = np.asarray(i, dtype=np.int64)
+        i, j = np.asarray(i, dtype=np.int64), np.asarray(j, dtype=np.int64)
         L = np.abs(self.distance_m[j] - self.distance_m[i])
         D = self.poses[j, :2, 3] - self.poses[i, :2, 3]
         q_psi = np.radians(1.0) ** 2 * cfg.heading_walk_deg2_per_km / 1000.0
@@ -77,9 +78,10 @@ class DeadReckoning:
         else:
             P = self.random_position_cov
             random = np.clip(P[j, 0, 0] + P[j, 1, 1] - P[i, 0, 0] - P[i, 1, 1], 0.0, None)
-        g = self.deviation_levers[j][None] - self.deviation_levers[i]  # (n, 2, 4)
-        deviation = np.radians(cfg.compass_deviation_sigma_deg) ** 2 * (g[:, :, 1:3] ** 2).sum(axis=(1, 2))
-        var = (random + cfg.dvl_scale_sigma**2 * (D**2).sum(axis=1) + 2 * q_psi * L**3 / 3.0
+        g = self.deviation_levers[j] - self.deviation_levers[i]  # (..., 2, 4)
+        deviation = (np.radians(cfg.compass_deviation_sigma_deg) ** 2
+                     * (g[..., 1:3] ** 2).sum(axis=(-2, -1)))
+        var = (random + cfg.dvl_scale_sigma**2 * (D**2).sum(axis=-1) + 2 * q_psi * L**3 / 3.0
                + deviation)
         return np.sqrt(var)
 

@@ -276,36 +276,42 @@ def _verify_item(item: tuple, cfg: VerificationConfig, half_size_m: float) -> Ve
     return verify(*item, cfg=cfg, half_size_m=half_size_m)
 
 
-def verify_loops(pairs: list, poses: np.ndarray, crop_of: Callable[[int], np.ndarray],
-                 max_shift_m: Callable[[int, int], float], cfg: VerificationConfig,
-                 half_size_m: float, pool, progress: Callable[[int, int], None] | None = None,
-                 batch: int = 32) -> dict[int, Verification]:
-    """Verify the pairs whose Gamma passed, at most `max_per_query` per query keyframe
-    (highest Gamma first); returns {pair index: Verification}. `poses` (keyframes, 4, 4) and
-    `crop_of(k)` place the keyframes in one frame (DR, or an optimised one), where the
-    relative pose starts from. Crops are made here, in batches, and registered by `pool`
-    (any `compute.executor`)."""
-    by_query: dict[int, list[int]] = {}
-    for n, p in enumerate(pairs):
-        if p.is_loop:
-            by_query.setdefault(p.query, []).append(n)
-    chosen = []
-    for q in sorted(by_query):
-        ranked = sorted(by_query[q], key=lambda n: -pairs[n].similarity.gamma)
-        chosen += ranked[:cfg.max_per_query] if cfg.max_per_query else ranked
-    fn = partial(_verify_item, cfg=cfg, half_size_m=half_size_m)
-    out: dict[int, Verification] = {}
-    for start in range(0, len(chosen), batch):
-        part = chosen[start:start + batch]
-        crops: dict[int, np.ndarray] = {}  # once per keyframe of the batch, not per pair
-        for n in part:
-            for k in (pairs[n].match, pairs[n].query):
-                if k not in crops:
-                    crops[k] = crop_of(k)
-        items = [(crops[pairs[n].match], crops[pairs[n].query],
-                  poses[pairs[n].match], poses[pairs[n].query],
-                  max_shift_m(pairs[n].match, pairs[n].query)) for n in part]
-        out.update(zip(part, pool.map(fn, items)))
-        if progress is not None:
-            progress(len(out), len(chosen))
-    return out
+class LoopVerifier:
+    """Registers proposed loops (at most `max_per_query` per query keyframe, highest Gamma
+    first) in the frame the caller places the keyframes in; crops come from `crop_of(k)`
+    (the keyframe's full crop in the DR frame), made once per keyframe per call."""
+
+    def __init__(self, cfg: VerificationConfig, *, half_size_m: float,
+                 crop_of: Callable[[int], np.ndarray]) -> None:
+        self.cfg, self.half_size_m, self.crop_of = cfg, half_size_m, crop_of
+
+    @classmethod
+    def from_config(cls, cfg: VerificationConfig, *, half_size_m: float,
+                    crop_of: Callable[[int], np.ndarray]) -> "LoopVerifier":
+        return cls(cfg, half_size_m=half_size_m, crop_of=crop_of)
+
+    def select(self, queries: list[int], gammas: list[float]) -> list[int]:
+        """Indices of the proposals to register: per query, its `max_per_query` highest
+        Gamma (all with 0), in input order otherwise."""
+        if not self.cfg.max_per_query:
+            return list(range(len(queries)))
+        by_query: dict[int, list[int]] = {}
+        for n, q in enumerate(queries):
+            by_query.setdefault(q, []).append(n)
+        chosen = [n for ns in by_query.values()
+                  for n in sorted(ns, key=lambda n: -gammas[n])[:self.cfg.max_per_query]]
+        return sorted(chosen)
+
+    def verify(self, pairs: list[tuple[int, int]], *, poses: np.ndarray,
+               correction: np.ndarray | None = None, max_shift_m: list[float], pool
+               ) -> list[Verification]:
+        """Register each (i, j) pair: keyframe j's crop onto keyframe i's, starting from the
+        relative pose of `poses` (keyframes, 4, 4); `correction` (keyframes, 4, 4) moves each
+        DR crop into that frame. Runs on `pool` (any `compute.executor`)."""
+        crops: dict[int, np.ndarray] = {}
+        for k in {k for pair in pairs for k in pair}:
+            pts = self.crop_of(k)
+            crops[k] = pts if correction is None else transform(correction[k], pts)
+        items = [(crops[i], crops[j], poses[i], poses[j], shift)
+                 for (i, j), shift in zip(pairs, max_shift_m)]
+        return pool.map(partial(_verify_item, cfg=self.cfg, half_size_m=self.half_size_m), items)

@@ -9,25 +9,15 @@ from __future__ import annotations
 
 import os
 import shutil
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from bathyslam.loops import LoopRecord
 from bathyslam.outputs import atomic_path
 
-VERDICT_COLOURS = {"accepted": (40, 200, 60), "rejected": (220, 40, 40), "loop": (150, 150, 150)}
-
-
-@dataclass(frozen=True)
-class LoopEdge:
-    """A scored loop for the recording: keyframes, verdict and its numbers."""
-
-    query: int
-    match: int
-    verdict: str  # accepted | rejected | loop (not verified)
-    gamma: float
-    fitness: float  # NaN when not registered
+VERDICT_COLOURS = {"accepted": (40, 200, 60), "dropped": (240, 150, 30),
+                   "rejected": (220, 40, 40), "not verified": (150, 150, 150)}
 
 
 def _depth_colours(z: np.ndarray, lo: float, hi: float) -> np.ndarray:
@@ -46,8 +36,9 @@ def _sample(points: np.ndarray, n: int, seed: int) -> np.ndarray:
 
 def write_recording(path: Path, before: np.ndarray, after: np.ndarray,
                     trajectories: dict[str, np.ndarray], kf_positions: np.ndarray,
-                    loops: list[LoopEdge], max_points: int, seed: int) -> Path:
-    """Log everything into an .rrd file, written atomically.
+                    loops: list[LoopRecord], max_points: int, seed: int) -> Path:
+    """Log everything into an .rrd file, written atomically; `loops` are the records
+    whose Gamma passed the threshold.
 
     The recording goes to rerun's in-memory sink and we write its bytes ourselves: rerun's file
     sink never returns from `flush` on a full disk, and its writer thread then blocks the exit."""
@@ -75,12 +66,13 @@ def write_recording(path: Path, before: np.ndarray, after: np.ndarray,
     if loops:
         times = rr.TimeColumn("keyframe", sequence=[e.query for e in loops])
         rec.send_columns("plots/gamma", indexes=[times],
-                         columns=rr.Scalars.columns(scalars=[e.gamma for e in loops]))
-        reg = [e for e in loops if np.isfinite(e.fitness)]
+                         columns=rr.Scalars.columns(scalars=[e.similarity.gamma for e in loops]))
+        reg = [e for e in loops if e.verification is not None and np.isfinite(e.verification.fitness)]
         if reg:
             rec.send_columns("plots/icp_fitness",
                              indexes=[rr.TimeColumn("keyframe", sequence=[e.query for e in reg])],
-                             columns=rr.Scalars.columns(scalars=[e.fitness for e in reg]))
+                             columns=rr.Scalars.columns(
+                                 scalars=[e.verification.fitness for e in reg]))
     rec.flush()
     with atomic_path(path) as tmp:
         tmp.write_bytes(memory.drain_as_bytes())

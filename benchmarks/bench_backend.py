@@ -4,8 +4,8 @@ robustness check: 20 % false loop factors injected into each graph.
     .venv/bin/python benchmarks/bench_backend.py
 
 Runs `configs/synthetic.yaml` (deep, the demo) and `configs/synthetic_shallow.yaml` end to
-end (outputs under runs/bench-backend-*), then re-solves each graph with false loops added
-(`evaluation.robustness.false_loops`, seed 0). Writes benchmarks/results/backend.md.
+end on the SLAM core (outputs under runs/bench-backend-*), then solves each graph again with
+false loops added to its kept ones (`evaluation.robustness.false_loops`, seed 0). Writes benchmarks/results/backend.md.
 """
 
 from __future__ import annotations
@@ -17,6 +17,9 @@ import numpy as np
 from bathyslam.compute import executor
 from bathyslam.config import load_config
 from bathyslam.evaluation.robustness import false_loops
+from bathyslam.evaluation.trajectory import ate
+from bathyslam.graph import optimise
+from bathyslam.mapping import correct_poses
 from bathyslam.pipeline import Run
 
 from results_table import save_table
@@ -32,28 +35,27 @@ def main() -> None:
     for name, path in (("deep", "configs/synthetic.yaml"), ("shallow", "configs/synthetic_shallow.yaml")):
         cfg = load_config(ROOT / path)
         r = Run(cfg, ROOT / "runs" / f"bench-backend-{name}")
-        r.survey()
-        r.navigation()
-        r.submaps()
+        prep = r.prepare()
         with executor(cfg.compute) as pool:
-            r.detection(pool)
-            r.verification(pool)
-        r.graph()
-        r.mapping()
-        st = r.log.stages
+            result = r.slam(prep, pool)
+            mapped = r.mapping(prep, result)
+            r.evaluation(prep, result, pool, mapped)
+        st, ev = r.log.stages, r.report["evaluation"]
         wall = sum(e["seconds"] for e in st.values())
-        det, graph, mp = st["detection"], st["graph"], st["mapping"]
-        a_dr, a_opt = mp["dr"]["ate_rmse_m"], mp["optimised"]["ate_rmse_m"]
+        det, graph, mp, kept = st["detection"], st["graph"], st["mapping"], ev["loops"].get("kept", {})
+        a_dr, a_opt = ev["dr"]["ate_rmse_m"], ev["optimised"]["ate_rmse_m"]
         c_b, c_a = mp["before"]["consistency_mean_m"], mp["after"]["consistency_mean_m"]
-        cov = np.median([e.covariance for e in r.loops], axis=0)
-        bad = false_loops(r.truth[r.pings, :2, 3], round(0.2 * len(r.loops)), r.d, cov,
+        loops = result.kept_factors()
+        truth, pings = prep.survey.true_poses, prep.pings
+        cov = np.median([e.covariance for e in loops], axis=0)
+        bad = false_loops(truth[pings, :2, 3], round(0.2 * len(loops)), r.d, cov,
                           np.random.default_rng(0))
-        r.graph(extra_loops=bad)
-        r.mapping()
-        a_bad = r.log.stages["mapping"]["optimised"]["ate_rmse_m"]
+        injected = optimise(prep.dr.poses[pings], list(result.odometry), [*loops, *bad], cfg.graph)
+        poses = correct_poses(prep.dr.poses, prep.dr.distance_m, pings, injected.poses)
+        a_bad = ate(poses, truth)["ate_rmse_m"]
         rows.append(f"| {name} | {det['loops']} / {st['verification']['verified']} / "
-                    f"{graph['loops_kept']} | {graph.get('accepted_precision', float('nan')):.2f} | "
-                    f"{graph.get('pose_error_max_m', float('nan')):.2f} | {a_dr:.2f} -> {a_opt:.2f} | "
+                    f"{graph['loops_kept']} | {kept.get('precision') or float('nan'):.2f} | "
+                    f"{kept.get('pose_error_max_m', float('nan')):.2f} | {a_dr:.2f} -> {a_opt:.2f} | "
                     f"{a_opt / a_dr:.2f} | {c_b:.3f} -> {c_a:.3f} | {c_a / c_b:.2f} | "
                     f"{a_bad:.2f} ({len(bad)} false, {a_bad / a_opt - 1:+.1%}) | {wall:.0f} |")
         print(rows[-1], flush=True)

@@ -25,8 +25,8 @@ from results_table import save_table
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "synthetic_antarctica.yaml"
 SCALE = {10: 1.85, 30: 6.3, 100: 23.0}  # simulation.scale giving ~10 / 30 / 100 % of the pings
-STAGES = ("survey", "navigation", "submaps", "detection", "verification", "graph", "refinement",
-          "mapping", "visualisation")
+STAGES = ("survey", "navigation", "submaps", "detection", "verification", "graph", "mapping",
+          "evaluation", "visualisation")
 
 
 def child(run_dir: str, overrides: list[str]) -> None:
@@ -62,7 +62,8 @@ def child(run_dir: str, overrides: list[str]) -> None:
     report = run(load_config(CONFIG, overrides), Path(run_dir), notify=notify)
     wall = time.perf_counter() - t0
     done.set()
-    print(json.dumps({"wall_s": wall, "peak_rss": peak, "stages": report["stages"]}))
+    print(json.dumps({"wall_s": wall, "peak_rss": peak, "stages": report["stages"],
+                      "evaluation": report["evaluation"]}))
 
 
 def survey(data: Path, fraction: int) -> Path:
@@ -122,22 +123,18 @@ def table(results: list) -> list[str]:
         rows.append(f"| {f} % | {label} |" + "".join(
             f" {peak[s] / 2**30:.2f} |" if s in peak else " - |" for s in STAGES)
             + f" {max(peak.values()) / 2**30:.2f} |")
-    rows += ["", "| survey | search | pairs scored exactly, refinement | loops proposed | "
-             "candidate AP | AP, paper protocol (DR frame) | AP, paper protocol (optimised frame) | "
-             "AP, position-free | accepted by ICP (+ refinement) | "
-             "kept | precision kept | ATE DR -> optimised (m) | consistency before -> after (m) |",
-             "| --- | --- |" + " ---: |" * 11]
+    rows += ["", "| survey | search | loops proposed | candidate AP | AP, paper protocol | "
+             "AP, position-free | accepted by verification | kept | precision kept | "
+             "ATE DR -> optimised (m) | consistency before -> after (m) |",
+             "| --- | --- |" + " ---: |" * 9]
     for f, label, r in results:
-        st = r["stages"]
+        st, ev = r["stages"], r["evaluation"]
         det, ver, g, mp = st["detection"], st["verification"], st["graph"], st["mapping"]
-        ref = st.get("refinement", {"pairs_scored": 0, "accepted": 0})
-        rows.append(f"| {f} % | {label} | {ref['pairs_scored']:,} | {det['loops']:,} | "
-                    f"{det['candidates']['ap']:.3f} | {det['paper_protocol']['ap']:.3f} | "
-                    f"{ref.get('paper_protocol_optimised_frame', {}).get('ap', float('nan')):.3f} | "
-                    f"{det['position_free_protocol']['ap']:.3f} | "
-                    f"{ver['accepted']:,} (+ {ref['accepted']:,}) | {g['loops_kept']:,} | "
-                    f"{g.get('accepted_precision') or float('nan'):.2f} | "
-                    f"{mp['dr']['ate_rmse_m']:.2f} -> {mp['optimised']['ate_rmse_m']:.2f} | "
+        rows.append(f"| {f} % | {label} | {det['loops']:,} | {ev['loops']['candidates']['ap']:.3f} | "
+                    f"{ev['paper_protocol']['ap']:.3f} | {ev['position_free_protocol']['ap']:.3f} | "
+                    f"{ver['accepted']:,} | {g['loops_kept']:,} | "
+                    f"{ev['loops'].get('kept', {}).get('precision') or float('nan'):.2f} | "
+                    f"{ev['dr']['ate_rmse_m']:.2f} -> {ev['optimised']['ate_rmse_m']:.2f} | "
                     f"{mp['before']['consistency_mean_m']:.3f} -> {mp['after']['consistency_mean_m']:.3f} |")
     return rows
 

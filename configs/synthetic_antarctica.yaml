@@ -20,6 +20,3 @@ pcss:
   retrieval_top_k: 8          # score each keyframe against its 8 most plausible revisits only
 verification:
   max_per_query: 2            # register the 2 best loops of each keyframe (highest Gamma)
-graph:
-  refine_rounds: 3            # search again with keyframes at their optimised poses: late
-                              # revisits are hundreds of metres off in DR after 150 km

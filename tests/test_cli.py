@@ -82,8 +82,8 @@ def test_run_writes_every_output_and_evaluate_reproduces_it(tmp_path):
     report = json.loads((run / "report.json").read_text())
     assert all(report["stages"][s]["status"] == "done" for s in
                ("survey", "navigation", "submaps", "detection", "verification", "graph",
-                "mapping", "visualisation"))
-    assert report["skipped_stages"] == ["refinement"]  # graph.refine_rounds is 0 by default
+                "mapping", "evaluation", "visualisation"))
+    assert report["skipped_stages"] == []
     for name in ("config.yaml", "trajectory_dr.tum", "trajectory_optimized.tum",
                  "trajectory_truth.tum", "loops.csv", "map_before.ply", "map_after.ply",
                  "graph.g2o", "recording.rrd", "map_before_after.png", "pr_curve.png"):
@@ -97,8 +97,8 @@ def test_run_writes_every_output_and_evaluate_reproduces_it(tmp_path):
     t_opt, _ = read_tum(run / "trajectory_optimized.tum")
     assert len(t_dr) == report["survey"]["pings"] and np.array_equal(t_dr, t_gt)
     assert np.array_equal(t_dr, t_opt)
-    nav = report["stages"]["navigation"]
-    assert nav["mode"] == "filter" and 0 < nav["max_drift_pct"] < 5
+    nav = report["evaluation"]["navigation"]
+    assert report["stages"]["navigation"]["mode"] == "filter" and 0 < nav["max_drift_pct"] < 5
     assert np.linalg.norm(dr[:, :3, 3] - gt[:, :3, 3], axis=1).max() == pytest.approx(
         nav["max_error_m"], rel=1e-3, abs=1e-3)
     # loops.csv carries the verification of every registered pair
@@ -113,8 +113,8 @@ def test_run_writes_every_output_and_evaluate_reproduces_it(tmp_path):
     decisions = {r["decision"] for r in rows}
     assert "no loop" in decisions and decisions & {"accepted", "rejected"}  # both row widths
     ver = report["stages"]["verification"]
-    assert sum(r["decision"] == "accepted" for r in rows) == ver["accepted"]
-    assert sum(r["decision"] in ("accepted", "rejected") for r in rows) == ver["verified"]
+    assert sum(r["decision"] in ("accepted", "dropped") for r in rows) == ver["accepted"]
+    assert sum(r["decision"] in ("accepted", "rejected", "dropped") for r in rows) == ver["verified"]
     assert all(r["reason"] for r in rows if r["decision"] == "rejected")
     # the recording is a complete .rrd
     rerun_exe = Path(sys.executable).parent / "rerun"
@@ -125,12 +125,12 @@ def test_run_writes_every_output_and_evaluate_reproduces_it(tmp_path):
     ev = bathyslam("evaluate", str(run))
     assert ev.returncode == 0, ev.stderr
     metrics = json.loads((run / "evaluation.json").read_text())
-    mapping = report["stages"]["mapping"]
-    assert metrics["optimised"]["ate_rmse_m"] == pytest.approx(mapping["optimised"]["ate_rmse_m"], abs=1e-4)
-    assert metrics["dr"]["ate_rmse_m"] == pytest.approx(mapping["dr"]["ate_rmse_m"], abs=1e-4)
+    mapping, ev = report["stages"]["mapping"], report["evaluation"]
+    assert metrics["optimised"]["ate_rmse_m"] == pytest.approx(ev["optimised"]["ate_rmse_m"], abs=1e-4)
+    assert metrics["dr"]["ate_rmse_m"] == pytest.approx(ev["dr"]["ate_rmse_m"], abs=1e-4)
     assert metrics["consistency_after"]["consistency_mean_m"] == pytest.approx(
         mapping["after"]["consistency_mean_m"], abs=1e-4)
-    assert metrics["loops"]["accepted"] == ver["accepted"]
+    assert metrics["loops"]["accepted"] == report["stages"]["graph"]["loops_kept"]
 
 
 def test_a_failed_run_leaves_earlier_outputs_whole(tmp_path):
@@ -189,8 +189,8 @@ def test_simulate_as_cereal_and_run_the_antarctica_config(tmp_path):
                     "--set", f"dataset.truth={tmp_path / 'sim' / 'truth'}")
     assert run.returncode == 0, run.stderr
     report = json.loads((tmp_path / "run" / "report.json").read_text())
-    nav = report["stages"]["navigation"]
-    assert nav["mode"] == "provided" and report["survey"]["ground_truth"]
+    nav = report["evaluation"]["navigation"]
+    assert report["stages"]["navigation"]["mode"] == "provided" and report["survey"]["ground_truth"]
     # the file's navigation is the simulator's dead reckoning: it drifted from the truth
     assert 0.0 < nav["max_drift_pct"] < 5.0
     t_dr, _ = read_tum(tmp_path / "run" / "trajectory_dr.tum")

@@ -221,7 +221,7 @@ def test_a_simulated_survey_round_trips_through_gsf_line_files(tmp_path):
     assert out.returncode == 0, out.stderr
     report = json.loads((run / "report.json").read_text())
     assert report["survey"]["crs"] == "EPSG:32631"
-    assert report["stages"]["mapping"]["dr"]["ate_rmse_m"] < 2.0  # the truth lines up
+    assert report["evaluation"]["dr"]["ate_rmse_m"] < 2.0  # the truth lines up
     las = laspy.read(run / "soundings_after.laz")
     assert set(np.unique(las.point_source_id)) == {1, 2}
     assert las.header.parse_crs().to_epsg() == 32631

@@ -150,8 +150,9 @@ def test_descriptor_retrieval_returns_the_nearest_descriptors_and_the_exact_scor
     feats = [compute_maps(k.points, 10) for k in kfs]
     cfg = PcssConfig(neighbours=10, exclude_recent_pings=0, gating=False, retrieval="descriptor",
                      retrieval_top_k=5)
-    search = CandidateSearch(kfs, feats, cfg, lambda ids, q: np.zeros(len(ids)), 5.0)
-    top = [search(q) for q in range(60)][-1]
+    search = CandidateSearch(np.array([k.ping for k in kfs]), feats, cfg, 5.0)
+    xy = np.array([k.position[:2] for k in kfs])
+    top = [search(q, xy, lambda ids: np.zeros(len(ids)))[0] for q in range(60)][-1]
     table = np.array([descriptor(f.maps) for f in feats])
     scale = table.std(axis=0) + 1e-12
     dist = np.linalg.norm((table[:59] - table[59]) / scale, axis=1)
@@ -168,7 +169,8 @@ def test_position_retrieval_keeps_the_k_candidates_using_least_of_their_gate():
     feats = [compute_maps(k.points, 10) for k in kfs]
     cfg = PcssConfig(neighbours=10, exclude_recent_pings=300, retrieval_top_k=4)
     sigma = lambda ids, q: 0.1 * (kfs[q].ping - np.array([kfs[i].ping for i in ids])) / 100
-    search = CandidateSearch(kfs, feats, cfg, sigma, 5.0)
+    search = CandidateSearch(np.array([k.ping for k in kfs]), feats, cfg, 5.0)
+    xy = np.array([k.position[:2] for k in kfs])
     for q in range(40):
         brute = []  # slow version: every earlier keyframe, its gate, sorted by the fraction used
         for i in range(q):
@@ -178,7 +180,9 @@ def test_position_retrieval_keeps_the_k_candidates_using_least_of_their_gate():
                 np.sqrt(2) * 5.0 + 3.0 * sigma([i], q)[0])
             if used <= 1.0:
                 brute.append((used, i))
-        assert list(search(q)) == sorted(i for _, i in sorted(brute)[:4])
+        ids, gate = search(q, xy, lambda ids: sigma(ids, q))
+        assert list(ids) == sorted(i for _, i in sorted(brute)[:4])
+        assert np.allclose(gate, np.sqrt(2) * 5.0 + 3.0 * sigma(ids, q))
 
 
 def test_parallel_scoring_is_identical_to_serial_and_transforms_like_moving_the_points():

@@ -1,16 +1,25 @@
-"""The stages together on a small deep survey: verified loops, graph, map, and robustness
-to false loop factors."""
+"""The stages together on a small deep survey whose dead reckoning jumps at every turn:
+the SLAM core's loops (revisits beyond the crop in DR included) and records, graph, map,
+robustness to false loop factors, and the same results on every executor."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass, replace
+from pathlib import Path
+
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
 from bathyslam.compute import executor
 from bathyslam.config import ComputeConfig, config_from_dict
+from bathyslam.core import SlamResult
 from bathyslam.evaluation.robustness import false_loops
-from bathyslam.pipeline import Run
+from bathyslam.evaluation.trajectory import ate
+from bathyslam.graph import optimise
+from bathyslam.io.native import write_survey
+from bathyslam.pcss.detector import detect
+from bathyslam.pipeline import Mapped, Prepared, Run
+from bathyslam.sim.simulate import simulate
 
 SMALL = {"seed": 7, "simulation": {"preset": "deep", "sensors": {"quality": "poor"},
                                    "trajectory": {"n_lines": 3, "line_length_m": 500.0,
@@ -21,58 +30,124 @@ SMALL = {"seed": 7, "simulation": {"preset": "deep", "sensors": {"quality": "poo
                      "min_points": 512},
          "pcss": {"neighbours": 30, "exclude_recent_pings": 300},
          "compute": {"executor": "serial"}}
+TURN_JUMP_M = 100.0  # DR error added per 180 degrees of turn
+
+
+def drifted_survey(folder: Path) -> Path:
+    """SMALL's survey with its navigation replaced by the truth plus an error that jumps by
+    TURN_JUMP_M at every 180 degrees of turn (bottom lock lost in the turns), at 30 degrees:
+    the lines are +0, +100, +200 m off and the cross line +250 m, while each crop stays
+    undistorted. The cross line's revisits of the first line are further off in DR than
+    the crops are wide."""
+    cfg = config_from_dict(SMALL)
+    survey = simulate(cfg.simulation, cfg.seed).survey
+    T = survey.true_poses
+    yaw = np.unwrap(np.arctan2(T[:, 1, 0], T[:, 0, 0]))
+    turns = np.r_[0.0, np.cumsum(np.abs(np.diff(yaw)))] / np.pi
+    nav = T.copy()
+    nav[:, :2, 3] += TURN_JUMP_M * turns[:, None] * [np.cos(np.pi / 6), np.sin(np.pi / 6)]
+    return write_survey(replace(survey, imu=None, dvl=None, depth=None, provided_poses=nav),
+                        folder / "survey.npz")
+
+
+def drifted_config(path: Path):
+    c = {k: v for k, v in SMALL.items() if k != "simulation"}
+    return config_from_dict({**c, "dataset": {"format": "bathyslam", "path": str(path)},
+                             "navigation": {"provided_sigma_frac": 0.1}})  # honest about the jumps
+
+
+@dataclass(frozen=True)
+class Done:
+    """A finished small run: its Run, what the core was fed, found, and the map."""
+
+    run: Run
+    prep: Prepared
+    result: SlamResult
+    mapped: Mapped
+
+
+def _run(config, folder, compute=None) -> Done:
+    r = Run(config, folder)
+    prep = r.prepare()
+    with executor(compute or config.compute) as pool:
+        result = r.slam(prep, pool)
+        mapped = r.mapping(prep, result)
+        r.evaluation(prep, result, pool, mapped)
+    return Done(r, prep, result, mapped)
 
 
 @pytest.fixture(scope="module")
 def small_run(tmp_path_factory):
-    r = Run(config_from_dict(SMALL), tmp_path_factory.mktemp("run"))
-    r.survey()
-    r.navigation()
-    r.submaps()
-    with executor(r.config.compute) as pool:
-        r.detection(pool)
-        r.verification(pool)
-    r.graph()
-    r.mapping()
-    return r
+    survey = drifted_survey(tmp_path_factory.mktemp("survey"))
+    return _run(drifted_config(survey), tmp_path_factory.mktemp("run"))
 
 
 def test_loops_fix_the_trajectory_and_the_map(small_run):
-    r = small_run
-    ver = r.log.stages["verification"]
-    assert ver["accepted"] >= 5
-    assert ver["accepted_error_over_0p1d"] == 0
+    r, ev = small_run.run, small_run.run.report["evaluation"]
+    assert r.log.stages["verification"]["accepted"] >= 40
+    assert ev["loops"]["verified"]["error_over_0p1d"] == 0
+    assert ev["optimised"]["ate_rmse_m"] <= 0.1 * ev["dr"]["ate_rmse_m"]
     mp = r.log.stages["mapping"]
-    assert mp["optimised"]["ate_rmse_m"] <= 0.5 * mp["dr"]["ate_rmse_m"]
-    assert mp["after"]["consistency_mean_m"] <= 0.7 * mp["before"]["consistency_mean_m"]
+    assert mp["after"]["consistency_mean_m"] <= 0.5 * mp["before"]["consistency_mean_m"]
+
+
+def test_the_online_search_closes_revisits_dead_reckoning_put_beyond_the_crop(small_run):
+    """Revisits (truly < d/2 apart) that DR puts more than 2 d off, so their DR crops share
+    no ground: the detector in the DR frame proposes few of them; the core, searching where
+    the loops found so far have moved the estimate, closes nearly all, correctly."""
+    prep, res, d = small_run.prep, small_run.result, small_run.run.d
+    truth, P = prep.survey.true_poses[prep.pings], prep.dr.poses[prep.pings]
+
+    def far(i: int, q: int) -> bool:
+        dr_error = np.linalg.solve(P[i], P[q]) - np.linalg.solve(truth[i], truth[q])
+        return (np.linalg.norm(dr_error[:2, 3]) > 2 * d
+                and np.linalg.norm(truth[i, :2, 3] - truth[q, :2, 3]) < 0.5 * d)
+
+    dr = prep.dr
+    in_dr = detect(prep.keyframes, res.features, small_run.run.config.pcss,
+                   lambda ids, q: dr.relative_horizontal_sigma(prep.pings[ids], prep.pings[q]), d,
+                   window_pings=small_run.run.config.submaps.half_window_pings)
+    dr_far = [p for p in in_dr if far(p.match, p.query)]
+    core_far = [r for r in res.loops if far(r.match, r.query)]
+    closed = [r for r in core_far if r.verdict == "accepted"]
+    truth_of = small_run.run.evaluator.loop_truth(closed)
+    assert len(dr_far) >= 10 and sum(p.is_loop for p in dr_far) <= len(dr_far) // 3
+    assert len(closed) >= 0.9 * len(dr_far)
+    assert np.all(truth_of.pose_error_m < 0.1 * d)
+
+
+def test_records_carry_every_verdict_consistently(small_run):
+    """One record per scored pair: verdicts agree with Gamma, verification and the graph."""
+    res, thr = small_run.result, small_run.run.config.pcss.score_threshold
+    assert len({(r.query, r.match) for r in res.loops}) == len(res.loops)
+    for r in res.loops:
+        assert (r.verdict == "no loop") == (r.similarity.gamma <= thr)
+        assert (r.verification is not None) == (r.verdict in ("rejected", "accepted", "dropped"))
+        assert r.distance_m <= r.gate_m and r.query_ping - r.match_ping >= 300
+        if r.verification is not None:
+            assert r.verification.accepted == r.is_factor
+    assert sum(r.is_factor for r in res.loops) == len(res.loop_factors) == len(res.graph.kept)
 
 
 def test_twenty_percent_false_loops_leave_the_ate_within_ten_percent(small_run):
-    r = small_run
-    clean = r.log.stages["mapping"]["optimised"]["ate_rmse_m"]
-    cov = np.median([e.covariance for e in r.loops], axis=0)
-    bad = false_loops(r.truth[r.pings, :2, 3], max(1, round(0.2 * len(r.loops))), r.d, cov,
+    prep, res = small_run.prep, small_run.result
+    truth, pings, d = prep.survey.true_poses, prep.pings, small_run.run.d
+    loops = res.kept_factors()
+    cov = np.median([e.covariance for e in loops], axis=0)
+    bad = false_loops(truth[pings, :2, 3], max(1, round(0.2 * len(loops))), d, cov,
                       np.random.default_rng(0))
-    try:
-        r.graph(extra_loops=bad)
-        r.mapping()
-        injected = r.log.stages["mapping"]["optimised"]["ate_rmse_m"]
-        assert np.all(r.result.loop_weights[len(r.loops):] < 0.1)  # every false loop disowned
-    finally:
-        r.graph()
-        r.mapping()
-    assert injected <= 1.1 * clean
+    cfg = small_run.run.config.graph
+    clean = optimise(prep.dr.poses[pings], list(res.odometry), loops, cfg)
+    injected = optimise(prep.dr.poses[pings], list(res.odometry), [*loops, *bad], cfg)
+    assert np.all(injected.loop_weights[len(loops):] < 0.1)  # every false loop disowned
+    assert ate(injected.poses, truth[pings])["ate_rmse_m"] <= 1.1 * ate(clean.poses, truth[pings])["ate_rmse_m"]
 
 
 @pytest.mark.parametrize("kind", ["processes", "dask"])
 def test_parallel_executors_give_exactly_the_serial_loops(small_run, kind, tmp_path):
     """Feature maps, exact scoring and verification on 2 processes, or on a Dask cluster
-    the test starts, reproduce the serial run bit for bit."""
+    the test starts, reproduce the serial run bit for bit, poses included."""
     distributed = pytest.importorskip("distributed") if kind == "dask" else None
-    r = Run(small_run.config, tmp_path)
-    r.survey()
-    r.navigation()
-    r.submaps()
     if kind == "dask":
         cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                                            dashboard_address=None, host="127.0.0.1")
@@ -80,45 +155,19 @@ def test_parallel_executors_give_exactly_the_serial_loops(small_run, kind, tmp_p
     else:
         cluster, cfg = None, ComputeConfig(executor="processes", workers=2)
     try:
-        with executor(cfg) as pool:
-            r.detection(pool)
-            r.verification(pool)
+        done = _run(small_run.run.config, tmp_path, cfg)
     finally:
         if cluster is not None:
             cluster.close()
-    assert len(r.pairs) == len(small_run.pairs) > 0
-    for a, b in zip(r.pairs, small_run.pairs):
-        assert (a.query, a.match, a.is_loop) == (b.query, b.match, b.is_loop)
-        assert np.array_equal(a.similarity.S, b.similarity.S)
-    det, ref = r.log.stages["detection"], small_run.log.stages["detection"]
-    assert det["paper_protocol"] == ref["paper_protocol"]
-    assert det["position_free_protocol"] == ref["position_free_protocol"]
-    assert r.verifications.keys() == small_run.verifications.keys()
-    for n, v in r.verifications.items():
-        w = small_run.verifications[n]
-        assert (v.accepted, v.reason) == (w.accepted, w.reason)
-        assert np.array_equal(v.T, w.T) and np.array_equal(v.covariance, w.covariance, equal_nan=True)
-
-
-def test_refinement_verifies_in_the_optimised_frame_and_scores_only_new_pairs(small_run):
-    """Moving both keyframes of a loop by one rigid motion changes nothing in the measured
-    relative pose; a refinement round scores no pair twice and keeps the loops clean."""
-    r = small_run
-    n = next(k for k, v in r.verifications.items() if v.accepted)
-    C = np.tile(np.eye(4), (len(r.keyframes), 1, 1))
-    C[:, :3, :3] = Rotation.from_euler("z", 7.0, degrees=True).as_matrix()
-    C[:, :3, 3] = [40.0, -25.0, 0.0]
-    with executor(r.config.compute) as pool:
-        moved = r._verify([r.pairs[n]], pool, C)[0]
-        assert moved.accepted
-        assert np.allclose(moved.T, r.verifications[n].T, atol=0.05)  # m; rotations far tighter
-        before = len(r.pairs)
-        r.config.graph.refine_rounds = 2
-        r.refinement(pool)
-    xy = np.array([kf.position[:2] for kf in r.keyframes])
-    assert all(np.isclose(p.dr_distance_m, np.linalg.norm(xy[p.query] - xy[p.match])) for p in r.pairs)
-    keys = [(p.query, p.match) for p in r.pairs]
-    assert len(set(keys)) == len(keys) and len(r.labels) == len(r.pairs) >= before
-    ref = r.log.stages["refinement"]
-    assert ref["rounds"] and ref["rounds"][-1]["keyframe_ate_rmse_m"] <= 1.05 * ref["keyframe_ate_rmse_m_before"]
-    assert r.log.stages["graph"]["accepted_error_over_0p1d"] == 0
+    a, b = done.result, small_run.result
+    assert len(a.loops) == len(b.loops) > 0
+    for x, y in zip(a.loops, b.loops):
+        assert (x.query, x.match, x.verdict, x.reason) == (y.query, y.match, y.verdict, y.reason)
+        assert np.array_equal(x.similarity.S, y.similarity.S)
+        if x.verification is not None:
+            assert np.array_equal(x.verification.T, y.verification.T)
+            assert np.array_equal(x.verification.covariance, y.verification.covariance, equal_nan=True)
+    assert np.array_equal(a.graph.poses, b.graph.poses)
+    ev, ref = done.run.report["evaluation"], small_run.run.report["evaluation"]
+    assert ev["paper_protocol"] == ref["paper_protocol"]
+    assert ev["position_free_protocol"] == ref["position_free_protocol"]

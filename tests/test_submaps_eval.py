@@ -104,9 +104,9 @@ def test_loops_command_writes_csv_plot_and_ap(tmp_path):
     assert rows[0].startswith("query_kf,match_kf,query_ping,match_ping,gamma,G_mu")
     assert len(rows) > 10
     assert (run / "pr_curve.png").stat().st_size > 1000
-    det = json.loads((run / "report.json").read_text())["stages"]["detection"]
-    assert det["pairs_scored"] == len(rows) - 1
-    assert 0.0 <= det["paper_protocol"]["ap"] <= 1.0
+    report = json.loads((run / "report.json").read_text())
+    assert report["stages"]["detection"]["pairs_scored"] == len(rows) - 1
+    assert 0.0 <= report["evaluation"]["paper_protocol"]["ap"] <= 1.0
     assert list((run / "cache" / "features").glob("*.npz"))
 
 

@@ -5,8 +5,8 @@ negative > 2 d, apart in time), every method scored on exactly those pairs: PCSS
 configured, the ablations (square vs cylinder crop, a single ping without accumulation, one
 feature map alone, means or variances alone, nearest vs all_pairs, surface variation vs
 quadric) and the baselines (Scan Context, SIFT keypoints, MapClosures when installed). Then
-the SLAM table: the full pipeline with PCSS loops and with each baseline's loops (its top
-candidates, as many as PCSS proposes) through the same verification and graph.
+the SLAM table: the SLAM core as it runs, and every method's top DR-frame candidates (as
+many as PCSS proposes) through the same core (verification and graph).
 """
 
 from __future__ import annotations
@@ -18,15 +18,16 @@ from typing import Callable
 import numpy as np
 
 from bathyslam.compute import executor
-from bathyslam.config import BathySlamConfig
+from bathyslam.config import BathySlamConfig, PcssConfig
 from bathyslam.errors import BathyslamError
 from bathyslam.evaluation.baselines import baselines
 from bathyslam.evaluation.loops import (average_precision, balanced_pairs, plot_pr,
                                         position_free_similarities)
 from bathyslam.outputs import write_json, write_text
-from bathyslam.pcss.detector import FeatureCache, ScoredPair, score_pairs
+from bathyslam.pcss.detector import FeatureCache, detect, score_pairs
 from bathyslam.pcss.features import MAP_NAMES
-from bathyslam.pipeline import Run
+from bathyslam.pcss.similarity import Similarity
+from bathyslam.pipeline import Prepared, Run
 from bathyslam.submaps import build_keyframes
 
 # PCSS ablations that re-weigh the six S of the configured run: name -> maps summed into Gamma
@@ -57,46 +58,47 @@ def _pcss_scores(keyframes, pcss_cfg, pairs, pool, feats=None):
     return S, position_free_similarities(feats, positions, pairs, pcss_cfg, pool), t_feat, t_pair, feats
 
 
-def _rebuilt(run: Run, **submaps) -> tuple[list, np.ndarray]:
+def _rebuilt(run: Run, prep: Prepared, **submaps) -> tuple[list, np.ndarray]:
     """Keyframes with other submap settings, and the index of each original keyframe in them
     (by ping; -1 where the variant has no keyframe there)."""
     cfg = run.config.submaps.model_copy(update=submaps)
-    kfs, _ = build_keyframes(run.data, run.dr.poses, run.dr.distance_m, cfg, run.config.seed,
-                             world=run.world_dr)
+    kfs, _ = build_keyframes(prep.survey, prep.dr.poses, prep.dr.distance_m, cfg, run.config.seed,
+                             world=prep.world_dr)
     where = {kf.ping: k for k, kf in enumerate(kfs)}
-    return kfs, np.array([where.get(int(p), -1) for p in run.pings])
+    return kfs, np.array([where.get(int(p), -1) for p in prep.pings])
 
 
-def detector_table(run: Run, pairs: np.ndarray, pool, quick: bool) -> dict[str, dict]:
-    """Scores, AP and timing of every method on `pairs` (keyframe ids of `run`)."""
-    cfg = run.config.pcss
+def detector_table(run: Run, prep: Prepared, pairs: np.ndarray, pool, quick: bool
+                   ) -> dict[str, dict]:
+    """Scores, AP and timing of every method on `pairs` (keyframe ids of `prep`)."""
+    cfg, keyframes = run.config.pcss, prep.keyframes
     out: dict[str, dict] = {}
 
     def add(name, scores, free, t_feat, t_pair, total=None):
         if total is None:
-            total = t_feat * len(run.keyframes) + t_pair * len(pairs)
+            total = t_feat * len(keyframes) + t_pair * len(pairs)
         out[name] = {"scores": np.asarray(scores, float), "free_scores": np.asarray(free, float),
                      "feature_s_per_keyframe": t_feat, "score_s_per_pair": t_pair, "total_s": total}
 
-    S, F, tf, tp, feats = _pcss_scores(run.keyframes, cfg, pairs, pool)
+    S, F, tf, tp, feats = _pcss_scores(keyframes, cfg, pairs, pool)
     add(f"PCSS ({cfg.pairing}, {cfg.curvature}, {run.config.submaps.crop})", S.sum(axis=1),
         F.sum(axis=1), tf, tp)
     for name, maps in MAP_SUBSETS.items():
         cols = [MAP_NAMES.index(m) for m in maps]
         add(name, S[:, cols].sum(axis=1), F[:, cols].sum(axis=1), tf, tp)
     other_pairing = "all_pairs" if cfg.pairing == "nearest" else "nearest"
-    S2, F2, _, tp2, _ = _pcss_scores(run.keyframes, cfg.model_copy(update={"pairing": other_pairing}),
+    S2, F2, _, tp2, _ = _pcss_scores(keyframes, cfg.model_copy(update={"pairing": other_pairing}),
                                      pairs, pool, feats)  # the same feature maps
     add(f"PCSS pairing {other_pairing}", S2.sum(axis=1), F2.sum(axis=1), tf, tp2)
     other_curv = "quadric" if cfg.curvature == "surface_variation" else "surface_variation"
-    S3, F3, tf3, tp3, _ = _pcss_scores(run.keyframes, cfg.model_copy(update={"curvature": other_curv}),
+    S3, F3, tf3, tp3, _ = _pcss_scores(keyframes, cfg.model_copy(update={"curvature": other_curv}),
                                        pairs, pool)
     add(f"PCSS curvature {other_curv}", S3.sum(axis=1), F3.sum(axis=1), tf3, tp3)
     other_crop = "cylinder" if run.config.submaps.crop == "square" else "square"
     for name, update in ((f"PCSS crop {other_crop}", {"crop": other_crop}),
                          (f"PCSS single ping (no accumulation, M = {SINGLE_PING_M})",
                           {"half_window_pings": 0, "min_points": SINGLE_PING_M + 1})):
-        kfs, idx = _rebuilt(run, **update)
+        kfs, idx = _rebuilt(run, prep, **update)
         ok = (idx[pairs[:, 0]] >= 0) & (idx[pairs[:, 1]] >= 0)
         m = cfg.model_copy(update={"neighbours": min(cfg.neighbours, SINGLE_PING_M)}) \
             if "single" in name else cfg
@@ -110,54 +112,83 @@ def detector_table(run: Run, pairs: np.ndarray, pool, quick: bool) -> dict[str, 
             out[baseline.name] = {"not_installed": install}
             continue
         t0 = time.perf_counter()
-        scores = baseline.score_pairs(run.keyframes, pairs)
+        scores = baseline.score_pairs(keyframes, pairs)
         total = time.perf_counter() - t0
         # computed around each keyframe, rotation-invariant: position-free by construction
         add(baseline.name, scores, scores, float("nan"), total / max(len(pairs), 1), total)
     return out
 
 
-def _slam_row(run: Run, pairs: list[ScoredPair], pool, out_dir: Path) -> dict:
-    """Verification, graph and map of one set of proposed loops; ATE and consistency."""
-    run.run_dir = out_dir
-    out_dir.mkdir(parents=True, exist_ok=True)
-    run.pairs = pairs
-    run.verifications = {}
-    run.verification(pool)
-    run.graph()
-    run.mapping()
-    mp, graph = run.log.stages["mapping"], run.log.stages["graph"]
-    return {"loops_proposed": int(sum(p.is_loop for p in pairs)), "loops_kept": graph["loops_kept"],
-            "ate_rmse_m": mp["optimised"]["ate_rmse_m"],
+class FixedProposals:
+    """A detector for the SLAM core that proposes given pairs whatever the estimate (one
+    method's top candidates), gated as PCSS's are and scored with that method's score."""
+
+    def __init__(self, proposals: dict[tuple[int, int], float], cfg: PcssConfig,
+                 half_size_m: float) -> None:
+        self.proposals, self.cfg, self.half_size_m = proposals, cfg, half_size_m
+        self.by_query: dict[int, list[int]] = {}
+        for match, query in sorted(proposals):
+            self.by_query.setdefault(query, []).append(match)
+
+    def add_keyframes(self, keyframes, pool=None, progress=None) -> list:
+        return []
+
+    def candidates(self, q: int, xy: np.ndarray, sigma_m) -> tuple[np.ndarray, np.ndarray]:
+        ids = np.array(self.by_query.get(q, []), dtype=np.int64)
+        return ids, np.sqrt(2) * self.half_size_m + self.cfg.gate_sigmas * sigma_m(ids)
+
+    def score(self, pairs: np.ndarray, pool=None, transform=None, progress=None) -> list[Similarity]:
+        return [Similarity(gamma=self.proposals[(int(i), int(q))], S=np.zeros(6))
+                for i, q in pairs]
+
+    def is_loop(self, sim: Similarity) -> bool:
+        return True
+
+
+def _slam_row(run: Run, prep: Prepared, pool, *, name: str, detector=None) -> dict:
+    """One method's loops through the SLAM core (verification, graph) and the map, in a run
+    folder of its own; ATE and consistency."""
+    row = Run(run.config, run.run_dir / name)
+    result = row.slam(prep, pool, detector=detector)
+    mapped = row.mapping(prep, result)
+    traj = run.evaluator.trajectories(prep.dr.poses, mapped.poses, prep.dr.distance_m,
+                                      result.graph.poses)
+    mp, graph = row.log.stages["mapping"], row.log.stages["graph"]
+    return {"loops_proposed": int(sum(r.is_loop for r in result.loops)),
+            "loops_kept": graph["loops_kept"],
+            "ate_rmse_m": traj["optimised"]["ate_rmse_m"],
             "consistency_mean_m": mp["after"]["consistency_mean_m"],
-            "dr_ate_rmse_m": mp["dr"]["ate_rmse_m"],
+            "dr_ate_rmse_m": traj["dr"]["ate_rmse_m"],
             "dr_consistency_mean_m": mp["before"]["consistency_mean_m"]}
 
 
-def slam_table(run: Run, pool, out_dir: Path, quick: bool) -> dict[str, dict]:
-    """DR, PCSS loops, and each baseline's top candidates (as many as PCSS proposes, those
-    it scores above 0: MapClosures and SIFT score 0 where they found no match)."""
-    run.detection(pool)
-    pcss_pairs = list(run.pairs)
-    n_loops = sum(p.is_loop for p in pcss_pairs)
-    if quick:  # the strongest few loops of each method
+def slam_table(run: Run, prep: Prepared, pool, quick: bool) -> dict[str, dict]:
+    """The SLAM core as it runs (PCSS, searching in its current estimate), then every
+    method (PCSS too) given the same DR-frame candidates and proposing its top ones, as
+    many as PCSS proposes there (the strongest 20 with --quick), through the same core."""
+    cfg = run.config
+    rows = {} if quick else {"PCSS, online search": _slam_row(run, prep, pool, name="slam-online")}
+    features = pool.map(FeatureCache(cfg.pcss), [kf.points for kf in prep.keyframes])
+    dr = prep.dr
+    cand = detect(prep.keyframes, features, cfg.pcss,
+                  lambda ids, q: dr.relative_horizontal_sigma(prep.pings[ids], int(prep.pings[q])),
+                  run.d, window_pings=cfg.submaps.half_window_pings, pool=pool)
+    n_loops = sum(p.is_loop for p in cand)
+    if quick:
         n_loops = min(n_loops, 20)
-        keep = set(np.argsort([-p.similarity.gamma for p in pcss_pairs])[:n_loops].tolist())
-        pcss_pairs = [ScoredPair(p.query, p.match, p.similarity, p.dr_distance_m, k in keep)
-                      for k, p in enumerate(pcss_pairs)]
-    rows = {"PCSS": _slam_row(run, pcss_pairs, pool, out_dir / "slam-pcss")}
-    cand = np.array([[p.match, p.query] for p in pcss_pairs], dtype=np.int64).reshape(-1, 2)
-    d = run.d
-    for baseline, install in baselines(d):
-        if install:
-            continue
-        scores = baseline.score_pairs(run.keyframes, cand) if len(cand) else np.zeros(0)
+    pairs = np.array([[p.match, p.query] for p in cand], dtype=np.int64).reshape(-1, 2)
+    methods = {"PCSS": np.array([p.similarity.gamma for p in cand])}
+    for baseline, install in baselines(run.d):
+        if not install:
+            methods[baseline.name] = (baseline.score_pairs(prep.keyframes, pairs) if len(pairs)
+                                      else np.zeros(0))
+    for name, scores in methods.items():
         ranked = np.argsort(-scores, kind="stable")[:n_loops]
-        top = set(ranked[scores[ranked] > 0].tolist())  # a score of 0: the method found nothing
-        pairs = [ScoredPair(p.query, p.match, p.similarity, p.dr_distance_m, k in top)
-                 for k, p in enumerate(pcss_pairs)]
-        slug = baseline.name.split(" ")[0].lower()
-        rows[baseline.name] = _slam_row(run, pairs, pool, out_dir / f"slam-{slug}")
+        top = ranked[scores[ranked] > 0] if name != "PCSS" else ranked  # 0: the method found nothing
+        proposals = {(int(pairs[k, 0]), int(pairs[k, 1])): float(scores[k]) for k in top}
+        slug = name.split(" ")[0].lower()
+        rows[name] = _slam_row(run, prep, pool, name=f"slam-{slug}",
+                               detector=FixedProposals(proposals, cfg.pcss, run.d))
     return rows
 
 
@@ -172,14 +203,12 @@ def benchmark(configs: list[BathySlamConfig], out_dir: Path, quick: bool = False
         config = config.model_copy(update={"mapping": config.mapping.model_copy(
             update={"write_ply": False})})  # keeps the name; the PLY maps are not needed here
         run = Run(config, out_dir / name, notify)
-        run.survey()
-        run.navigation()
-        run.submaps()
-        if run.truth is None:
+        prep = run.prepare()
+        if run.evaluator is None:
             results["surveys"][name] = {"error": "no ground truth: the protocol needs it"}
             continue
         rng = np.random.default_rng([config.seed, 8])
-        pairs, labels = balanced_pairs(run.truth[run.pings, :2, 3], run.pings, run.d,
+        pairs, labels = balanced_pairs(run.evaluator.truth[prep.pings, :2, 3], prep.pings, run.d,
                                        config.pcss.exclude_recent_pings, rng,
                                        max_per_class=QUICK_PAIRS if quick else FULL_PAIRS)
         if not len(pairs):
@@ -188,8 +217,8 @@ def benchmark(configs: list[BathySlamConfig], out_dir: Path, quick: bool = False
                                         f"{config.pcss.exclude_recent_pings} pings apart)"}
             continue
         with executor(config.compute) as pool:
-            methods = detector_table(run, pairs, pool, quick)
-            slam = slam_table(run, pool, out_dir / name, quick)
+            methods = detector_table(run, prep, pairs, pool, quick)
+            slam = slam_table(run, prep, pool, quick)
         curves = {k: (m["scores"], labels) for k, m in methods.items() if "scores" in m}
         plot_pr(curves, out_dir / f"pr_{name}.png", f"loop detection on {name}, paper protocol")
         free = {k: (m["free_scores"], labels) for k, m in methods.items() if "scores" in m}

@@ -50,7 +50,7 @@ def loop_metrics(loops_csv: Path, half_size_m: float) -> dict:
     accepted = [r for r in rows if r.get("decision") == "accepted"]
     out = {"pairs_scored": len(rows),
            "proposed": sum(r["decision"] != "no loop" for r in rows),
-           "verified": sum(r["decision"] in ("accepted", "rejected") for r in rows),
+           "verified": sum(r["decision"] in ("accepted", "rejected", "dropped") for r in rows),
            "accepted": len(accepted)}
     labelled = [r for r in accepted if r["label"] in ("positive", "negative")]
     if labelled:

@@ -216,68 +216,113 @@ def score_pairs(pairs: np.ndarray, features: Sequence[FeatureMaps], cfg: PcssCon
 
 
 class CandidateSearch:
-    """Which earlier keyframes each keyframe is scored against (step 2 above)."""
+    """Which earlier keyframes a keyframe is scored against (step 2 above), in whatever
+    frame the caller places them: the SLAM core's current estimate, or DR."""
 
-    def __init__(self, keyframes: Sequence[Keyframe], features: Sequence[FeatureMaps],
-                 cfg: PcssConfig, gate_sigma_m: Callable[[np.ndarray, int], np.ndarray],
-                 half_size_m: float, window_pings: int = 0, xy: np.ndarray | None = None) -> None:
-        self.cfg, self.gate_sigma_m, self.half_size_m = cfg, gate_sigma_m, half_size_m
-        self.window_pings = window_pings
-        self.pings = np.array([kf.ping for kf in keyframes], dtype=np.int64)
-        self.xy = (np.array([kf.position[:2] for kf in keyframes]).reshape(-1, 2)
-                   if xy is None else np.asarray(xy)[:, :2])
+    def __init__(self, pings: np.ndarray, features: Sequence[FeatureMaps], cfg: PcssConfig,
+                 half_size_m: float, window_pings: int = 0) -> None:
+        self.cfg, self.half_size_m, self.window_pings = cfg, half_size_m, window_pings
+        self.pings = np.asarray(pings, dtype=np.int64)
         self.index = DescriptorIndex()
         self.features = features
 
-    def eligible(self, q: int) -> tuple[np.ndarray, np.ndarray]:
-        """Earlier keyframes outside the recent window that pass the DR-distance gate (a DR
-        distance within sqrt(2) d, crops that can share ground, plus `gate_sigmas` DR
-        sigmas), and the fraction of its gate each one uses. Keyframes whose
-        +-`window_pings` submaps share pings with the query's are never candidates, whatever
-        `exclude_recent_pings` says: they would match themselves."""
+    def eligible(self, q: int, xy: np.ndarray, sigma_m: Callable[[np.ndarray], np.ndarray]
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """Earlier keyframes outside the recent window that pass the distance gate (a
+        distance between positions `xy` within sqrt(2) d, crops that can share ground, plus
+        `gate_sigmas` sigmas of their relative position, `sigma_m(ids)`), and the gate of
+        each. Keyframes whose +-`window_pings` submaps share pings with the query's are never
+        candidates, whatever `exclude_recent_pings` says: they would match themselves."""
         cfg = self.cfg
         gap = max(cfg.exclude_recent_pings, 2 * self.window_pings + 1)
         ids = np.flatnonzero(self.pings[q] - self.pings[:q] >= gap)
+        gate = np.sqrt(2) * self.half_size_m + cfg.gate_sigmas * sigma_m(ids)
         if not cfg.gating:
-            return ids, np.zeros(len(ids))
-        dist = np.linalg.norm(self.xy[ids] - self.xy[q], axis=1)
-        used = dist / (np.sqrt(2) * self.half_size_m + cfg.gate_sigmas * self.gate_sigma_m(ids, q))
-        keep = used <= 1.0
-        return ids[keep], used[keep]
+            return ids, gate
+        keep = np.linalg.norm(xy[ids] - xy[q], axis=1) <= gate
+        return ids[keep], gate[keep]
 
-    def __call__(self, q: int) -> np.ndarray:
-        """The candidates of keyframe q; call in survey order (the descriptor index grows)."""
-        cfg = self.cfg
-        ids, used = self.eligible(q)
+    def __call__(self, q: int, xy: np.ndarray, sigma_m: Callable[[np.ndarray], np.ndarray]
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """The candidates of keyframe q and their gates; call in survey order (the
+        descriptor index grows). `position` retrieval keeps the k that use the least of
+        their gate."""
+        cfg, k = self.cfg, self.cfg.retrieval_top_k
+        ids, gate = self.eligible(q, xy, sigma_m)
         if cfg.retrieval == "descriptor":
             self.index.add(descriptor(self.features[q].maps))
-            if cfg.retrieval_top_k:
-                return self.index.query(self.index.descriptors[q], ids, cfg.retrieval_top_k)
-        elif cfg.retrieval == "position" and cfg.retrieval_top_k and len(ids) > cfg.retrieval_top_k:
-            return np.sort(ids[np.argsort(used, kind="stable")[:cfg.retrieval_top_k]])
-        return ids
+            if k:
+                top = self.index.query(self.index.descriptors[q], ids, k)
+                return top, gate[np.searchsorted(ids, top)]
+        elif cfg.retrieval == "position" and k and len(ids) > k:
+            used = np.linalg.norm(xy[ids] - xy[q], axis=1) / gate
+            keep = np.sort(np.argsort(used, kind="stable")[:k])
+            return ids[keep], gate[keep]
+        return ids, gate
+
+
+class LoopDetector:
+    """The PCSS detector as the SLAM core uses it: feature maps of every keyframe computed
+    once (in parallel, optionally cached on disk), then per keyframe in survey order the
+    gated candidates around its position and the exact Gamma of those pairs."""
+
+    def __init__(self, cfg: PcssConfig, *, half_size_m: float, window_pings: int = 0,
+                 cache_folder: Path | None = None) -> None:
+        self.cfg, self.half_size_m, self.window_pings = cfg, half_size_m, window_pings
+        self.cache = FeatureCache(cfg, cache_folder)
+        self.features: list[FeatureMaps] = []
+        self._search: CandidateSearch | None = None
+
+    @classmethod
+    def from_config(cls, cfg: PcssConfig, *, half_size_m: float, window_pings: int = 0,
+                    cache_folder: Path | None = None) -> "LoopDetector":
+        return cls(cfg, half_size_m=half_size_m, window_pings=window_pings,
+                   cache_folder=cache_folder)
+
+    def add_keyframes(self, keyframes: Sequence[Keyframe], pool=None,
+                      progress: Progress | None = None) -> list[FeatureMaps]:
+        """Feature maps of every keyframe, on `pool`; starts a new candidate search."""
+        pool = pool or SerialExecutor()
+        self.features = pool.map(self.cache, [kf.points for kf in keyframes], progress=progress)
+        self._search = CandidateSearch(np.array([kf.ping for kf in keyframes]), self.features,
+                                       self.cfg, self.half_size_m, self.window_pings)
+        return self.features
+
+    def candidates(self, q: int, xy: np.ndarray, sigma_m: Callable[[np.ndarray], np.ndarray]
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """Earlier keyframes to score keyframe q against, and their gates (m)."""
+        return self._search(q, xy, sigma_m)
+
+    def score(self, pairs: np.ndarray, pool=None, transform: np.ndarray | None = None,
+              progress: Progress | None = None) -> list[Similarity]:
+        """Gamma and the six S of keyframe pairs (n, 2), with each keyframe's points moved by
+        `transform` (keyframes, 4, 4) into the frame the search used."""
+        S = score_pairs(pairs, self.features, self.cfg, pool or SerialExecutor(), progress,
+                        transform)
+        return [Similarity(gamma=float(s.sum()), S=s) for s in S]
+
+    def is_loop(self, sim: Similarity) -> bool:
+        return sim.gamma > self.cfg.score_threshold
 
 
 def detect(keyframes: list[Keyframe], features: Sequence[FeatureMaps], cfg: PcssConfig,
-           gate_sigma_m: Callable[[np.ndarray, int], np.ndarray], half_size_m: float,
-           window_pings: int = 0, pool=None, progress: Progress | None = None,
-           transform: np.ndarray | None = None, skip: set | frozenset = frozenset()
+           gate_sigma_m: Callable[[np.ndarray, int], np.ndarray], half_size_m: float, *,
+           window_pings: int = 0, pool=None, progress: Progress | None = None
            ) -> list[ScoredPair]:
-    """Run the detector over keyframes in survey order; every scored pair is returned.
-    `transform` (keyframes, 4, 4) places the keyframes in another frame than DR (an
-    optimised one) for the search and the pairing (`dr_distance_m` stays the DR distance);
-    (query, match) pairs in `skip` are left out."""
-    dr_xy = np.array([kf.position[:2] for kf in keyframes]).reshape(-1, 2)
-    xy = None if transform is None else (transform @ np.array([kf.pose for kf in keyframes]))[:, :2, 3]
-    search = CandidateSearch(keyframes, features, cfg, gate_sigma_m, half_size_m, window_pings, xy)
-    pairs = [(int(i), q) for q in range(len(keyframes)) for i in search(q)
-             if (q, int(i)) not in skip]
+    """The detector over every keyframe in one fixed frame, the DR one (the paper's
+    protocol and the benchmark's; the SLAM core searches in its current estimate instead);
+    `gate_sigma_m(ids, q)` is the DR sigma of keyframe q relative to `ids`."""
+    xy = np.array([kf.position[:2] for kf in keyframes]).reshape(-1, 2)
+    search = CandidateSearch(np.array([kf.ping for kf in keyframes]), features, cfg,
+                             half_size_m, window_pings)
+    pairs = [(int(i), q) for q in range(len(keyframes))
+             for i in search(q, xy, partial(gate_sigma_m, q=q))[0]]
     S = score_pairs(np.array(pairs).reshape(-1, 2), features, cfg, pool or SerialExecutor(),
-                    progress, transform)
+                    progress)
     out = []
     for (i, q), s in zip(pairs, S):
         sim = Similarity(gamma=float(s.sum()), S=s)
         out.append(ScoredPair(query=q, match=i, similarity=sim,
-                              dr_distance_m=float(np.linalg.norm(dr_xy[i] - dr_xy[q])),
+                              dr_distance_m=float(np.linalg.norm(xy[i] - xy[q])),
                               is_loop=sim.gamma > cfg.score_threshold))
     return out

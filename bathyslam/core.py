@@ -1,0 +1,207 @@
+"""The SLAM core: keyframes in, loops searched where the current estimate puts them, iSAM2
+updated as they arrive (DESIGN.md: detection, verification, pose graph).
+
+Keyframes come in survey order, in windows of `graph.window_keyframes`. For each window:
+its keyframes join the graph with their odometry factors and are placed by composing that
+odometry onto the last estimate; each searches for candidates around that position, gated
+by a bound on the sigma of its position relative to each candidate (`uncertainty`: the
+shortest chain of DR and loop sigmas between them, so loops narrow the gate where they
+tie the estimate down); the window's pairs are scored and its loops verified on the
+executor, all at once;
+the accepted ones become loop factors and iSAM2 gets only the new factors. A revisit that dead
+reckoning has put hundreds of metres off is then searched where earlier loops have moved it.
+Within a window no keyframe's search depends on another's result, so the window, not the
+executor, fixes what is computed: serial, processes and dask give the same loops and poses.
+The core never sees truth: evaluation reads its `SlamResult`.
+"""
+
+from __future__ import annotations
+
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Callable, Iterator, Sequence
+
+import numpy as np
+
+from bathyslam.compute import Executor, SerialExecutor
+from bathyslam.config import BathySlamConfig
+from bathyslam.graph import Edge, GraphResult, PoseGraph, odometry_edges
+from bathyslam.loops import LoopRecord
+from bathyslam.navigation import DeadReckoning
+from bathyslam.pcss.detector import LoopDetector
+from bathyslam.pcss.features import FeatureMaps
+from bathyslam.registration import LoopVerifier
+from bathyslam.submaps import Keyframe
+from bathyslam.uncertainty import PairSigma, RelativeSigma
+
+Progress = Callable[[int, int], None]
+
+
+@dataclass(frozen=True)
+class Odometry:
+    """What dead reckoning says about the keyframes: DR poses, the odometry edges between
+    consecutive ones, and `sigma_m(a, b)`, the DR horizontal sigma of keyframe b's position
+    relative to keyframe a's, element by element (b not earlier than a)."""
+
+    poses: np.ndarray  # (K, 4, 4)
+    edges: tuple[Edge, ...]
+    sigma_m: PairSigma
+
+    @classmethod
+    def from_dead_reckoning(cls, dr: DeadReckoning, pings: np.ndarray,
+                            config: BathySlamConfig) -> "Odometry":
+        poses = dr.poses[pings]
+        edges = odometry_edges(poses, pings, dr.relative_covariance, config.graph)
+        return cls(poses=poses, edges=tuple(edges),
+                   sigma_m=lambda a, b: dr.relative_horizontal_sigma(pings[a], pings[b]))
+
+
+@dataclass(frozen=True)
+class SlamResult:
+    """What the core found: every scored pair's record, the solved graph and its factors,
+    the feature maps (for evaluation) and the seconds spent per step."""
+
+    loops: tuple[LoopRecord, ...]
+    graph: GraphResult
+    odometry: tuple[Edge, ...]
+    loop_factors: tuple[Edge, ...]  # in the order of the records that are factors
+    features: list[FeatureMaps]
+    seconds: dict[str, float]  # features, search (candidates and Gamma), verification, graph
+    windows: int
+
+    def kept_factors(self) -> list[Edge]:
+        return [e for e, k in zip(self.loop_factors, self.graph.kept) if k]
+
+
+class SlamCore:
+    """Detector, verifier (None: loops are proposed, not closed) and pose graph, fed the
+    keyframes of one survey in order by `run`."""
+
+    def __init__(self, *, detector: LoopDetector, verifier: LoopVerifier | None,
+                 graph: PoseGraph, odometry: Odometry, window: int) -> None:
+        self.detector, self.verifier, self.graph = detector, verifier, graph
+        self.odometry, self.window = odometry, window
+        self.bound = RelativeSigma(odometry.sigma_m)
+        self.seconds = {"features": 0.0, "search": 0.0, "verification": 0.0, "graph": 0.0}
+
+    @classmethod
+    def from_config(cls, config: BathySlamConfig, *, odometry: Odometry,
+                    crop_of: Callable[[int], np.ndarray], close_loops: bool = True,
+                    cache_folder: Path | None = None, detector: LoopDetector | None = None
+                    ) -> "SlamCore":
+        """The stages as `config` sets them; `crop_of(k)` is keyframe k's full crop in the
+        DR frame, for verification (off when `close_loops` is False or in the config);
+        `detector` replaces the PCSS one (anything with its interface)."""
+        d = config.submaps.crop_half_size_m
+        detector = detector or LoopDetector.from_config(
+            config.pcss, half_size_m=d, window_pings=config.submaps.half_window_pings,
+            cache_folder=cache_folder)
+        verifier = (LoopVerifier.from_config(config.verification, half_size_m=d, crop_of=crop_of)
+                    if close_loops and config.verification.enabled else None)
+        return cls(detector=detector, verifier=verifier,
+                   graph=PoseGraph.from_config(config.graph), odometry=odometry,
+                   window=config.graph.window_keyframes)
+
+    @contextmanager
+    def _timed(self, step: str) -> Iterator[None]:
+        start = time.perf_counter()
+        yield
+        self.seconds[step] += time.perf_counter() - start
+
+    def run(self, keyframes: Sequence[Keyframe], pool: Executor | None = None, *,
+            progress: Progress | None = None, feature_progress: Progress | None = None
+            ) -> SlamResult:
+        """Feature maps of all keyframes (in parallel), then the windows in survey order,
+        then the graph's final solve; `progress(keyframes done, total)` after each window."""
+        pool = pool or SerialExecutor()
+        with self._timed("features"):
+            features = self.detector.add_keyframes(keyframes, pool, feature_progress)
+        pings = np.array([kf.ping for kf in keyframes], dtype=np.int64)
+        records: list[LoopRecord] = []
+        factors: list[int] = []  # record index of each loop factor, in graph order
+        n, windows = len(keyframes), 0
+        for start in range(0, n, self.window):
+            stop = min(start + self.window, n)
+            new = self._window(start, stop, pings, pool)
+            factors += [len(records) + k for k, r in enumerate(new) if r.verdict == "accepted"]
+            records += new
+            windows += 1
+            if progress is not None:
+                progress(stop, n)
+        with self._timed("graph"):
+            result = self.graph.solve()
+        limit = self.graph.cfg.reject_weight
+        for k, weight, kept in zip(factors, result.loop_weights, result.kept):
+            records[k] = replace(records[k], weight=float(weight)) if kept else replace(
+                records[k], weight=float(weight), verdict="dropped",
+                reason=f"graph: robust weight {weight:.3f} < {limit} (disagrees with the rest)")
+        return SlamResult(loops=tuple(records), graph=result, odometry=self.odometry.edges,
+                          loop_factors=tuple(self.graph.loops), features=features,
+                          seconds={k: round(v, 3) for k, v in self.seconds.items()},
+                          windows=windows)
+
+    def _window(self, start: int, stop: int, pings: np.ndarray, pool: Executor
+                ) -> list[LoopRecord]:
+        """Keyframes start..stop-1: join the graph, search, score, verify, update."""
+        P = self.odometry.poses
+        with self._timed("graph"):
+            for k in range(start, stop):
+                self.graph.add_keyframe(P[k], self.odometry.edges[k - 1] if k else None)
+        est = self._predicted(start, stop)
+        xy = est[:, :2, 3]
+        correction = est @ np.linalg.inv(P[:stop])  # DR frame -> the estimate, per keyframe
+        base = max(start - 1, 0)
+        from_base = self.bound.from_keyframe(base, stop)
+        dr = self.odometry.sigma_m
+        with self._timed("search"):
+            found = []  # (match, query, gate)
+            for q in range(start, stop):
+                def relative(ids: np.ndarray, q: int = q) -> np.ndarray:
+                    qs = np.full(len(ids), q)
+                    return np.minimum(dr(ids, qs), dr(np.full(len(ids), base), qs) + from_base[ids])
+                ids, gate = self.detector.candidates(q, xy, relative)
+                found += [(int(i), q, float(g)) for i, g in zip(ids, gate)]
+            pairs = np.array([f[:2] for f in found], dtype=np.int64).reshape(-1, 2)
+            sims = self.detector.score(pairs, pool, correction)
+        loops = [k for k, s in enumerate(sims) if self.detector.is_loop(s)]
+        chosen = (self.verifier.select([found[k][1] for k in loops], [sims[k].gamma for k in loops])
+                  if self.verifier is not None else [])
+        chosen = [loops[c] for c in chosen]
+        verified = {}
+        if chosen:
+            with self._timed("verification"):
+                shifts = [found[k][2] - np.sqrt(2) * self.detector.half_size_m for k in chosen]
+                out = self.verifier.verify([found[k][:2] for k in chosen], poses=est,
+                                           correction=correction, max_shift_m=shifts, pool=pool)
+                verified = dict(zip(chosen, out))
+        records = []
+        for k, ((i, q, gate), sim) in enumerate(zip(found, sims)):
+            v = verified.get(k)
+            if not self.detector.is_loop(sim):
+                verdict, reason = "no loop", f"Gamma {sim.gamma:.3f} <= {self.detector.cfg.score_threshold}"
+            elif v is None:
+                verdict, reason = "not verified", ("verification off" if self.verifier is None else
+                                                   f"over verification.max_per_query for keyframe {q}")
+            else:
+                verdict, reason = ("accepted" if v.accepted else "rejected"), v.reason
+                if v.accepted:
+                    self.graph.add_loop(Edge(i, q, v.T, v.covariance))
+                    self.bound.add_loop(i, q, float(np.sqrt(v.covariance[3, 3] + v.covariance[4, 4])))
+            records.append(LoopRecord(
+                query=q, match=i, query_ping=int(pings[q]), match_ping=int(pings[i]),
+                similarity=sim, distance_m=float(np.linalg.norm(xy[i] - xy[q])),
+                dr_distance_m=float(np.linalg.norm(P[i, :2, 3] - P[q, :2, 3])), gate_m=gate,
+                verdict=verdict, reason=reason, verification=v))
+        with self._timed("graph"):
+            self.graph.update()
+        return records
+
+    def _predicted(self, start: int, stop: int) -> np.ndarray:
+        """Poses (stop, 4, 4) of keyframes 0..stop-1: the graph's estimate up to start, then
+        odometry composed onto its last keyframe."""
+        P = self.odometry.poses
+        est = P[:1] if start == 0 else self.graph.estimate()
+        base = max(start - 1, 0)
+        return np.concatenate([est, est[base] @ np.linalg.inv(P[base]) @ P[len(est):stop]])

@@ -1,0 +1,109 @@
+"""A run scored against ground truth, outside the SLAM core: it reads the core's loop records
+and poses, never feeds them. Without truth it is not built at all.
+
+Loops: each record's true keyframe distance, the paper's label (1 / 0 / -1 ignored) and,
+for registered pairs, the translation error of the measured relative pose; the candidates'
+AP; the precision and pose errors of the loops verification accepted and the graph kept.
+The paper's balanced protocol (DR frame and position-free) on the core's feature maps.
+Trajectories: ATE / RPE of DR and the optimised poses, DR drift.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from bathyslam.compute import Executor
+from bathyslam.config import BathySlamConfig
+from bathyslam.evaluation.drift import drift_metrics
+from bathyslam.evaluation.loops import (balanced_pairs, evaluate, pair_labels,
+                                        position_free_scores)
+from bathyslam.evaluation.trajectory import ate, trajectory_metrics
+from bathyslam.loops import LoopRecord
+from bathyslam.pcss.detector import score_pairs
+from bathyslam.pcss.features import FeatureMaps
+
+Curves = dict[str, tuple[np.ndarray, np.ndarray]]
+
+
+@dataclass(frozen=True)
+class LoopTruth:
+    """Per loop record (same order): true keyframe distance, label, pose error (NaN where
+    the pair was not registered)."""
+
+    true_distance_m: np.ndarray
+    labels: np.ndarray
+    pose_error_m: np.ndarray
+
+
+class RunEvaluator:
+    """Truth for one survey: per-ping true poses and the keyframes' pings."""
+
+    def __init__(self, config: BathySlamConfig, truth: np.ndarray, keyframe_pings: np.ndarray
+                 ) -> None:
+        self.config, self.truth = config, truth
+        self.pings = np.asarray(keyframe_pings, dtype=np.int64)
+        self.d = config.submaps.crop_half_size_m
+
+    def drift(self, dr_poses: np.ndarray, distance_m: np.ndarray) -> dict:
+        return drift_metrics(dr_poses, self.truth, distance_m)
+
+    def loop_truth(self, records: tuple[LoopRecord, ...] | list[LoopRecord]) -> LoopTruth:
+        xy = self.truth[self.pings, :2, 3]
+        q = np.array([r.query for r in records], dtype=np.int64)
+        m = np.array([r.match for r in records], dtype=np.int64)
+        dist = np.linalg.norm(xy[q] - xy[m], axis=1)
+        error = np.full(len(records), np.nan)
+        for n, r in enumerate(records):
+            v = r.verification
+            if v is not None and np.isfinite(v.rmse_m):
+                true_T = np.linalg.solve(self.truth[r.match_ping], self.truth[r.query_ping])
+                error[n] = float(np.linalg.norm(np.linalg.solve(true_T, v.T)[:3, 3]))
+        return LoopTruth(true_distance_m=dist, labels=pair_labels(dist, self.d), pose_error_m=error)
+
+    def loops(self, records: tuple[LoopRecord, ...] | list[LoopRecord], truth: LoopTruth
+              ) -> dict:
+        """Candidate AP, and precision / pose errors of the loops verification accepted
+        and of those the graph kept."""
+        if not records:
+            return {}
+        scores = np.array([r.similarity.gamma for r in records])
+        out = {"candidates": evaluate(scores, truth.labels, self.config.pcss.score_threshold)}
+        for name, verdicts in (("verified", ("accepted", "dropped")), ("kept", ("accepted",))):
+            idx = np.array([n for n, r in enumerate(records) if r.verdict in verdicts], dtype=int)
+            if len(idx):
+                out[name] = self._accepted(truth.labels[idx], truth.pose_error_m[idx])
+        return out
+
+    def _accepted(self, lab: np.ndarray, err: np.ndarray) -> dict:
+        return {"positive": int(np.sum(lab == 1)), "negative": int(np.sum(lab == 0)),
+                "precision": float(np.mean(lab[lab >= 0] == 1)) if np.any(lab >= 0) else None,
+                "pose_error_median_m": float(np.nanmedian(err)),
+                "pose_error_max_m": float(np.nanmax(err)),
+                "error_over_0p1d": int(np.sum(err > 0.1 * self.d))}
+
+    def protocol(self, features: list[FeatureMaps], positions: np.ndarray, pool: Executor,
+                 progress=None) -> tuple[dict, Curves]:
+        """The paper's balanced pairs scored in the DR frame and position-free: AP etc., and
+        the PR curves."""
+        cfg = self.config.pcss
+        rng = np.random.default_rng([self.config.seed, 8])
+        pairs, labels = balanced_pairs(self.truth[self.pings, :2, 3], self.pings, self.d,
+                                       cfg.exclude_recent_pings, rng)
+        if not len(pairs):
+            return {}, {}
+        paper = score_pairs(pairs, features, cfg, pool, progress).sum(axis=1)
+        free = position_free_scores(features, positions, pairs, cfg, pool)
+        return ({"paper_protocol": evaluate(paper, labels, cfg.score_threshold),
+                 "position_free_protocol": evaluate(free, labels, cfg.score_threshold)},
+                {"paper protocol": (paper, labels), "position-free protocol": (free, labels)})
+
+    def trajectories(self, dr_poses: np.ndarray, poses: np.ndarray, distance_m: np.ndarray,
+                     keyframe_poses: np.ndarray) -> dict:
+        delta = 10 * self.config.submaps.keyframe_spacing_m
+        out = {"dr": trajectory_metrics(dr_poses, self.truth, distance_m, delta),
+               "optimised": trajectory_metrics(poses, self.truth, distance_m, delta)}
+        if len(keyframe_poses):
+            out["keyframe_ate_rmse_m"] = ate(keyframe_poses, self.truth[self.pings])["ate_rmse_m"]
+        return out
