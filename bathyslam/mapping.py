@@ -125,7 +125,7 @@ def depth_grid(world: np.ndarray, origin: np.ndarray, shape: tuple[int, int],
 
 
 def plot_maps(before: np.ndarray, after: np.ndarray, c_before: Consistency,
-              c_after: Consistency, path: Path, title: str) -> Path:
+              c_after: Consistency, path: Path, *, title: str) -> Path:
     """Depth image and consistency error per cell of the DR and the corrected map (2 x 2)."""
     import matplotlib
 

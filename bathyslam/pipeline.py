@@ -203,7 +203,7 @@ class Run:
             before = consistency(prep.world_dr, lines, data.ping_offsets, cell)
             after = consistency(world, lines, data.ping_offsets, cell)
             plot_maps(prep.world_dr, world, before, after, self.run_dir / "map_before_after.png",
-                      f"{self.config.name}: map before and after loop closure")
+                      title=f"{self.config.name}: map before and after loop closure")
             if cfg.write_ply:
                 write_map_ply(self.run_dir / "map_before.ply", data, prep.world_dr, lines)
                 write_map_ply(self.run_dir / "map_after.ply", data, world, lines)
@@ -249,8 +249,9 @@ class Run:
                 traj["truth"] = prep.survey.true_poses[:, :3, 3]
             rrd = write_recording(self.run_dir / "recording.rrd", prep.world_dr, mapped.world,
                                   traj, result.graph.poses[:, :3, 3],
-                                  [r for r in result.loops if r.is_loop],
-                                  self.config.mapping.recording_points, self.config.seed)
+                                  loops=[r for r in result.loops if r.is_loop],
+                                  max_points=self.config.mapping.recording_points,
+                                  seed=self.config.seed)
             entry.update(path=str(rrd), megabytes=round(rrd.stat().st_size / 2**20, 1))
 
     def finish(self, result: SlamResult, truth: LoopTruth | None, last: int) -> dict:

@@ -222,7 +222,7 @@ def fine_register(target: Cloud, source: Cloud, T_init: np.ndarray, cfg: Verific
 
 
 def verify(target_world: np.ndarray, source_world: np.ndarray, pose_i: np.ndarray,
-           pose_j: np.ndarray, max_shift_m: float, cfg: VerificationConfig,
+           pose_j: np.ndarray, max_shift_m: float, *, cfg: VerificationConfig,
            half_size_m: float) -> Verification:
     """Register keyframe j's full crop onto keyframe i's (both in the DR world frame).
 

@@ -72,7 +72,7 @@ def full_crop(world: np.ndarray, offsets: np.ndarray, ping: int, pose: np.ndarra
 
 
 def build_keyframes(survey: Survey, poses: np.ndarray, distance_m: np.ndarray,
-                    cfg: SubmapConfig, seed: int, world: np.ndarray | None = None
+                    cfg: SubmapConfig, seed: int, *, world: np.ndarray | None = None
                     ) -> tuple[list[Keyframe], int]:
     """Keyframes with sampled submaps from DR poses; returns (keyframes, skipped count).
     `world` is the soundings georeferenced with `poses`, when the caller has them."""

@@ -35,7 +35,7 @@ def _sample(points: np.ndarray, n: int, seed: int) -> np.ndarray:
 
 
 def write_recording(path: Path, before: np.ndarray, after: np.ndarray,
-                    trajectories: dict[str, np.ndarray], kf_positions: np.ndarray,
+                    trajectories: dict[str, np.ndarray], kf_positions: np.ndarray, *,
                     loops: list[LoopRecord], max_points: int, seed: int) -> Path:
     """Log everything into an .rrd file, written atomically; `loops` are the records
     whose Gamma passed the threshold.

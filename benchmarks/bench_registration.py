@@ -60,7 +60,7 @@ def main() -> None:
         truth = survey.true_poses
         dr = dead_reckon(survey, cfg.navigation)
         world = survey.world_soundings(dr.poses)
-        kfs, _ = build_keyframes(survey, dr.poses, dr.distance_m, cfg.submaps, cfg.seed, world)
+        kfs, _ = build_keyframes(survey, dr.poses, dr.distance_m, cfg.submaps, cfg.seed, world=world)
         pos, neg = pairs_by_truth(kfs, truth, dr, cfg, args.pairs, np.random.default_rng(cfg.seed))
         crops = {k: full_crop(world, survey.ping_offsets, kfs[k].ping, kfs[k].pose, cfg.submaps)
                  for pair in pos + neg for k in pair}
@@ -73,7 +73,7 @@ def main() -> None:
                     gate = cfg.pcss.gate_sigmas * dr.relative_horizontal_sigma(
                         np.array([ki.ping]), kj.ping)[0]
                     t0 = time.perf_counter()
-                    v = verify(crops[i], crops[j], ki.pose, kj.pose, float(gate), vc, d)
+                    v = verify(crops[i], crops[j], ki.pose, kj.pose, float(gate), cfg=vc, half_size_m=d)
                     if group == "pos":  # a full registration; negatives mostly stop early
                         times.append(time.perf_counter() - t0)
                     if not v.accepted:

@@ -104,7 +104,7 @@ def test_consistency_sees_a_vertical_offset_between_lines(tmp_path):
     assert bad.metrics()["consistency_mean_m"] == pytest.approx(0.2, abs=1e-9)
     png = plot_maps(np.vstack([a, b]), np.vstack([a, a]), bad,
                     consistency(np.vstack([a, a]), np.array([0, 1]), offsets, 1.0),
-                    tmp_path / "maps.png", "test")
+                    tmp_path / "maps.png", title="test")
     assert png.stat().st_size > 10_000
     import open3d as o3d
 

@@ -81,7 +81,7 @@ def test_coarse_offset_recovers_a_shift():
 def test_verify_corrects_the_dr_error_with_each_back_end(method):
     target, source, pose_i, dr_j, T_true = scenario(terrain(5))
     cfg = VerificationConfig(method=method)
-    v = verify(target, source, pose_i, dr_j, 30.0, cfg, D)
+    v = verify(target, source, pose_i, dr_j, 30.0, cfg=cfg, half_size_m=D)
     assert v.accepted, v.reason
     err = np.linalg.solve(T_true, v.T)
     assert np.linalg.norm(err[:3, 3]) < 0.3
@@ -94,7 +94,7 @@ def test_verify_corrects_the_dr_error_with_each_back_end(method):
 def test_flat_seabed_inflates_the_unobservable_directions():
     target, source, pose_i, dr_j, _ = scenario(terrain(5, flat=True), dr_error=(1.0, -1.0, 0.2))
     cfg = VerificationConfig(min_coarse_ncc=-1.0)
-    v = verify(target, source, pose_i, dr_j, 30.0, cfg, D)
+    v = verify(target, source, pose_i, dr_j, 30.0, cfg=cfg, half_size_m=D)
     assert v.accepted and v.degenerate >= 2
     # the weak directions are x, y (and yaw) in the world: horizontal sigma is huge, depth is not
     C = v.covariance[3:, 3:]
@@ -106,6 +106,6 @@ def test_flat_seabed_inflates_the_unobservable_directions():
 def test_unrelated_crops_are_rejected():
     target, _, pose_i, dr_j, _ = scenario(terrain(5))
     other = crop_points(terrain(9), dr_j[:2, 3], 3)
-    v = verify(target, other, pose_i, dr_j, 30.0, VerificationConfig(), D)
+    v = verify(target, other, pose_i, dr_j, 30.0, cfg=VerificationConfig(), half_size_m=D)
     assert not v.accepted and v.reason.split(":")[0] in ("coarse", "icp")
     assert np.all(np.isnan(v.covariance))

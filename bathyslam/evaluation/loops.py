@@ -68,7 +68,7 @@ def evaluate(scores: np.ndarray, labels: np.ndarray, threshold: float) -> dict:
 
 
 def balanced_pairs(true_xy: np.ndarray, pings: np.ndarray, half_size_m: float,
-                   exclude_recent_pings: int, rng: np.random.Generator,
+                   exclude_recent_pings: int, rng: np.random.Generator, *,
                    max_per_class: int = 400) -> tuple[np.ndarray, np.ndarray]:
     """The paper's balanced protocol: all (up to max) positive pairs and as many negatives,
     drawn from keyframe pairs further apart in time than the recent window. Returns

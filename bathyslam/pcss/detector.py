@@ -192,7 +192,7 @@ def score_block(block: ScoreBlock, cfg: PcssConfig) -> np.ndarray:
 
 
 def score_pairs(pairs: np.ndarray, features: Sequence[FeatureMaps], cfg: PcssConfig, pool,
-                progress: Progress | None = None, transform: np.ndarray | None = None,
+                progress: Progress | None = None, *, transform: np.ndarray | None = None,
                 per_block: int = PAIRS_PER_BLOCK) -> np.ndarray:
     """The six S (n, 6) of keyframe pairs (n, 2), scored in blocks by `pool` (any executor);
     `transform` (keyframes, 4, 4) moves each keyframe's points first (another frame)."""
@@ -298,7 +298,7 @@ class LoopDetector:
         """Gamma and the six S of keyframe pairs (n, 2), with each keyframe's points moved by
         `transform` (keyframes, 4, 4) into the frame the search used."""
         S = score_pairs(pairs, self.features, self.cfg, pool or SerialExecutor(), progress,
-                        transform)
+                        transform=transform)
         return [Similarity(gamma=float(s.sum()), S=s) for s in S]
 
     def is_loop(self, sim: Similarity) -> bool:
