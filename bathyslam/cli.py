@@ -213,59 +213,56 @@ def _with_status(cfg, run_dir: Path, work):
 
 def _print_run(cfg, report: dict, run_dir: Path) -> None:
     """The end-of-run tables: the survey, stages and timings, and last the results."""
+    from bathyslam.report import RunReport
+
+    rep = RunReport.from_dict(report)
     table = Table(title=f"bathyslam run {cfg.name}: stages")
     table.add_column("stage")
     table.add_column("status")
     table.add_column("time (s)", justify="right")
-    for name, entry in report["stages"].items():
-        table.add_row(name, entry["status"], f"{entry.get('seconds', 0):.2f}")
-    for name in report["skipped_stages"]:
+    for stage in rep.stages:
+        table.add_row(stage.name, stage.status, f"{stage.seconds:.2f}")
+    for name in rep.skipped_stages:
         table.add_row(name, "[yellow]skipped[/]", "-")
-    console.print(_summary_table(report["survey"]))
+    console.print(_summary_table(rep.survey))
     console.print(table)
-    console.print(_results_table(cfg, report))
-    why = report["stages"].get("submaps", {}).get("no_loops_because")
-    if why:
-        console.print(f"[yellow]no loops searched[/]: {why}")
+    console.print(_results_table(cfg, rep))
+    if rep.no_loops_because:
+        console.print(f"[yellow]no loops searched[/]: {rep.no_loops_because}")
     console.print(f"outputs in {run_dir}")
 
 
-def _results_table(cfg, report: dict) -> Table:
+def _results_table(cfg, rep) -> Table:
     """Loops proposed / accepted, ATE and consistency before and after, what DR drifted."""
     table = Table(title="results")
     table.add_column("metric")
     table.add_column("dead reckoning", justify="right")
     table.add_column("optimised", justify="right")
-    stages, ev = report["stages"], report.get("evaluation", {})
-    det, ver, graph = stages.get("detection", {}), stages.get("verification", {}), stages.get("graph", {})
-    mp, nav, loops = stages.get("mapping", {}), ev.get("navigation", {}), ev.get("loops", {})
-    if "max_drift_pct" in nav:
-        table.add_row("DR max drift (% of distance)", f"{nav['max_drift_pct']:.2f}", "")
-    if det:
+    if rep.max_drift_pct is not None:
+        table.add_row("DR max drift (% of distance)", f"{rep.max_drift_pct:.2f}", "")
+    if rep.pairs_scored is not None:
         table.add_row(f"loops proposed (Gamma > {cfg.pcss.score_threshold})",
-                      f"{det['loops']:,} of {det['pairs_scored']:,} pairs", "")
-    for key in ("paper_protocol", "position_free_protocol"):
-        if "ap" in ev.get(key, {}):
-            table.add_row(f"detector AP, {key.replace('_', ' ')}", f"{ev[key]['ap']:.3f}", "")
-    for label, entry, count, total, truth in (
-            ("loops accepted by verification", ver, "accepted", "verified", loops.get("verified")),
-            ("loops kept by the graph", graph, "loops_kept", "loop_factors", loops.get("kept"))):
-        if count not in entry:
+                      f"{rep.loops_proposed:,} of {rep.pairs_scored:,} pairs", "")
+    for label, ap in (("paper protocol", rep.paper_ap), ("position-free protocol", rep.position_free_ap)):
+        if ap is not None:
+            table.add_row(f"detector AP, {label}", f"{ap:.3f}", "")
+    for label, count, total, truth in (
+            ("loops accepted by verification", rep.accepted, rep.verified, rep.verified_truth),
+            ("loops kept by the graph", rep.loops_kept, rep.loop_factors, rep.kept_truth)):
+        if count is None:
             continue
-        row = f"{entry[count]:,} of {entry[total]:,}"
-        if truth:
-            precision = truth["precision"]
-            row += (f" (precision {'n/a' if precision is None else f'{precision:.2f}'}, "
-                    f"pose error max {truth['pose_error_max_m']:.2f} m)")
+        row = f"{count:,} of {total:,}"
+        if truth is not None:
+            precision = "n/a" if truth.precision is None else f"{truth.precision:.2f}"
+            row += f" (precision {precision}, pose error max {truth.pose_error_max_m:.2f} m)"
         table.add_row(label, "", row)
-    if "dr" in ev:
-        table.add_row("ATE RMSE (m)", f"{ev['dr']['ate_rmse_m']:.2f}",
-                      f"{ev['optimised']['ate_rmse_m']:.2f}")
-        table.add_row(f"RPE per {ev['dr']['rpe_delta_m']:.0f} m (m)",
-                      f"{ev['dr']['rpe_trans_rmse_m']:.3f}", f"{ev['optimised']['rpe_trans_rmse_m']:.3f}")
-    if "before" in mp:
-        table.add_row("map consistency error (m)", f"{mp['before']['consistency_mean_m']:.3f}",
-                      f"{mp['after']['consistency_mean_m']:.3f}")
+    if rep.ate_m is not None:
+        table.add_row("ATE RMSE (m)", f"{rep.ate_m.dr:.2f}", f"{rep.ate_m.optimised:.2f}")
+        table.add_row(f"RPE per {rep.rpe_delta_m:.0f} m (m)", f"{rep.rpe_m.dr:.3f}",
+                      f"{rep.rpe_m.optimised:.3f}")
+    if rep.consistency_m is not None:
+        table.add_row("map consistency error (m)", f"{rep.consistency_m.dr:.3f}",
+                      f"{rep.consistency_m.optimised:.3f}")
     return table
 
 

@@ -244,7 +244,8 @@ class PoseGraph:
         return graph
 
 
-def _values(poses) -> "gtsam.Values":
+def _values(poses):
+    """gtsam Values holding X(k) = poses[k]."""
     import gtsam
     from gtsam.symbol_shorthand import X
 

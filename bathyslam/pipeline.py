@@ -32,6 +32,7 @@ from bathyslam.mapping import consistency, correct_poses, plot_maps, survey_line
 from bathyslam.navigation import DeadReckoning, dead_reckon
 from bathyslam.outputs import write_json, write_text
 from bathyslam.products import write_products
+from bathyslam.report import RunReport
 from bathyslam.submaps import Keyframe, build_keyframes, full_crop
 from bathyslam.summary import survey_summary
 from bathyslam.survey import Survey
@@ -253,6 +254,10 @@ class Run:
                                   max_points=self.config.mapping.recording_points,
                                   seed=self.config.seed)
             entry.update(path=str(rrd), megabytes=round(rrd.stat().st_size / 2**20, 1))
+
+    def summary(self) -> RunReport:
+        """The report so far, typed."""
+        return RunReport.from_dict({**self.report, "stages": self.log.stages})
 
     def finish(self, result: SlamResult, truth: LoopTruth | None, last: int) -> dict:
         """loops.csv and report.json (stages, timings, metrics); returns the report."""

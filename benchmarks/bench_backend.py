@@ -40,11 +40,11 @@ def main() -> None:
             result = r.slam(prep, pool)
             mapped = r.mapping(prep, result)
             r.evaluation(prep, result, pool, mapped)
-        st, ev = r.log.stages, r.report["evaluation"]
-        wall = sum(e["seconds"] for e in st.values())
-        det, graph, mp, kept = st["detection"], st["graph"], st["mapping"], ev["loops"].get("kept", {})
-        a_dr, a_opt = ev["dr"]["ate_rmse_m"], ev["optimised"]["ate_rmse_m"]
-        c_b, c_a = mp["before"]["consistency_mean_m"], mp["after"]["consistency_mean_m"]
+        rep = r.summary()
+        wall = sum(s.seconds for s in rep.stages)
+        kept = rep.kept_truth
+        a_dr, a_opt = rep.ate_m.dr, rep.ate_m.optimised
+        c_b, c_a = rep.consistency_m.dr, rep.consistency_m.optimised
         loops = result.kept_factors()
         truth, pings = prep.survey.true_poses, prep.pings
         cov = np.median([e.covariance for e in loops], axis=0)
@@ -53,9 +53,9 @@ def main() -> None:
         injected = optimise(prep.dr.poses[pings], list(result.odometry), [*loops, *bad], cfg.graph)
         poses = correct_poses(prep.dr.poses, prep.dr.distance_m, pings, injected.poses)
         a_bad = ate(poses, truth)["ate_rmse_m"]
-        rows.append(f"| {name} | {det['loops']} / {st['verification']['verified']} / "
-                    f"{graph['loops_kept']} | {kept.get('precision') or float('nan'):.2f} | "
-                    f"{kept.get('pose_error_max_m', float('nan')):.2f} | {a_dr:.2f} -> {a_opt:.2f} | "
+        rows.append(f"| {name} | {rep.loops_proposed} / {rep.verified} / {rep.loops_kept} | "
+                    f"{kept.precision or float('nan'):.2f} | {kept.pose_error_max_m:.2f} | "
+                    f"{a_dr:.2f} -> {a_opt:.2f} | "
                     f"{a_opt / a_dr:.2f} | {c_b:.3f} -> {c_a:.3f} | {c_a / c_b:.2f} | "
                     f"{a_bad:.2f} ({len(bad)} false, {a_bad / a_opt - 1:+.1%}) | {wall:.0f} |")
         print(rows[-1], flush=True)

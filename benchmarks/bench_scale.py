@@ -22,6 +22,8 @@ from pathlib import Path
 
 from results_table import save_table
 
+from bathyslam.report import RunReport
+
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "synthetic_antarctica.yaml"
 SCALE = {10: 1.85, 30: 6.3, 100: 23.0}  # simulation.scale giving ~10 / 30 / 100 % of the pings
@@ -128,14 +130,13 @@ def table(results: list) -> list[str]:
              "ATE DR -> optimised (m) | consistency before -> after (m) |",
              "| --- | --- |" + " ---: |" * 9]
     for f, label, r in results:
-        st, ev = r["stages"], r["evaluation"]
-        det, ver, g, mp = st["detection"], st["verification"], st["graph"], st["mapping"]
-        rows.append(f"| {f} % | {label} | {det['loops']:,} | {ev['loops']['candidates']['ap']:.3f} | "
-                    f"{ev['paper_protocol']['ap']:.3f} | {ev['position_free_protocol']['ap']:.3f} | "
-                    f"{ver['accepted']:,} | {g['loops_kept']:,} | "
-                    f"{ev['loops'].get('kept', {}).get('precision') or float('nan'):.2f} | "
-                    f"{ev['dr']['ate_rmse_m']:.2f} -> {ev['optimised']['ate_rmse_m']:.2f} | "
-                    f"{mp['before']['consistency_mean_m']:.3f} -> {mp['after']['consistency_mean_m']:.3f} |")
+        rep = RunReport.from_dict({"config": "", **r})
+        precision = rep.kept_truth.precision if rep.kept_truth else None
+        rows.append(f"| {f} % | {label} | {rep.loops_proposed:,} | {rep.candidate_ap:.3f} | "
+                    f"{rep.paper_ap:.3f} | {rep.position_free_ap:.3f} | {rep.accepted:,} | "
+                    f"{rep.loops_kept:,} | {precision or float('nan'):.2f} | "
+                    f"{rep.ate_m.dr:.2f} -> {rep.ate_m.optimised:.2f} | "
+                    f"{rep.consistency_m.dr:.3f} -> {rep.consistency_m.optimised:.3f} |")
     return rows
 
 
