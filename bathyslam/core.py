@@ -84,6 +84,7 @@ class SlamCore:
         self.detector, self.verifier, self.graph = detector, verifier, graph
         self.odometry, self.window = odometry, window
         self.bound = RelativeSigma(odometry.sigma_m)
+        self._dr_inv = np.linalg.inv(odometry.poses)  # once, not per window
         self.seconds = {"features": 0.0, "search": 0.0, "verification": 0.0, "graph": 0.0}
 
     @classmethod
@@ -151,7 +152,7 @@ class SlamCore:
                 self.graph.add_keyframe(P[k], self.odometry.edges[k - 1] if k else None)
         est = self._predicted(start, stop)
         xy = est[:, :2, 3]
-        correction = est @ np.linalg.inv(P[:stop])  # DR frame -> the estimate, per keyframe
+        correction = est @ self._dr_inv[:stop]  # DR frame -> the estimate, per keyframe
         base = max(start - 1, 0)
         from_base = self.bound.from_keyframe(base, stop)
         dr = self.odometry.sigma_m
@@ -204,4 +205,4 @@ class SlamCore:
         P = self.odometry.poses
         est = P[:1] if start == 0 else self.graph.estimate()
         base = max(start - 1, 0)
-        return np.concatenate([est, est[base] @ np.linalg.inv(P[base]) @ P[len(est):stop]])
+        return np.concatenate([est, est[base] @ self._dr_inv[base] @ P[len(est):stop]])
