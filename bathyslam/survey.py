@@ -181,3 +181,11 @@ def validate(s: Survey) -> None:
                 _fail(name, f"{group}.{key} has shape {value.shape}; {group}.t_s has {n} samples")
             if key != "valid" and value.dtype.kind != "f":
                 _fail(name, f"{group}.{key} must be real numbers, got {value.dtype}")
+        t = np.asarray(data.t_s)
+        if not np.all(np.isfinite(t)):
+            _fail(name, f"{group}.t_s contains NaN or inf")
+        back = np.flatnonzero(np.diff(t) < 0)
+        if len(back):  # DR would interpolate the stream as if it were in order
+            _fail(name, f"{group}.t_s goes back in time at sample {back[0] + 1} ({t[back[0]]:.3f} "
+                        f"-> {t[back[0] + 1]:.3f} s; {len(back)} such steps): the {group} "
+                        f"samples must be in time order")

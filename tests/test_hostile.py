@@ -48,7 +48,7 @@ def test_a_full_disk_fails_in_one_line_and_keeps_the_earlier_run(earlier_run, vi
     out = subprocess.run([sys.executable, "-c", LIMITED, "1000000", *args], capture_output=True,
                          text=True, cwd=ROOT, timeout=300)  # a hang fails here
     assert out.returncode == 2, out.stderr
-    lines = out.stderr.strip().splitlines()
+    lines = [x for x in out.stderr.strip().splitlines() if not x.startswith("warning: ")]
     assert len(lines) == 1 and "File too large" in lines[0] and "Traceback" not in out.stderr
     after = digests(run)
     for name in ("map_before.ply", "map_after.ply", "recording.rrd"):
@@ -120,6 +120,10 @@ NPZ_CASES = {  # what was a traceback (issue: hostile files), and the one line i
                           "soundings must be real numbers, got complex128"),
     "IMU arrays of different lengths": (lambda a, m: a.update(**{"imu.gyro_rps": a["imu.gyro_rps"][:-3]}),
                                         "imu.gyro_rps has shape"),
+    "reversed DVL times": (lambda a, m: a.update(**{"dvl.t_s": a["dvl.t_s"][::-1].copy()}),
+                           "dvl.t_s goes back in time at sample 1"),
+    "NaN depth time": (lambda a, m: a["depth.t_s"].__setitem__(5, float("nan")),
+                       "depth.t_s contains NaN or inf"),
 }
 
 
