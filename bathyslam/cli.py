@@ -7,6 +7,7 @@ The CLI only parses arguments and prints; the work lives in the stage modules. A
 from __future__ import annotations
 
 import logging
+import shlex
 import sys
 from datetime import datetime
 from enum import Enum
@@ -177,17 +178,26 @@ def run(config: Path = ConfigArgument,
                                                    "runs/<config name>-<date>-<time>)"),
         overrides: Optional[List[str]] = SetOption,
         no_viz: bool = typer.Option(False, "--no-viz", help="skip the rerun recording"),
-        view: bool = typer.Option(False, "--view", help="open the recording in the rerun viewer")
+        view: bool = typer.Option(False, "--view", help="open the recording in the rerun viewer"),
+        resume: bool = typer.Option(False, "--resume", help="continue the unfinished (killed or "
+                                    "interrupted) run in --output, with the same config")
         ) -> None:
     """Run the SLAM pipeline on a survey and write every output into a run folder.
+
+    The folder is replaced only when the run is complete; a killed or interrupted run
+    continues with --resume.
 
     Example: python -m bathyslam run configs/synthetic.yaml -o runs/demo --set seed=3"""
     from bathyslam.pipeline import run as run_pipeline
 
     cfg = _load(config, overrides)
+    if resume and output is None:
+        raise BathyslamError("--resume needs -o/--output: the folder of the run to continue")
     run_dir = output or cfg.output.root / f"{cfg.name}-{datetime.now():%Y%m%d-%H%M%S}"
+    again = ["run", str(config), "-o", str(run_dir), *_sets(overrides),
+             *(["--no-viz"] if no_viz else []), "--resume"]
     report = _with_status(cfg, run_dir, lambda notify: run_pipeline(
-        cfg, Path(run_dir), visualise=not no_viz, notify=notify))
+        cfg, Path(run_dir), visualise=not no_viz, notify=notify, resume=resume), again)
     _print_run(cfg, report, run_dir)
     if view and not no_viz:
         from bathyslam.viz import spawn_viewer, viewer_available
@@ -199,16 +209,28 @@ def run(config: Path = ConfigArgument,
                               f"`rerun {Path(run_dir) / 'recording.rrd'}`")
 
 
-def _with_status(cfg, run_dir: Path, work):
-    """Run `work(notify)` under a live status line that follows the stages."""
-    with console.status(f"running {cfg.name} into {run_dir} ...") as status:
-        def notify(stage: str, entry: dict | None) -> None:
-            if entry is None:
-                status.update(f"{stage} ...")
-            else:
-                console.log(f"{stage} done in {entry['seconds']:.1f} s")
+def _sets(overrides: Optional[List[str]]) -> list[str]:
+    return [a for o in overrides or [] for a in ("--set", o)]
 
-        return work(notify)
+
+def _with_status(cfg, run_dir: Path, work, again: list[str]):
+    """Run `work(notify)` under a live status line that follows the stages; on SIGINT, say
+    what was finished and the command (`again`) that resumes."""
+    from bathyslam.errors import Interrupted
+
+    try:
+        with console.status(f"running {cfg.name} into {run_dir} ...") as status:
+            def notify(stage: str, entry: dict | None) -> None:
+                if entry is None:
+                    status.update(f"{stage} ...")
+                else:
+                    console.log(f"{stage} done in {entry['seconds']:.1f} s")
+
+            return work(notify)
+    except Interrupted as err:
+        command = " ".join(shlex.quote(a) for a in ["python", "-m", "bathyslam", *again])
+        err_console.print(f"{err}; {run_dir} is as it was. Continue with: {command}", markup=False, highlight=False, soft_wrap=True)
+        sys.exit(130)
 
 
 def _print_run(cfg, report: dict, run_dir: Path) -> None:
@@ -320,16 +342,22 @@ def loops(config: Path = ConfigArgument,
           output: Optional[Path] = typer.Option(None, "-o", "--output",
                                                 help="run folder, e.g. runs/loops (default: "
                                                      "runs/<config name>-loops-<date>-<time>)"),
-          overrides: Optional[List[str]] = SetOption) -> None:
+          overrides: Optional[List[str]] = SetOption,
+          resume: bool = typer.Option(False, "--resume", help="continue the unfinished run in "
+                                      "--output, with the same config")) -> None:
     """Survey -> DR -> keyframes -> PCSS detection: loops.csv, PR curve and AP (with truth).
 
     Example: python -m bathyslam loops configs/synthetic_shallow.yaml -o runs/loops"""
     from bathyslam.pipeline import run as run_pipeline
 
     cfg = _load(config, overrides)
+    if resume and output is None:
+        raise BathyslamError("--resume needs -o/--output: the folder of the run to continue")
     run_dir = output or cfg.output.root / f"{cfg.name}-loops-{datetime.now():%Y%m%d-%H%M%S}"
+    again = ["loops", str(config), "-o", str(run_dir), *_sets(overrides), "--resume"]
     report = _with_status(cfg, run_dir, lambda notify: run_pipeline(
-        cfg, Path(run_dir), visualise=False, notify=notify, stop_after="detection"))
+        cfg, Path(run_dir), visualise=False, notify=notify, stop_after="detection",
+        resume=resume), again)
     _print_run(cfg, report, run_dir)
 
 
@@ -357,7 +385,7 @@ def benchmark_cmd(configs: List[Path] = typer.Argument(..., metavar="CONFIG...",
                 status.update(f"{stage} ...")
 
         command = "python -m bathyslam benchmark " + " ".join(
-            [*map(str, configs), *(f"--set {o}" for o in overrides or []), *(["--quick"] if quick else [])])
+            [*map(str, configs), *_sets(overrides), *(["--quick"] if quick else [])])
         benchmark(cfgs, Path(out_dir), quick=quick, notify=notify, command=command)
     console.print((Path(out_dir) / "benchmark.md").read_text(), markup=False, highlight=False)
     console.print(f"report in {out_dir}")
@@ -376,12 +404,18 @@ def dump_config_cmd(config: Path = typer.Argument(..., metavar="CONFIG",
     console.print(dump_config(_load(config, overrides)), markup=False, highlight=False)
 
 
+class _OneLineFormatter(logging.Formatter):
+    """`warning: message` on one line, like the error lines (greppable, never wrapped)."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        return f"{record.levelname.lower()}: {' '.join(super().format(record).split())}"
+
+
 def main() -> None:
     """Entry point: run the app, turning input errors into one line and exit code 2."""
-    from rich.logging import RichHandler
-
-    logging.basicConfig(level=logging.WARNING, format="%(message)s",
-                        handlers=[RichHandler(console=err_console, show_path=False)])
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(_OneLineFormatter())
+    logging.basicConfig(level=logging.WARNING, handlers=[handler])
     try:
         code = app(standalone_mode=False)
     except BathyslamError as err:

@@ -80,12 +80,14 @@ class DaskExecutor:
 
 
 def _die_with_parent(parent: int) -> None:
-    """Pool worker start: on Linux, ask the kernel for SIGKILL when the parent dies (kill -9
-    of a run left its workers computing for minutes); elsewhere nothing."""
+    """Pool worker start: leave SIGINT to the parent (Ctrl-C reaches the whole process
+    group; the parent reports it once) and, on Linux, ask the kernel for SIGKILL when the
+    parent dies (kill -9 of a run left its workers computing for minutes)."""
     import ctypes
     import signal
     import sys
 
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     if sys.platform.startswith("linux"):
         pr_set_pdeathsig = 1
         ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGKILL)
@@ -101,9 +103,16 @@ def executor(cfg: ComputeConfig) -> Iterator[Executor]:
     elif cfg.executor == "processes":
         from concurrent.futures import ProcessPoolExecutor
 
-        with ProcessPoolExecutor(max_workers=_workers(cfg), initializer=_die_with_parent,
-                                 initargs=(os.getpid(),)) as pool:
+        pool = ProcessPoolExecutor(max_workers=_workers(cfg), initializer=_die_with_parent,
+                                   initargs=(os.getpid(),))
+        try:
             yield ProcessExecutor(pool, _workers(cfg))
+        except BaseException:  # interrupted or failed: stop the workers now, not after their tasks
+            for process in list((getattr(pool, "_processes", None) or {}).values()):
+                process.terminate()
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+        pool.shutdown()
     else:
         try:
             from distributed import Client

@@ -28,6 +28,7 @@ import numpy as np
 from bathyslam.compute import Executor, SerialExecutor
 from bathyslam.config import BathySlamConfig
 from bathyslam.graph import Edge, GraphResult, PoseGraph, odometry_edges
+from bathyslam.journal import WindowJournal, WindowOutcome
 from bathyslam.loops import LoopRecord
 from bathyslam.navigation import DeadReckoning
 from bathyslam.pcss.detector import LoopDetector
@@ -80,9 +81,10 @@ class SlamCore:
     keyframes of one survey in order by `run`."""
 
     def __init__(self, *, detector: LoopDetector, verifier: LoopVerifier | None,
-                 graph: PoseGraph, odometry: Odometry, window: int) -> None:
+                 graph: PoseGraph, odometry: Odometry, window: int,
+                 journal: WindowJournal | None = None) -> None:
         self.detector, self.verifier, self.graph = detector, verifier, graph
-        self.odometry, self.window = odometry, window
+        self.odometry, self.window, self.journal = odometry, window, journal
         self.bound = RelativeSigma(odometry.sigma_m)
         self._dr_inv = np.linalg.inv(odometry.poses)  # once, not per window
         self.seconds = {"features": 0.0, "search": 0.0, "verification": 0.0, "graph": 0.0}
@@ -90,11 +92,12 @@ class SlamCore:
     @classmethod
     def from_config(cls, config: BathySlamConfig, *, odometry: Odometry,
                     crop_of: Callable[[int], np.ndarray], close_loops: bool = True,
-                    cache_folder: Path | None = None, detector: LoopDetector | None = None
-                    ) -> "SlamCore":
+                    cache_folder: Path | None = None, detector: LoopDetector | None = None,
+                    journal: WindowJournal | None = None) -> "SlamCore":
         """The stages as `config` sets them; `crop_of(k)` is keyframe k's full crop in the
         DR frame, for verification (off when `close_loops` is False or in the config);
-        `detector` replaces the PCSS one (anything with its interface)."""
+        `detector` replaces the PCSS one (anything with its interface); `journal` keeps
+        each window's measurements, replayed instead of computed where it has them."""
         d = config.submaps.crop_half_size_m
         detector = detector or LoopDetector.from_config(
             config.pcss, half_size_m=d, window_pings=config.submaps.half_window_pings,
@@ -103,7 +106,7 @@ class SlamCore:
                     if close_loops and config.verification.enabled else None)
         return cls(detector=detector, verifier=verifier,
                    graph=PoseGraph.from_config(config.graph), odometry=odometry,
-                   window=config.graph.window_keyframes)
+                   window=config.graph.window_keyframes, journal=journal)
 
     @contextmanager
     def _timed(self, step: str) -> Iterator[None]:
@@ -165,18 +168,13 @@ class SlamCore:
                 ids, gate = self.detector.candidates(q, xy, relative)
                 found += [(int(i), q, float(g)) for i, g in zip(ids, gate)]
             pairs = np.array([f[:2] for f in found], dtype=np.int64).reshape(-1, 2)
-            sims = self.detector.score(pairs, pool, correction)
-        loops = [k for k, s in enumerate(sims) if self.detector.is_loop(s)]
-        chosen = (self.verifier.select([found[k][1] for k in loops], [sims[k].gamma for k in loops])
-                  if self.verifier is not None else [])
-        chosen = [loops[c] for c in chosen]
-        verified = {}
-        if chosen:
-            with self._timed("verification"):
-                shifts = [found[k][2] - np.sqrt(2) * self.detector.half_size_m for k in chosen]
-                out = self.verifier.verify([found[k][:2] for k in chosen], poses=est,
-                                           correction=correction, max_shift_m=shifts, pool=pool)
-                verified = dict(zip(chosen, out))
+        window = start // self.window
+        outcome = self.journal.load(window, pairs) if self.journal is not None else None
+        if outcome is None:
+            outcome = self._measure(found, pairs, pool, est=est, correction=correction)
+            if self.journal is not None:
+                self.journal.save(window, outcome)
+        sims, verified = outcome.similarities, outcome.verified
         records = []
         for k, ((i, q, gate), sim) in enumerate(zip(found, sims)):
             v = verified.get(k)
@@ -198,6 +196,24 @@ class SlamCore:
         with self._timed("graph"):
             self.graph.update()
         return records
+
+    def _measure(self, found: list[tuple[int, int, float]], pairs: np.ndarray, pool: Executor,
+                 *, est: np.ndarray, correction: np.ndarray) -> WindowOutcome:
+        """Score the window's pairs and verify the loops among them, on the executor."""
+        with self._timed("search"):
+            sims = self.detector.score(pairs, pool, correction)
+        loops = [k for k, s in enumerate(sims) if self.detector.is_loop(s)]
+        chosen = (self.verifier.select([found[k][1] for k in loops], [sims[k].gamma for k in loops])
+                  if self.verifier is not None else [])
+        chosen = [loops[c] for c in chosen]
+        verified = {}
+        if chosen:
+            with self._timed("verification"):
+                shifts = [found[k][2] - np.sqrt(2) * self.detector.half_size_m for k in chosen]
+                out = self.verifier.verify([found[k][:2] for k in chosen], poses=est,
+                                           correction=correction, max_shift_m=shifts, pool=pool)
+                verified = dict(zip(chosen, out))
+        return WindowOutcome(pairs=pairs, similarities=list(sims), verified=verified)
 
     def _predicted(self, start: int, stop: int) -> np.ndarray:
         """Poses (stop, 4, 4) of keyframes 0..stop-1: the graph's estimate up to start, then

@@ -13,3 +13,12 @@ class ConfigError(BathyslamError):
 
 class SurveyFormatError(BathyslamError):
     """A survey file that is missing, truncated or corrupt (names file, ping, byte offset)."""
+
+
+class Interrupted(Exception):
+    """The run was interrupted (SIGINT); says what was finished and how to resume it."""
+
+    def __init__(self, *, stage: str | None, finished: list[str], run_dir: str) -> None:
+        self.stage, self.finished, self.run_dir = stage, finished, run_dir
+        done = ", ".join(finished) if finished else "nothing"
+        super().__init__(f"interrupted{f' during {stage}' if stage else ''} (finished: {done})")

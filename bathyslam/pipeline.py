@@ -4,8 +4,9 @@
 and shown as it runs, and hands what it made to the next as a frozen value (`Prepared`,
 `SlamResult`, `Mapped`). The SLAM core (`core.SlamCore`) does detection, verification and
 the graph together and never sees truth; with truth, `RunEvaluator` scores its results
-afterwards. Every output goes through `outputs.atomic_path`, so a failed run leaves earlier
-files intact.
+afterwards. Outputs go into the run's folder object (`run_folder.RunFolder`), which
+stages them and swaps the whole run in at the end, so a failed or killed run leaves the
+earlier run intact, and which keeps the SLAM core's window journal for `run --resume`.
 """
 
 from __future__ import annotations
@@ -21,18 +22,19 @@ import numpy as np
 from bathyslam.compute import Executor, executor
 from bathyslam.config import BathySlamConfig, dump_config
 from bathyslam.core import Odometry, SlamCore, SlamResult
-from bathyslam.errors import BathyslamError
+from bathyslam.errors import BathyslamError, Interrupted
 from bathyslam.evaluation.evaluator import LoopTruth, RunEvaluator
 from bathyslam.evaluation.loops import plot_pr
 from bathyslam.graph import write_g2o
 from bathyslam.io import open_survey
+from bathyslam.journal import WindowJournal
 from bathyslam.loop_table import write_loops_csv
 from bathyslam.loops import counts, rejection_reasons
 from bathyslam.mapping import consistency, correct_poses, plot_maps, survey_lines, write_map_ply
 from bathyslam.navigation import DeadReckoning, dead_reckon
-from bathyslam.outputs import write_json, write_text
 from bathyslam.products import write_products
 from bathyslam.report import RunReport
+from bathyslam.run_folder import PlainFolder, RunFolder
 from bathyslam.submaps import Keyframe, build_keyframes, full_crop
 from bathyslam.summary import survey_summary
 from bathyslam.survey import Survey
@@ -49,12 +51,20 @@ class StageLog:
     def __init__(self, notify: Notify | None = None) -> None:
         self.stages: dict[str, dict[str, Any]] = {}
         self.notify = notify or (lambda name, entry: None)
+        self.current: str | None = None  # the stage running now, for an interruption's message
+
+    def finished(self) -> list[str]:
+        return [name for name, e in self.stages.items() if e.get("status") == "done"]
+
+    def running(self, name: str) -> None:
+        self.current = name
+        self.notify(name, None)
 
     @contextmanager
     def stage(self, name: str) -> Iterator[dict[str, Any]]:
         entry: dict[str, Any] = {"status": "running"}
         self.stages[name] = entry
-        self.notify(name, None)
+        self.running(name)
         start = time.perf_counter()
         yield entry
         entry["seconds"] = round(time.perf_counter() - start, 3)
@@ -101,16 +111,23 @@ class Mapped:
 
 
 class Run:
-    """One run into one folder: the stages, the report, and (with truth) the evaluator."""
+    """One run into one folder: the stages, the report, and (with truth) the evaluator.
+    `folder` is an open `RunFolder` (the CLI's runs) or a path written in place."""
 
-    def __init__(self, config: BathySlamConfig, run_dir: Path, notify: Notify | None = None):
-        self.config, self.run_dir = config, Path(run_dir)
+    def __init__(self, config: BathySlamConfig, folder: RunFolder | PlainFolder | Path,
+                 notify: Notify | None = None):
+        if isinstance(folder, (str, Path)):
+            folder = PlainFolder(Path(folder), config_text=dump_config(config))
+        self.config, self.folder = config, folder
         self.log = StageLog(notify)
-        self.report: dict[str, Any] = {"config": config.name, "run_dir": str(run_dir),
+        self.report: dict[str, Any] = {"config": config.name, "run_dir": str(folder.final),
                                        "evaluation": {}}
         self.evaluator: RunEvaluator | None = None
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        write_text(self.run_dir / "config.yaml", dump_config(config))
+
+    @property
+    def run_dir(self) -> Path:
+        """The run's folder (its final place; outputs are written through `folder.path`)."""
+        return self.folder.final
 
     @property
     def d(self) -> float:
@@ -127,10 +144,10 @@ class Run:
             self.report["survey"] = survey_summary(data)
             entry.update(pings=data.n_pings, soundings=data.n_soundings)
             if data.true_poses is not None:
-                write_tum(self.run_dir / "trajectory_truth.tum", data.ping_time_s, data.true_poses)
+                write_tum(self.folder.path("trajectory_truth.tum"), data.ping_time_s, data.true_poses)
         with self.log.stage("navigation") as entry:
             dr = dead_reckon(data, cfg.navigation)
-            write_tum(self.run_dir / "trajectory_dr.tum", data.ping_time_s, dr.poses)
+            write_tum(self.folder.path("trajectory_dr.tum"), data.ping_time_s, dr.poses)
             entry.update(mode=dr.mode, distance_m=round(float(dr.distance_m[-1]), 2))
         with self.log.stage("submaps") as entry:
             world = data.world_soundings(dr.poses)
@@ -159,11 +176,12 @@ class Run:
             kf = prep.keyframes[k]
             return full_crop(prep.world_dr, prep.survey.ping_offsets, kf.ping, kf.pose, cfg.submaps)
 
+        journal = WindowJournal(self.folder.state) if self.folder.state is not None else None
         core = SlamCore.from_config(cfg, odometry=Odometry.from_dead_reckoning(prep.dr, prep.pings, cfg),
                                     crop_of=crop_of, close_loops=close_loops,
-                                    cache_folder=self.run_dir / "cache" / "features",
-                                    detector=detector)
-        self.log.notify("detection", None)
+                                    cache_folder=self.folder.cache / "features",
+                                    detector=detector, journal=journal)
+        self.log.running("detection")
         result = core.run(prep.keyframes, pool, progress=self.log.progress("slam", "keyframe"),
                           feature_progress=self.log.progress("detection", "feature maps"))
         s, loops, n_kf = result.seconds, result.loops, len(prep.keyframes)
@@ -187,7 +205,7 @@ class Run:
                         loops_kept=int(np.sum(g.kept)), initial_error=g.initial_error,
                         final_error=g.final_error,
                         loops_down_weighted=int(np.sum(g.loop_weights[g.kept] < 0.5)))
-        write_g2o(self.run_dir / "graph.g2o", list(result.odometry), result.kept_factors(),
+        write_g2o(self.folder.path("graph.g2o"), list(result.odometry), result.kept_factors(),
                   g.poses)
         return result
 
@@ -196,19 +214,19 @@ class Run:
         cfg, data, dr = self.config.mapping, prep.survey, prep.dr
         with self.log.stage("mapping") as entry:
             poses = correct_poses(dr.poses, dr.distance_m, prep.pings, result.graph.poses)
-            write_tum(self.run_dir / "trajectory_optimized.tum", data.ping_time_s, poses)
+            write_tum(self.folder.path("trajectory_optimized.tum"), data.ping_time_s, poses)
             world = data.world_soundings(poses)
             cell = cfg.cell_frac * self.d
             lines = survey_lines(dr.poses, dr.distance_m, cfg, self.d) \
                 if data.ping_file is None else data.ping_file  # line files: one line each
             before = consistency(prep.world_dr, lines, data.ping_offsets, cell)
             after = consistency(world, lines, data.ping_offsets, cell)
-            plot_maps(prep.world_dr, world, before, after, self.run_dir / "map_before_after.png",
+            plot_maps(prep.world_dr, world, before, after, self.folder.path("map_before_after.png"),
                       title=f"{self.config.name}: map before and after loop closure")
             if cfg.write_ply:
-                write_map_ply(self.run_dir / "map_before.ply", data, prep.world_dr, lines)
-                write_map_ply(self.run_dir / "map_after.ply", data, world, lines)
-            products = write_products(self.run_dir, data, prep.world_dr, world, lines,
+                write_map_ply(self.folder.path("map_before.ply"), data, prep.world_dr, lines)
+                write_map_ply(self.folder.path("map_after.ply"), data, world, lines)
+            products = write_products(self.folder.path, data, prep.world_dr, world, lines,
                                       grid_cell_m=cfg.grid_cell_m or cell, laz=cfg.write_laz)
             entry.update(survey_lines=int(lines.max()) + 1, cell_m=cell, products=products,
                          before=before.metrics(), after=after.metrics())
@@ -233,7 +251,7 @@ class Run:
                 scores = np.array([r.similarity.gamma for r in result.loops])
                 curves["detector candidates"] = (scores, truth.labels)
                 cfg = self.config.pcss
-                plot_pr(curves, self.run_dir / "pr_curve.png",
+                plot_pr(curves, self.folder.path("pr_curve.png"),
                         f"PCSS {cfg.pairing}, {cfg.curvature} ({self.config.name})")
             if mapped is not None:
                 out.update(ev.trajectories(prep.dr.poses, mapped.poses, prep.dr.distance_m,
@@ -248,7 +266,7 @@ class Run:
             traj = {"dr": prep.dr.poses[:, :3, 3], "optimised": mapped.poses[:, :3, 3]}
             if prep.survey.true_poses is not None:
                 traj["truth"] = prep.survey.true_poses[:, :3, 3]
-            rrd = write_recording(self.run_dir / "recording.rrd", prep.world_dr, mapped.world,
+            rrd = write_recording(self.folder.path("recording.rrd"), prep.world_dr, mapped.world,
                                   traj, result.graph.poses[:, :3, 3],
                                   loops=[r for r in result.loops if r.is_loop],
                                   max_points=self.config.mapping.recording_points,
@@ -260,29 +278,38 @@ class Run:
         return RunReport.from_dict({**self.report, "stages": self.log.stages})
 
     def finish(self, result: SlamResult, truth: LoopTruth | None, last: int) -> dict:
-        """loops.csv and report.json (stages, timings, metrics); returns the report."""
-        write_loops_csv(self.run_dir / "loops.csv", result.loops, truth)
+        """loops.csv and report.json (stages, timings, metrics), and the folder committed;
+        returns the report."""
+        write_loops_csv(self.folder.path("loops.csv"), result.loops, truth)
         self.report["stages"] = self.log.stages
         self.report["skipped_stages"] = [s for s in STAGES[:last + 1] if s not in self.log.stages]
         if not self.report["evaluation"]:
             del self.report["evaluation"]
-        write_json(self.run_dir / "report.json", self.report)
+        self.folder.commit(self.report)
         return self.report
 
 
 def run(config: BathySlamConfig, run_dir: Path, visualise: bool = True,
-        notify: Notify | None = None, stop_after: str | None = None) -> dict[str, Any]:
-    """Run the stages on the configured survey, writing into `run_dir`; `stop_after`
-    "detection" proposes loops without closing them or mapping (the `loops` command).
-    Returns the report."""
+        notify: Notify | None = None, stop_after: str | None = None,
+        resume: bool = False) -> dict[str, Any]:
+    """Run the stages on the configured survey into the run folder `run_dir`; `stop_after`
+    "detection" proposes loops without closing them or mapping (the `loops` command);
+    `resume` continues the unfinished run there. Returns the report; raises `Interrupted`
+    on SIGINT, with what was finished."""
     last = STAGES.index(stop_after) if stop_after else len(STAGES) - 1
     close = last >= STAGES.index("graph")
-    r = Run(config, run_dir, notify)
-    prep = r.prepare()
-    with executor(config.compute) as pool:
-        result = r.slam(prep, pool, close_loops=close)
-        mapped = r.mapping(prep, result) if close else None
-        truth = r.evaluation(prep, result, pool, mapped)
-    if mapped is not None and visualise:
-        r.visualisation(prep, result, mapped)
-    return r.finish(result, truth, last)
+    with RunFolder(Path(run_dir), config_text=dump_config(config), resume=resume) as folder:
+        r = Run(config, folder, notify)
+        try:
+            prep = r.prepare()
+            with executor(config.compute) as pool:
+                result = r.slam(prep, pool, close_loops=close)
+                mapped = r.mapping(prep, result) if close else None
+                truth = r.evaluation(prep, result, pool, mapped)
+            if mapped is not None and visualise:
+                r.visualisation(prep, result, mapped)
+            r.log.running("writing the report")
+            return r.finish(result, truth, last)
+        except KeyboardInterrupt:
+            raise Interrupted(stage=r.log.current, finished=r.log.finished(),
+                              run_dir=str(run_dir)) from None

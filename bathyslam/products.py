@@ -8,13 +8,16 @@ auto`) gets products in its own frame and no CRS.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
 from bathyslam.errors import BathyslamError
 from bathyslam.outputs import atomic_path
+from bathyslam.run_folder import FolderLock, record_files, require_complete
 
 NODATA = -9999.0
 MAX_CELLS = 200_000_000  # 2.4 GB of float32 bands: a grid this large means an outlier
@@ -110,18 +113,19 @@ def write_laz(path: Path, world: np.ndarray, *, origin_m: tuple[float, float], c
     return path
 
 
-def write_products(run_dir: Path, survey, before: np.ndarray, after: np.ndarray,
+def write_products(path_of: Callable[[str], Path], survey, before: np.ndarray, after: np.ndarray,
                    lines: np.ndarray, *, grid_cell_m: float, laz: bool = True) -> dict:
-    """map_before.tif, map_after.tif and (with `laz`) soundings_after.laz of a run; returns
+    """map_before.tif, map_after.tif and (with `laz`) soundings_after.laz of a run, each at
+    `path_of(name)`; returns
     what was written, in which CRS and at what cell size."""
     crs, origin = survey.meta.get("crs"), tuple(survey.meta.get("origin_m", (0.0, 0.0)))
     out = {"crs": crs, "origin_m": list(origin), "grid_cell_m": grid_cell_m, "files": []}
     for name, world in (("map_before.tif", before), ("map_after.tif", after)):
-        write_geotiff(run_dir / name, grid_depth(world, grid_cell_m, origin), crs)
+        write_geotiff(path_of(name), grid_depth(world, grid_cell_m, origin), crs)
         out["files"].append(name)
     if laz:
         ping = survey.ping_index()
-        write_laz(run_dir / "soundings_after.laz", after, origin_m=origin, crs=crs, ping=ping,
+        write_laz(path_of("soundings_after.laz"), after, origin_m=origin, crs=crs, ping=ping,
                   line=lines[ping], time_s=survey.ping_time_s[ping])
         out["files"].append("soundings_after.laz")
     return out
@@ -130,12 +134,18 @@ def write_products(run_dir: Path, survey, before: np.ndarray, after: np.ndarray,
 def export_run(run_dir: Path, crs: str | None = None) -> dict:
     """Write a run's GeoTIFFs and LAZ again from its PLY maps and report.json, in its CRS or
     reprojected to `crs` (for a run without a CRS, `crs` names the one its coordinates are in)."""
-    import json
+    run_dir = Path(run_dir)
+    require_complete(run_dir)
+    with FolderLock(run_dir):
+        out = _export(run_dir, crs)
+        record_files(run_dir, out["files"])
+    return out
 
+
+def _export(run_dir: Path, crs: str | None) -> dict:
     from bathyslam.crs import parse_crs, reproject
     from bathyslam.io.ply import read_ply
 
-    run_dir = Path(run_dir)
     try:
         report = json.loads((run_dir / "report.json").read_text())
         products = report["stages"]["mapping"]["products"]

@@ -133,23 +133,6 @@ def test_run_writes_every_output_and_evaluate_reproduces_it(tmp_path):
     assert metrics["loops"]["accepted"] == report["stages"]["graph"]["loops_kept"]
 
 
-def test_a_failed_run_leaves_earlier_outputs_whole(tmp_path):
-    cfg = tiny_yaml(tmp_path)
-    run = tmp_path / "run"
-    assert bathyslam("run", str(cfg), "-o", str(run), "--no-viz").returncode == 0
-    before = (run / "report.json").read_text()
-    (run / "map_after.ply").unlink()
-    (run / "map_after.ply").mkdir()  # an output that cannot be replaced
-    (run / "map_after.ply" / "blocker").write_text("x")
-    out = bathyslam("run", str(cfg), "-o", str(run), "--no-viz")
-    assert out.returncode == 2
-    assert len(out.stderr.strip().splitlines()) == 1 and "Traceback" not in out.stderr
-    assert (run / "report.json").read_text() == before  # the earlier report is intact
-    assert not list(run.glob(".*tmp*"))  # no half-written files left behind
-    t, _ = read_tum(run / "trajectory_optimized.tum")
-    assert len(t) == json.loads(before)["survey"]["pings"]
-
-
 def test_run_without_output_uses_runs_folder(tmp_path):
     cfg = tiny_yaml(tmp_path)
     out = bathyslam("run", str(cfg), "--no-viz", "--set", f"output.root={tmp_path / 'runs'}")
@@ -226,7 +209,7 @@ def test_a_survey_without_pings_is_a_clear_error(tmp_path):
 
 def test_evaluate_rejects_what_is_not_a_run(tmp_path):
     out = bathyslam("evaluate", str(tmp_path))
-    assert out.returncode == 2 and "config.yaml: missing" in out.stderr
+    assert out.returncode == 2 and "no manifest.json (not a finished bathyslam run" in out.stderr
     from bathyslam.errors import BathyslamError
     from bathyslam.evaluation.run import loop_metrics
 

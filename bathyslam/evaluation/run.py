@@ -19,6 +19,7 @@ from bathyslam.geometry import travelled
 from bathyslam.io import open_survey
 from bathyslam.mapping import consistency, survey_lines
 from bathyslam.outputs import write_json
+from bathyslam.run_folder import FolderLock, require_complete
 from bathyslam.trajectory_io import read_tum
 
 
@@ -66,6 +67,14 @@ def evaluate_run(run_dir: Path) -> dict:
     """Metrics of a run: ATE/RPE (with truth), consistency before/after, loops; writes
     evaluation.json into the run folder."""
     run_dir = Path(run_dir)
+    require_complete(run_dir)
+    with FolderLock(run_dir):  # no run swaps the folder away meanwhile
+        out = _metrics(run_dir)
+        write_json(run_dir / "evaluation.json", out)
+    return out
+
+
+def _metrics(run_dir: Path) -> dict:
     config = load_config(_require(run_dir / "config.yaml"))
     d = config.submaps.crop_half_size_m
     _, dr = read_tum(_require(run_dir / "trajectory_dr.tum"))
@@ -88,5 +97,4 @@ def evaluate_run(run_dir: Path) -> dict:
                                             survey.ping_offsets, cell).metrics()
     out["consistency_after"] = consistency(survey.world_soundings(opt), lines,
                                            survey.ping_offsets, cell).metrics()
-    write_json(run_dir / "evaluation.json", out)
     return out
