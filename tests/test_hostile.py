@@ -285,3 +285,45 @@ def test_benchmark_on_a_survey_without_revisits_is_one_line(tmp_path):
                     "--set", "pcss.exclude_recent_pings=100000")
     assert out.returncode == 2 and "nothing to benchmark: tiny: no revisit" in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1
+
+
+def test_an_npz_member_claiming_2_to_the_40_rows_is_one_line(tmp_path):
+    """The header is read before the data: it asked numpy for 24 TiB (MemoryError)."""
+    import zipfile
+
+    import numpy as np
+    from numpy.lib import format as npy
+
+    from bathyslam.errors import SurveyFormatError
+    from bathyslam.io.native import read_survey
+
+    path = tmp_path / "survey.npz"
+    with zipfile.ZipFile(path, "w") as z, z.open("soundings.npy", "w") as fh:
+        npy.write_array_header_1_0(fh, {"descr": "<f8", "fortran_order": False,
+                                        "shape": (2 ** 40, 3)})
+        fh.write(np.zeros(3).tobytes())
+    with pytest.raises(SurveyFormatError) as err:
+        read_survey(path)
+    assert "survey.npz" in str(err.value) and "\n" not in str(err.value)
+
+
+def test_outputs_never_follow_a_planted_temporary_name(tmp_path):
+    """Temporary names are random and created exclusively: a symlink planted where an old,
+    predictable name would be is left alone, and so is what it points to."""
+    from bathyslam.outputs import write_text
+
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious")
+    for guess in (".report.tmp.json", ".report.json.tmp", "report.json.tmp"):
+        (tmp_path / guess).symlink_to(victim)
+    write_text(tmp_path / "report.json", "{}")
+    assert victim.read_text() == "precious"
+    assert (tmp_path / "report.json").read_text() == "{}" and not (tmp_path / "report.json").is_symlink()
+    names = set()
+    from bathyslam.outputs import atomic_path
+
+    for _ in range(20):
+        with atomic_path(tmp_path / "x.ply") as tmp:
+            names.add(tmp.name)
+            tmp.write_text("x")
+    assert len(names) == 20  # never the same name twice
