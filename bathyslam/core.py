@@ -71,6 +71,8 @@ class SlamResult:
     features: list[FeatureMaps]
     seconds: dict[str, float]  # features, search (candidates and Gamma), verification, graph
     windows: int
+    estimates: tuple[tuple[int, np.ndarray], ...] = ()  # per window: (keyframes so far, the
+    #   iSAM2 estimate of their poses then, float32 (n, 4, 4)): the SLAM as it ran, for replay
 
     def kept_factors(self) -> list[Edge]:
         return [e for e, k in zip(self.loop_factors, self.graph.kept) if k]
@@ -87,6 +89,7 @@ class SlamCore:
         self.odometry, self.window, self.journal = odometry, window, journal
         self.bound = RelativeSigma(odometry.sigma_m)
         self._dr_inv = np.linalg.inv(odometry.poses)  # once, not per window
+        self._estimate = odometry.poses[:0]  # iSAM2's estimate after the last window
         self.seconds = {"features": 0.0, "search": 0.0, "verification": 0.0, "graph": 0.0}
 
     @classmethod
@@ -126,9 +129,11 @@ class SlamCore:
         records: list[LoopRecord] = []
         factors: list[int] = []  # record index of each loop factor, in graph order
         n, windows = len(keyframes), 0
+        estimates = []
         for start in range(0, n, self.window):
             stop = min(start + self.window, n)
             new = self._window(start, stop, pings, pool)
+            estimates.append((stop, self._estimate.astype(np.float32)))
             factors += [len(records) + k for k, r in enumerate(new) if r.verdict == "accepted"]
             records += new
             windows += 1
@@ -144,7 +149,7 @@ class SlamCore:
         return SlamResult(loops=tuple(records), graph=result, odometry=self.odometry.edges,
                           loop_factors=tuple(self.graph.loops), features=features,
                           seconds={k: round(v, 3) for k, v in self.seconds.items()},
-                          windows=windows)
+                          windows=windows, estimates=tuple(estimates))
 
     def _window(self, start: int, stop: int, pings: np.ndarray, pool: Executor
                 ) -> list[LoopRecord]:
@@ -195,6 +200,7 @@ class SlamCore:
                 verdict=verdict, reason=reason, verification=v))
         with self._timed("graph"):
             self.graph.update()
+            self._estimate = self.graph.estimate()
         return records
 
     def _measure(self, found: list[tuple[int, int, float]], pairs: np.ndarray, pool: Executor,
@@ -219,6 +225,6 @@ class SlamCore:
         """Poses (stop, 4, 4) of keyframes 0..stop-1: the graph's estimate up to start, then
         odometry composed onto its last keyframe."""
         P = self.odometry.poses
-        est = P[:1] if start == 0 else self.graph.estimate()
+        est = P[:1] if start == 0 else self._estimate
         base = max(start - 1, 0)
         return np.concatenate([est, est[base] @ self._dr_inv[base] @ P[len(est):stop]])

@@ -124,25 +124,47 @@ def depth_grid(world: np.ndarray, origin: np.ndarray, shape: tuple[int, int],
         return (z / n).reshape(shape)
 
 
-def plot_maps(before: np.ndarray, after: np.ndarray, c_before: Consistency,
-              c_after: Consistency, path: Path, *, title: str) -> Path:
+@dataclass(frozen=True)
+class MapGrids:
+    """The DR and the corrected map on one grid: depth (mean z) and consistency error per
+    cell, NaN where empty; arrays are (nx, ny), `extent` is [x0, x1, y0, y1]."""
+
+    extent: list[float]
+    depth_before: np.ndarray
+    depth_after: np.ndarray
+    spread_before: np.ndarray
+    spread_after: np.ndarray
+
+
+def map_grids(before: np.ndarray, after: np.ndarray, c_before: Consistency,
+              c_after: Consistency) -> MapGrids:
+    """Both maps gridded at the consistency cell size over their common extent."""
+    cell_m = c_before.cell_m
+    lo = np.minimum(before[:, :2].min(axis=0), after[:, :2].min(axis=0))
+    hi = np.maximum(before[:, :2].max(axis=0), after[:, :2].max(axis=0))
+    shape = tuple(int(v) for v in np.floor((hi - lo) / cell_m) + 1)
+    extent = [float(lo[0]), float(lo[0] + shape[0] * cell_m), float(lo[1]),
+              float(lo[1] + shape[1] * cell_m)]
+    return MapGrids(extent=extent, depth_before=depth_grid(before, lo, shape, cell_m),
+                    depth_after=depth_grid(after, lo, shape, cell_m),
+                    spread_before=c_before.image(lo, shape), spread_after=c_after.image(lo, shape))
+
+
+def plot_maps(grids: MapGrids, c_before: Consistency, c_after: Consistency, path: Path, *,
+              title: str) -> Path:
     """Depth image and consistency error per cell of the DR and the corrected map (2 x 2)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    cell_m = c_before.cell_m
-    lo = np.minimum(before[:, :2].min(axis=0), after[:, :2].min(axis=0))
-    hi = np.maximum(before[:, :2].max(axis=0), after[:, :2].max(axis=0))
-    shape = tuple(int(v) for v in np.floor((hi - lo) / cell_m) + 1)
-    extent = [lo[0], lo[0] + shape[0] * cell_m, lo[1], lo[1] + shape[1] * cell_m]
-    grids = [depth_grid(m, lo, shape, cell_m) for m in (before, after)]
-    vmin, vmax = np.nanpercentile(np.concatenate([g.ravel() for g in grids]), [1, 99])
-    spreads = [c.image(lo, shape) for c in (c_before, c_after)]
+    extent = grids.extent
+    depths = (grids.depth_before, grids.depth_after)
+    vmin, vmax = np.nanpercentile(np.concatenate([g.ravel() for g in depths]), [1, 99])
+    spreads = (grids.spread_before, grids.spread_after)
     smax = np.nanpercentile(spreads[0], 98) if np.isfinite(spreads[0]).any() else 1.0
     fig, axes = plt.subplots(2, 2, figsize=(12, 10), constrained_layout=True)
-    for col, (name, g, sp, st) in enumerate(zip(("dead reckoning", "optimised"), grids, spreads,
+    for col, (name, g, sp, st) in enumerate(zip(("dead reckoning", "optimised"), depths, spreads,
                                                (c_before, c_after))):
         im = axes[0, col].imshow(g.T, origin="lower", extent=extent, cmap="viridis",
                                  vmin=vmin, vmax=vmax)

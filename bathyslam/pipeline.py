@@ -30,7 +30,8 @@ from bathyslam.io import open_survey
 from bathyslam.journal import WindowJournal
 from bathyslam.loop_table import write_loops_csv
 from bathyslam.loops import counts, rejection_reasons
-from bathyslam.mapping import consistency, correct_poses, plot_maps, survey_lines, write_map_ply
+from bathyslam.mapping import (Consistency, MapGrids, consistency, correct_poses, map_grids,
+                               plot_maps, survey_lines, write_map_ply)
 from bathyslam.navigation import DeadReckoning, dead_reckon
 from bathyslam.products import write_products
 from bathyslam.report import RunReport
@@ -104,10 +105,15 @@ class Prepared:
 
 @dataclass(frozen=True)
 class Mapped:
-    """Every ping's corrected pose and the soundings placed with it."""
+    """Every ping's corrected pose, the soundings placed with it, the survey lines and the
+    consistency of the map before and after."""
 
     poses: np.ndarray  # (P, 4, 4)
     world: np.ndarray  # (N, 3)
+    lines: np.ndarray  # (P,) survey line of each ping (-1 in turns)
+    before: Consistency
+    after: Consistency
+    grids: MapGrids
 
 
 class Run:
@@ -221,7 +227,8 @@ class Run:
                 if data.ping_file is None else data.ping_file  # line files: one line each
             before = consistency(prep.world_dr, lines, data.ping_offsets, cell)
             after = consistency(world, lines, data.ping_offsets, cell)
-            plot_maps(prep.world_dr, world, before, after, self.folder.path("map_before_after.png"),
+            grids = map_grids(prep.world_dr, world, before, after)
+            plot_maps(grids, before, after, self.folder.path("map_before_after.png"),
                       title=f"{self.config.name}: map before and after loop closure")
             if cfg.write_ply:
                 write_map_ply(self.folder.path("map_before.ply"), data, prep.world_dr, lines)
@@ -230,7 +237,8 @@ class Run:
                                       grid_cell_m=cfg.grid_cell_m or cell, laz=cfg.write_laz)
             entry.update(survey_lines=int(lines.max()) + 1, cell_m=cell, products=products,
                          before=before.metrics(), after=after.metrics())
-        return Mapped(poses=poses, world=world)
+        return Mapped(poses=poses, world=world, lines=lines, before=before, after=after,
+                      grids=grids)
 
     def evaluation(self, prep: Prepared, result: SlamResult, pool: Executor,
                    mapped: Mapped | None = None) -> LoopTruth | None:
@@ -259,19 +267,28 @@ class Run:
         return truth
 
     def visualisation(self, prep: Prepared, result: SlamResult, mapped: Mapped) -> None:
-        """recording.rrd: maps, trajectories, loop edges and per-loop scores."""
-        from bathyslam.viz import write_recording
+        """recording.rrd: the maps before and after, the top-down grids, the SLAM replayed,
+        the loops (viz.py)."""
+        from bathyslam.viz import Scene, write_recording
 
+        data = prep.survey
         with self.log.stage("visualisation") as entry:
             traj = {"dr": prep.dr.poses[:, :3, 3], "optimised": mapped.poses[:, :3, 3]}
-            if prep.survey.true_poses is not None:
-                traj["truth"] = prep.survey.true_poses[:, :3, 3]
-            rrd = write_recording(self.folder.path("recording.rrd"), prep.world_dr, mapped.world,
-                                  traj, result.graph.poses[:, :3, 3],
-                                  loops=[r for r in result.loops if r.is_loop],
+            if data.true_poses is not None:
+                traj["truth"] = data.true_poses[:, :3, 3]
+            scene = Scene(before=prep.world_dr, after=mapped.world, ping_offsets=data.ping_offsets,
+                          ping_time_s=data.ping_time_s, trajectories=traj,
+                          keyframe_pings=prep.pings, keyframe_dr=prep.dr.poses[prep.pings],
+                          keyframe_final=result.graph.poses,
+                          keyframe_crops=[kf.points for kf in prep.keyframes],
+                          estimates=result.estimates, loops=[r for r in result.loops if r.is_loop],
+                          grids=mapped.grids, crs=data.meta.get("crs"),
+                          survey_origin_m=tuple(data.meta.get("origin_m", (0.0, 0.0))))
+            rrd = write_recording(self.folder.path("recording.rrd"), scene,
                                   max_points=self.config.mapping.recording_points,
                                   seed=self.config.seed)
-            entry.update(path=str(rrd), megabytes=round(rrd.stat().st_size / 2**20, 1))
+            entry.update(path=str(self.run_dir / "recording.rrd"),
+                         megabytes=round(rrd.stat().st_size / 2**20, 1))
 
     def summary(self) -> RunReport:
         """The report so far, typed."""

@@ -9,7 +9,7 @@ import pytest
 from bathyslam.config import MappingConfig
 from bathyslam.geometry import euler_to_matrix, make_poses, se3_exp, travelled
 from bathyslam.io.ply import write_ply
-from bathyslam.mapping import consistency, correct_poses, plot_maps, survey_lines
+from bathyslam.mapping import consistency, correct_poses, map_grids, plot_maps, survey_lines
 
 
 def track(n=300):
@@ -102,9 +102,10 @@ def test_consistency_sees_a_vertical_offset_between_lines(tmp_path):
     bad = consistency(np.vstack([a, b]), np.array([0, 1]), offsets, 1.0)
     assert good["consistency_mean_m"] < 1e-9
     assert bad.metrics()["consistency_mean_m"] == pytest.approx(0.2, abs=1e-9)
-    png = plot_maps(np.vstack([a, b]), np.vstack([a, a]), bad,
-                    consistency(np.vstack([a, a]), np.array([0, 1]), offsets, 1.0),
-                    tmp_path / "maps.png", title="test")
+    fine = consistency(np.vstack([a, a]), np.array([0, 1]), offsets, 1.0)
+    grids = map_grids(np.vstack([a, b]), np.vstack([a, a]), bad, fine)
+    assert np.nanmax(grids.spread_before) == pytest.approx(0.2) and np.nanmax(grids.spread_after) < 1e-9
+    png = plot_maps(grids, bad, fine, tmp_path / "maps.png", title="test")
     assert png.stat().st_size > 10_000
     import open3d as o3d
 

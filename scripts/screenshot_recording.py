@@ -1,0 +1,74 @@
+"""Open a run's recording.rrd in the rerun viewer and save a PNG of its default blueprint.
+
+    .venv/bin/python scripts/screenshot_recording.py RUN_DIR [-o PNG]
+
+The viewer runs headless (rerun's own offscreen mode, no display or Xvfb needed) on software
+Vulkan: on Debian/Ubuntu `apt-get install -y mesa-vulkan-drivers` provides it. The script
+waits until the recording is loaded, puts the time cursor at the end (the default, final
+state), then asks the viewer for the screenshot. Default output: RUN_DIR/recording.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import socket
+import sys
+import time
+import warnings
+from pathlib import Path
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def screenshot(rrd: Path, png: Path, *, settle_s: float = 8.0) -> Path:
+    """Open `rrd` in a headless viewer (it renders at 1920 x 1080), wait for it to load and
+    settle, save `png`."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        from rerun.experimental import ViewerClient
+
+    exe = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
+    viewer = ViewerClient.spawn(headless=True, port=_free_port(), executable_path=exe,
+                                hide_welcome_screen=True)
+    try:
+        viewer.open(str(rrd.resolve()))
+        deadline = time.monotonic() + 300
+        while viewer.get_state().loading or not viewer.get_state().recordings:
+            if time.monotonic() > deadline:
+                raise SystemExit(f"{rrd}: the viewer did not finish loading it in 300 s")
+            time.sleep(0.5)
+        viewer.set_time("ping_time", play_state="following")  # the last state
+        time.sleep(settle_s)  # let the software renderer draw every view
+        png.parent.mkdir(parents=True, exist_ok=True)
+        for attempt in range(12):  # a software-rendered frame of millions of points is slow
+            try:
+                viewer.save_screenshot(str(png.resolve()))
+                break
+            except TimeoutError:
+                if attempt == 11:
+                    raise SystemExit(f"{rrd}: the viewer did not render a frame in time")
+                time.sleep(5)
+    finally:
+        viewer.quit()
+    return png
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("run_dir", type=Path, help="a run folder with recording.rrd, e.g. runs/demo")
+    parser.add_argument("-o", "--output", type=Path, help="PNG to write (default RUN_DIR/recording.png)")
+    args = parser.parse_args()
+    rrd = args.run_dir / "recording.rrd"
+    if not rrd.is_file():
+        raise SystemExit(f"{rrd}: missing (run without --no-viz)")
+    out = screenshot(rrd, args.output or args.run_dir / "recording.png")
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
