@@ -229,7 +229,8 @@ def _with_status(cfg, run_dir: Path, work, again: list[str]):
             return work(notify)
     except Interrupted as err:
         command = " ".join(shlex.quote(a) for a in ["python", "-m", "bathyslam", *again])
-        err_console.print(f"{err}; {run_dir} is as it was. Continue with: {command}", markup=False, highlight=False, soft_wrap=True)
+        err_console.print(f"{err}; {run_dir} is as it was. Continue with: {command}",
+                          markup=False, highlight=False, soft_wrap=True)
         sys.exit(130)
 
 

@@ -18,7 +18,7 @@ class SurveyFormatError(BathyslamError):
 class Interrupted(Exception):
     """The run was interrupted (SIGINT); says what was finished and how to resume it."""
 
-    def __init__(self, *, stage: str | None, finished: list[str], run_dir: str) -> None:
-        self.stage, self.finished, self.run_dir = stage, finished, run_dir
+    def __init__(self, *, stage: str | None, finished: list[str]) -> None:
+        self.stage, self.finished = stage, finished
         done = ", ".join(finished) if finished else "nothing"
         super().__init__(f"interrupted{f' during {stage}' if stage else ''} (finished: {done})")

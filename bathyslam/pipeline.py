@@ -105,12 +105,11 @@ class Prepared:
 
 @dataclass(frozen=True)
 class Mapped:
-    """Every ping's corrected pose, the soundings placed with it, the survey lines and the
-    consistency of the map before and after."""
+    """Every ping's corrected pose, the soundings placed with it, and the consistency of the
+    map before and after, on a common grid."""
 
     poses: np.ndarray  # (P, 4, 4)
     world: np.ndarray  # (N, 3)
-    lines: np.ndarray  # (P,) survey line of each ping (-1 in turns)
     before: Consistency
     after: Consistency
     grids: MapGrids
@@ -182,7 +181,8 @@ class Run:
             kf = prep.keyframes[k]
             return full_crop(prep.world_dr, prep.survey.ping_offsets, kf.ping, kf.pose, cfg.submaps)
 
-        journal = WindowJournal(self.folder.state) if self.folder.state is not None else None
+        journal = None if self.folder.state is None else WindowJournal(
+            self.folder.state / ("loops" if close_loops else "proposals"))  # `run` or `loops`
         core = SlamCore.from_config(cfg, odometry=Odometry.from_dead_reckoning(prep.dr, prep.pings, cfg),
                                     crop_of=crop_of, close_loops=close_loops,
                                     cache_folder=self.folder.cache / "features",
@@ -237,8 +237,7 @@ class Run:
                                       grid_cell_m=cfg.grid_cell_m or cell, laz=cfg.write_laz)
             entry.update(survey_lines=int(lines.max()) + 1, cell_m=cell, products=products,
                          before=before.metrics(), after=after.metrics())
-        return Mapped(poses=poses, world=world, lines=lines, before=before, after=after,
-                      grids=grids)
+        return Mapped(poses=poses, world=world, before=before, after=after, grids=grids)
 
     def evaluation(self, prep: Prepared, result: SlamResult, pool: Executor,
                    mapped: Mapped | None = None) -> LoopTruth | None:
@@ -328,5 +327,4 @@ def run(config: BathySlamConfig, run_dir: Path, visualise: bool = True,
             r.log.running("writing the report")
             return r.finish(result, truth, last)
         except KeyboardInterrupt:
-            raise Interrupted(stage=r.log.current, finished=r.log.finished(),
-                              run_dir=str(run_dir)) from None
+            raise Interrupted(stage=r.log.current, finished=r.log.finished()) from None

@@ -74,7 +74,7 @@ def _staging(out: Path) -> Path:
 
 STOPS = {  # where to stop the run: a condition on its staging folder
     "feature maps": lambda s: len(list((s / "cache" / "features").glob("*.npz"))) >= 3,
-    "loop windows": lambda s: (s / "state" / "window-000001.npz").exists(),
+    "loop windows": lambda s: (s / "state" / "loops" / "window-000001.npz").exists(),
     "mapping": lambda s: (s / "trajectory_optimized.tum").exists(),
 }
 
