@@ -170,10 +170,14 @@ def _blueprint(eye_target: np.ndarray, span: float):
         rrb.Horizontal(*[rrb.Spatial2DView(origin=f"/grids/{name}", name=titles[name])
                          for name in GRID_PANELS]),
         row_shares=[3, 2], name="before / after")
+    whole = rrb.TimeAxis(view_range=rrb.TimeRange(start=rrb.TimeRangeBoundary.infinite(),
+                                                   end=rrb.TimeRangeBoundary.infinite()))
     replay = rrb.Horizontal(
         rrb.Spatial3DView(origin="/replay", name="SLAM replay (scrub ping_time)", eye_controls=eye),
-        rrb.Vertical(rrb.TimeSeriesView(origin="/plots/gamma", name="Gamma per scored loop"),
-                     rrb.TimeSeriesView(origin="/plots/icp_fitness", name="ICP fitness per verified loop"),
+        rrb.Vertical(rrb.TimeSeriesView(origin="/plots/gamma", name="Gamma per scored loop",
+                                        axis_x=whole),
+                     rrb.TimeSeriesView(origin="/plots/icp_fitness",
+                                        name="ICP fitness per verified loop", axis_x=whole),
                      rrb.TextDocumentView(origin="/info", name="survey")),
         column_shares=[3, 1], name="SLAM replay")
     loops = rrb.Horizontal(
@@ -355,10 +359,11 @@ def write_recording(path: Path, scene: Scene, *, max_points: int, seed: int) -> 
     for name, png in _panels(scene.grids, origin).items():
         rec.log(f"grids/{name}", rr.EncodedImage(contents=png, media_type="image/png"), static=True)
     e, n = scene.survey_origin_m
+    own = "the survey's own (no CRS)"
     rec.log("info/origin", rr.TextDocument(
         f"Coordinates here are metres east / north / up of the first dead-reckoned ping, which "
         f"lies at ({origin[0]:.3f}, {origin[1]:.3f}) in the survey's local frame. The local "
-        f"frame is {scene.crs or 'the survey file own (no CRS)'}"
+        f"frame is {scene.crs or own}"
         f"{f' minus the origin E {e:.3f} N {n:.3f}' if scene.crs else ''}; add both for "
         f"CRS coordinates. Depths are positive down.", media_type="text/markdown"), static=True)
     _log_replay(rec, rr, scene, origin, budget=max_points // 4, seed=seed, lo=lo, hi=hi)
