@@ -131,7 +131,7 @@ def _panels(grids: MapGrids, origin: np.ndarray) -> dict[str, bytes]:
     diff = after - before
     finite = np.abs(diff[np.isfinite(diff)])
     dmax = max(float(np.percentile(finite, 98)), 1e-3) if len(finite) else 1.0
-    common = dict(extent=extent)
+    common = {"extent": extent}
     return {
         "depth_before": _panel_png(before, title="depth, dead reckoning", label="depth (m)",
                                    cmap="viridis_r", vmin=lo, vmax=hi, **common),
@@ -277,7 +277,7 @@ def _time_kwargs(t: float) -> dict:
     return {"timestamp": float(t)} if t > 1e8 else {"duration": float(t)}
 
 
-def _log_loops(rec, rr, scene: Scene, origin: np.ndarray, seed: int) -> None:
+def _log_loops(rec, rr, scene: Scene, seed: int) -> None:
     """Gamma and fitness per loop on ping_time; the loop table; on the `loop` timeline the
     crops of up to MAX_CROP_LOOPS verified loops, the query before and after registration."""
     loops = scene.loops
@@ -367,7 +367,7 @@ def write_recording(path: Path, scene: Scene, *, max_points: int, seed: int) -> 
         f"{f' minus the origin E {e:.3f} N {n:.3f}' if scene.crs else ''}; add both for "
         f"CRS coordinates. Depths are positive down.", media_type="text/markdown"), static=True)
     _log_replay(rec, rr, scene, origin, budget=max_points // 4, seed=seed, lo=lo, hi=hi)
-    _log_loops(rec, rr, scene, origin, seed)
+    _log_loops(rec, rr, scene, seed)
     span = float(max(np.ptp(kf[:, 0]) if len(kf) else 0, np.ptp(kf[:, 1]) if len(kf) else 0,
                      50.0))
     target = kf.mean(axis=0) if len(kf) else np.zeros(3)
