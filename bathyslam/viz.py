@@ -14,9 +14,9 @@ at a glance, and the SLAM replayed.
 - "loops": the loop table, and on the `loop` timeline (its row numbers) the two crops of
   each verified loop, the query's before and after registration.
 Coordinates are metres relative to the first DR ping (`info/origin` says where that is), so
-rerun's float32 keeps them to the millimetre. Size: each map is cut to `max_points` by a
-seeded sample, the replay's tiles to `max_points / 4` in all (a share per keyframe), the
-loop crops to `MAX_CROP_LOOPS` loops.
+rerun's float32 keeps them to the millimetre. Size: each map is cut to `max_points` and the
+replay's tiles to `max_points / 4` by seeded samples per tile (the pings nearest each
+keyframe, an equal share each), the loop crops to `MAX_CROP_LOOPS` loops.
 """
 
 from __future__ import annotations
@@ -190,17 +190,29 @@ def _blueprint(eye_target: np.ndarray, span: float):
                                        play_state="following"))
 
 
+def _tile_bounds(scene: Scene) -> np.ndarray:
+    """Sounding offsets of the tiles: the pings nearest each keyframe (one tile without
+    keyframes), so a sample per tile keeps every part of the survey."""
+    pings = scene.keyframe_pings
+    if len(pings) == 0:
+        return scene.ping_offsets[[0, -1]]
+    bounds = np.concatenate([[0], (pings[1:] + pings[:-1]) // 2 + 1, [len(scene.ping_time_s)]])
+    return scene.ping_offsets[bounds]
+
+
+def _sample_tiles(points: np.ndarray, bounds: np.ndarray, budget: int, seed: int
+                  ) -> list[np.ndarray]:
+    """Each tile's points sampled to an equal share of `budget` (all of a smaller tile)."""
+    per = max(budget // max(len(bounds) - 1, 1), 50)
+    return [_sample(points[a:b], per, seed + k) for k, (a, b) in enumerate(zip(bounds[:-1], bounds[1:]))]
+
+
 def _tiles(scene: Scene, budget: int, seed: int, lo: float, hi: float
            ) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Per keyframe, the DR soundings of the pings nearest it (a share of `budget`) in that
-    keyframe's DR frame, and their depth colours."""
-    pings = scene.keyframe_pings
-    bounds = np.concatenate([[0], (pings[1:] + pings[:-1]) // 2 + 1, [len(scene.ping_time_s)]])
-    per = max(budget // max(len(pings), 1), 50)
+    """Per keyframe, its tile of the DR soundings (a share of `budget`) in that keyframe's
+    DR frame, and their depth colours."""
     out = []
-    for k in range(len(pings)):
-        a, b = scene.ping_offsets[bounds[k]], scene.ping_offsets[bounds[k + 1]]
-        pts = _sample(scene.before[a:b], per, seed + k)
+    for k, pts in enumerate(_sample_tiles(scene.before, _tile_bounds(scene), budget, seed)):
         inv = np.linalg.inv(scene.keyframe_dr[k])
         out.append((pts @ inv[:3, :3].T + inv[:3, 3], _depth_colours(-pts[:, 2], lo, hi)))
     return out
@@ -340,8 +352,9 @@ def write_recording(path: Path, scene: Scene, *, max_points: int, seed: int) -> 
     lo, hi = np.percentile(depth, [1, 99]) if len(depth) else (0.0, 1.0)
     for view in ("before", "after", "replay", "loops/crops"):
         rec.log(view, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    bounds = _tile_bounds(scene)
     for view, cloud in (("before", scene.before), ("after", scene.after)):
-        pts = _sample(cloud, max_points, seed) - origin
+        pts = np.concatenate(_sample_tiles(cloud, bounds, max_points, seed)) - origin
         rec.log(f"{view}/map", rr.Points3D(pts, colors=_depth_colours(-(pts[:, 2] + origin[2]), lo, hi),
                                            radii=_POINT_RADIUS), static=True)
     for view, names in (("before", ("dr", "truth")), ("after", ("optimised", "truth"))):

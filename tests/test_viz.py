@@ -135,3 +135,13 @@ def test_no_logged_position_is_far_from_the_origin(recording):
                     assert np.abs(xyz).max() < 1e5, (chunk.entity_path, name)
                     checked += 1
     assert checked > 20
+
+
+def test_maps_are_sampled_per_tile_so_sparse_parts_keep_their_points():
+    from bathyslam.viz import _sample_tiles
+
+    dense, sparse = np.zeros((100_000, 3)), np.ones((300, 3))
+    points = np.vstack([dense, sparse])
+    tiles = _sample_tiles(points, np.array([0, 100_000, 100_300]), 1_000, seed=0)
+    assert [len(t) for t in tiles] == [500, 300]  # a global sample would keep ~3 sparse points
+    assert (tiles[1] == 1).all()
