@@ -42,10 +42,16 @@ def assert_same_run(run: Path, ref: Path) -> None:
     assert rep[0] == rep[1]
 
 
+def _default_sigint() -> None:
+    # a shell without job control starts background jobs with SIGINT ignored, and Python
+    # then leaves it ignored: give the run the terminal's default, as Ctrl-C would find it
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _start(cfg: Path, out: Path, *extra: str) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "bathyslam", "run", str(cfg), "-o", str(out),
                              "--no-viz", *extra], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=_default_sigint)
 
 
 def _stop_when(proc: subprocess.Popen, ready, sig: int) -> tuple[str, str]:
