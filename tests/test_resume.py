@@ -85,7 +85,7 @@ STOPS = {  # where to stop the run: a condition on its staging folder
 }
 
 
-@pytest.mark.parametrize("stage", list(STOPS))
+@pytest.mark.parametrize("stage", ["feature maps", "mapping"])  # loop windows: the SIGINT test
 def test_a_killed_run_resumes_to_the_uninterrupted_outputs(reference, tmp_path, stage):
     cfg, ref = reference
     out = tmp_path / "run"
