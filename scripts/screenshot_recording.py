@@ -64,12 +64,12 @@ def screenshot(rrd: Path, png: Path, *, tab: str | None = None, at_s: float | No
             viewer.set_time("ping_time", duration=at_s, play_state="paused")
         time.sleep(settle_s)  # let the software renderer draw every view
         png.parent.mkdir(parents=True, exist_ok=True)
-        for attempt in range(12):  # a software-rendered frame of millions of points is slow
+        for attempt in range(30):  # a software-rendered frame of millions of points is slow
             try:
                 viewer.save_screenshot(str(png.resolve()))
                 break
             except TimeoutError:
-                if attempt == 11:
+                if attempt == 29:
                     raise SystemExit(f"{rrd}: the viewer did not render a frame in time")
                 time.sleep(5)
     finally:
