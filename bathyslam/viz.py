@@ -90,12 +90,11 @@ def _sample(points: np.ndarray, n: int, seed: int) -> np.ndarray:
     return points[idx]
 
 
-def _ping_time(rr, t: np.ndarray):
-    """The pings' own stamps: epoch seconds as timestamps, anything else as durations."""
-    t = np.asarray(t, dtype=np.float64)
-    if len(t) and t.min() > 1e8:  # after 1973: a wall-clock stamp
-        return rr.TimeColumn("ping_time", timestamp=t)
-    return rr.TimeColumn("ping_time", duration=t)
+def _time_kind(scene: Scene) -> str:
+    """How the ping_time timeline holds the pings' own stamps: epoch seconds (after 1973) as
+    timestamps, anything else (seconds since a start) as durations."""
+    t = scene.ping_time_s
+    return "timestamp" if len(t) and t.min() > 1e8 else "duration"
 
 
 def _panel_png(image: np.ndarray, extent: list[float], *, title: str, label: str, cmap: str,
@@ -245,7 +244,7 @@ def _log_replay(rec, rr, scene: Scene, origin: np.ndarray, *, budget: int, seed:
     estimated pose (logged again only when that moves)."""
     if not scene.estimates:
         return
-    states = _replay_states(scene)
+    states, kind = _replay_states(scene), _time_kind(scene)
     pairs = np.array([[r.match, r.query] for r in scene.loops
                       if r.verdict in ("accepted", "dropped")], dtype=np.int64).reshape(-1, 2)
     tiles = _tiles(scene, budget, seed, lo, hi)
@@ -253,7 +252,7 @@ def _log_replay(rec, rr, scene: Scene, origin: np.ndarray, *, budget: int, seed:
     rows: list[list[tuple[float, np.ndarray]]] = [[] for _ in tiles]
     shown = 0
     for time, n, est, closed in states:
-        rec.set_time("ping_time", **_time_kwargs(time))
+        rec.set_time("ping_time", **{kind: time})
         xyz = est[:, :3, 3] - origin
         step = -(-n // _MAX_STRIP)  # long surveys: every step-th keyframe, and the newest
         strip = np.vstack([xyz[:-1:step], xyz[-1:]]) if step > 1 else xyz
@@ -279,31 +278,29 @@ def _log_replay(rec, rr, scene: Scene, origin: np.ndarray, *, budget: int, seed:
         if placed:
             poses = np.array([p for _, p in placed])
             rec.send_columns(f"replay/map/kf{k:05d}",
-                             indexes=[_ping_time(rr, np.array([t for t, _ in placed]))],
+                             indexes=[rr.TimeColumn("ping_time",
+                                                    **{kind: [t for t, _ in placed]})],
                              columns=rr.Transform3D.columns(
                                  translation=poses[:, :3, 3] - origin,
                                  quaternion=Rotation.from_matrix(poses[:, :3, :3]).as_quat()))
 
 
-def _time_kwargs(t: float) -> dict:
-    return {"timestamp": float(t)} if t > 1e8 else {"duration": float(t)}
-
-
 def _log_loops(rec, rr, scene: Scene, seed: int) -> None:
     """Gamma and fitness per loop on ping_time; the loop table; on the `loop` timeline the
     crops of up to MAX_CROP_LOOPS verified loops, the query before and after registration."""
-    loops = scene.loops
+    loops, kind = scene.loops, _time_kind(scene)
     if not loops:
         rec.log("loops/table", rr.TextDocument("No pair passed the Gamma threshold.",
                                                media_type="text/markdown"), static=True)
         return
     t = scene.ping_time_s
-    rec.send_columns("plots/gamma", indexes=[_ping_time(rr, t[[r.query_ping for r in loops]])],
+    rec.send_columns("plots/gamma",
+                     indexes=[rr.TimeColumn("ping_time", **{kind: t[[r.query_ping for r in loops]]})],
                      columns=rr.Scalars.columns(scalars=[r.similarity.gamma for r in loops]))
     reg = [r for r in loops if r.verification is not None and np.isfinite(r.verification.fitness)]
     if reg:  # only loops that reached registration have a fitness
         rec.send_columns("plots/icp_fitness",
-                         indexes=[_ping_time(rr, t[[r.query_ping for r in reg]])],
+                         indexes=[rr.TimeColumn("ping_time", **{kind: t[[r.query_ping for r in reg]]})],
                          columns=rr.Scalars.columns(scalars=[r.verification.fitness for r in reg]))
     verified = [r for r in loops if r.verification is not None]
     rows = ["| loop | match kf | query kf | Gamma | verdict | fitness | correction (m) | weight | reason |",
