@@ -85,11 +85,10 @@ STOPS = {  # where to stop the run: a condition on its staging folder
 }
 
 
-@pytest.mark.parametrize("stage", ["feature maps", "mapping"])  # loop windows: the SIGINT test
-def test_a_killed_run_resumes_to_the_uninterrupted_outputs(reference, tmp_path, stage):
+def test_a_run_killed_in_its_feature_maps_resumes_to_the_uninterrupted_outputs(reference, tmp_path):
     cfg, ref = reference
     out = tmp_path / "run"
-    _stop_when(_start(cfg, out), lambda: STOPS[stage](_staging(out)), signal.SIGKILL)
+    _stop_when(_start(cfg, out), lambda: STOPS["feature maps"](_staging(out)), signal.SIGKILL)
     assert not out.exists()  # nothing half-written where the run goes
     ev = bathyslam("evaluate", str(out))
     assert ev.returncode == 2 and "its run did not finish: resume it" in ev.stderr
@@ -114,23 +113,24 @@ def test_sigint_says_what_was_done_and_how_to_resume(reference, tmp_path):
     assert_same_run(out, ref)
 
 
-def test_a_killed_run_leaves_the_earlier_run_whole_and_resumes_only_its_own_config(
+def test_a_run_killed_in_mapping_leaves_the_earlier_run_whole_and_resumes_with_its_config(
         reference, tmp_path):
     import shutil
 
     cfg, ref = reference
     out = tmp_path / "run"
-    shutil.copytree(ref, out)
+    shutil.copytree(ref, out)  # an earlier run in the folder
+    (out / "loops.csv").write_text("the earlier run's\n")  # so a mix would show
     before = _files(out)
-    other = ("--set", "mapping.write_laz=false")
-    _stop_when(_start(cfg, out, *other), lambda: STOPS["mapping"](_staging(out)), signal.SIGKILL)
+    _stop_when(_start(cfg, out), lambda: STOPS["mapping"](_staging(out)), signal.SIGKILL)
     assert _files(out) == before  # the earlier run, whole and alone
-    wrong = bathyslam("run", str(cfg), "-o", str(out), "--no-viz", "--resume")
+    wrong = bathyslam("run", str(cfg), "-o", str(out), "--no-viz", "--resume",
+                      "--set", "mapping.write_laz=false")
     assert wrong.returncode == 2 and "the unfinished run has another config" in wrong.stderr
-    resumed = bathyslam("run", str(cfg), "-o", str(out), "--no-viz", "--resume", *other)
+    resumed = bathyslam("run", str(cfg), "-o", str(out), "--no-viz", "--resume")
     assert resumed.returncode == 0, resumed.stderr
-    assert "soundings_after.laz" not in _files(out)  # the new run, not a mix
-    assert "write_laz: false" in (out / "config.yaml").read_text()
+    assert_same_run(out, ref)  # the new run, bit for bit, nothing of the earlier one
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
 
 
 def test_a_second_run_into_the_same_folder_is_refused_in_one_line(reference, tmp_path):
