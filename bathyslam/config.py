@@ -100,6 +100,29 @@ class TerrainConfig(StrictModel):
     ripple_field_radius_m: Range
     ripple_wavelength_m: Range
     ripple_height_m: Range
+    # glacial and tectonic relief (presets `glacial`); off (0 per km^2) in the others
+    lineations_per_km2: float = Field(
+        0.0, ge=0, description="glacial lineations per km^2: long, straight, parallel ridges")
+    lineation_direction_deg: float = Field(
+        30.0, description="ice-flow direction of the lineations, ENU (0 = east)")
+    lineation_spread_deg: float = Field(
+        6.0, ge=0, le=90, description="std of a lineation's direction about the ice flow")
+    lineation_length_m: Range = (400.0, 2000.0)
+    lineation_width_m: Range = (8.0, 30.0)
+    lineation_height_m: Range = (1.0, 5.0)
+    ploughmarks_per_km2: float = Field(
+        0.0, ge=0, description="iceberg ploughmarks per km^2: sinuous furrows with berms, "
+        "any direction")
+    ploughmark_length_m: Range = (300.0, 1500.0)
+    ploughmark_width_m: Range = (10.0, 40.0)
+    ploughmark_depth_m: Range = (1.0, 5.0)
+    scarps_per_km2: float = Field(
+        0.0, ge=0, description="fault scarps per km^2: straight steps that die out at the ends")
+    scarp_length_m: Range = (500.0, 2500.0)
+    scarp_height_m: Range = (3.0, 15.0)
+    grid_path: Path | None = Field(
+        None, description="a real seabed grid (BAG) replaces the regional plane and the fractal "
+        "relief (base_depth_m, regional_slope, fractal_*); the survey is centred on its data")
 
 
 class TrajectoryConfig(StrictModel):
@@ -173,7 +196,7 @@ class SensorsConfig(StrictModel):
 class SimulationConfig(StrictModel):
     """The built-in survey simulator; `preset` fills every value not given explicitly."""
 
-    preset: Literal["deep", "shallow"] = "deep"
+    preset: Literal["deep", "shallow", "glacial", "plain", "bag"] = "deep"
     scale: float = Field(1.0, gt=0, description="area factor; 23 gives an Antarctica-sized survey")
     terrain: TerrainConfig
     trajectory: TrajectoryConfig
@@ -184,6 +207,13 @@ class SimulationConfig(StrictModel):
     @classmethod
     def _apply_preset(cls, data: Any) -> Any:
         return _with_preset(data, "preset", "deep", SURVEY_PRESETS)
+
+    @model_validator(mode="after")
+    def _bag_needs_its_grid(self) -> "SimulationConfig":
+        if self.preset == "bag" and self.terrain.grid_path is None:
+            raise ValueError("the bag preset needs terrain.grid_path, a BAG seabed grid (e.g. "
+                             "../shared/data/real/JD211_public_Release_1-4_UTM.bag)")
+        return self
 
 
 class NavigationConfig(StrictModel):
@@ -226,6 +256,21 @@ class SubmapConfig(StrictModel):
     min_points: int = Field(1024, ge=16, description="keyframes with fewer cropped points are skipped")
 
 
+class PlaceConfig(StrictModel):
+    """Position-free place recognition (`pcss.place_score`): masked NCC of high-passed height
+    grids over every shift and a few yaws (values chosen leave-one-family-out,
+    benchmarks/results/place_recognition.md)."""
+
+    cells: int = Field(32, ge=4, le=512, description="grid cells across a crop (2 d)")
+    highpass_frac: float = Field(0.25, ge=0, le=10, description="sigma of the low-pass removed "
+                                 "from the heights / grid side (0: the heights as they are)")
+    yaw_deg: float = Field(15.0, ge=0, le=180, description="yaws searched: +- this about the "
+                           "DR axes (the DR heading error)")
+    yaw_step_deg: float = Field(5.0, gt=0, le=90, description="step of the yaw search")
+    min_overlap: float = Field(0.5, gt=0, le=1, description="least shared cells / the smaller "
+                               "crop's cells of a shift")
+
+
 class PcssConfig(StrictModel):
     """The paper's detector (III-C, III-D): feature maps, similarity, candidate search."""
 
@@ -244,6 +289,8 @@ class PcssConfig(StrictModel):
         "position", description="how the top k are ranked: position (least of the DR gate used) "
         "or descriptor (nearest map quantiles, position-free)")
     epsilon: float = Field(2.220446049250313e-16, gt=0, description="S's denominator guard")
+    place: PlaceConfig = Field(default_factory=PlaceConfig,
+                               description="the position-free score (pcss.place_score)")
 
 
 class VerificationConfig(StrictModel):

@@ -17,7 +17,8 @@ INSTALL = {"open3d": "pip install open3d", "cv2": "pip install 'bathyslam[baseli
            "map_closures": "pip install 'bathyslam[baselines]'",
            "GSFU.gsfu": "pip install 'bathyslam[formats]'",
            "KMALL.kmall": "pip install 'bathyslam[formats]'",
-           "pyxtf": "pip install 'bathyslam[formats]'"}
+           "pyxtf": "pip install 'bathyslam[formats]'",
+           "h5py": "pip install 'bathyslam[formats]'"}
 # shared library (as the loader names it) -> the Debian package that has it
 SYSTEM_PACKAGES = {"libusb-1.0": "libusb-1.0-0", "libGL": "libgl1", "libEGL": "libegl1",
                    "libX11": "libx11-6", "libgomp": "libgomp1"}

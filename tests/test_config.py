@@ -22,7 +22,8 @@ def test_every_shipped_config_loads():
     for path in CONFIGS:
         cfg = load_config(path)
         d = cfg.submaps.crop_half_size_m
-        assert d == (10.0 if "shallow" in path.stem or "seaward" in path.stem else 100.0)
+        expected = 10.0 if "shallow" in path.stem or "seaward" in path.stem else 100.0
+        assert d == (80.0 if path.stem == "synthetic_bag" else expected)
 
 
 def test_presets_fill_values_and_explicit_values_win():

@@ -153,3 +153,32 @@ def test_auv_keeps_altitude_and_boat_stays_at_surface(tiny_clean):
     assert 30 < altitude.min() and altitude.max() < 90
     boat = tiny_clean["shallow"].survey.true_poses[:, 2, 3]
     assert np.abs(boat).max() < 0.5
+
+
+def _family(preset: str, **terrain):
+    """The seabed of a preset over a 600 m x 300 m survey area."""
+    from bathyslam.config import SimulationConfig
+    from bathyslam.sim.terrain import make_terrain
+
+    cfg = SimulationConfig.model_validate({"preset": preset, "terrain": terrain})
+    return make_terrain(cfg.terrain, (0.0, 600.0, 0.0, 300.0), np.random.default_rng(1))
+
+
+def _detail(h: np.ndarray, res: float) -> np.ndarray:
+    """Relief between 5 m and 25 m wavelengths: the scale of a crop's features."""
+    from scipy import ndimage
+
+    return ndimage.gaussian_filter(h, 5.0 / res) - ndimage.gaussian_filter(h, 25.0 / res)
+
+
+def test_terrain_families_differ_in_character():
+    deep, glacial, plain = (_family(p) for p in ("deep", "glacial", "plain"))
+    # glacial: relief runs along the ice flow (30 deg): gradients across it dominate
+    gy, gx = np.gradient(_detail(glacial.heights, glacial.resolution_m))
+    t = np.radians(30.0)
+    along, across = gx * np.cos(t) + gy * np.sin(t), -gx * np.sin(t) + gy * np.cos(t)
+    assert np.mean(across**2) > 1.6 * np.mean(along**2)  # 2.1 here; the fractal bed: 1.0
+    gy, gx = np.gradient(_detail(deep.heights, deep.resolution_m))
+    assert 0.7 < np.mean(gx**2) / np.mean(gy**2) < 1.4  # the fractal bed has no direction
+    # plain: a fraction of the deep bed's detail
+    assert _detail(plain.heights, 1.0).std() < 0.25 * _detail(deep.heights, 1.0).std()

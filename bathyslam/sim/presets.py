@@ -1,7 +1,8 @@
 """Simulator presets: values a config does not set come from here.
 
 `deep` is Antarctica-like (AUV at constant altitude over 150-300 m of water, rugged relief);
-`shallow` is a river or lake surveyed by a surface boat (3-15 m, gentle, few features).
+`shallow` is a river or lake surveyed by a surface boat (3-15 m, gentle, few features);
+`glacial`, `plain` and `bag` are the other terrain families (docs/simulator.md).
 Sensor quality `good` is a navigation-grade AUV (~0.1 % of distance), `poor` a low-cost one
 (~1-2 %); the reasoning behind each number is in docs/simulator.md.
 """
@@ -155,6 +156,46 @@ SURVEY_PRESETS: dict[str, dict[str, Any]] = {
         "sensors": {"imu_rate_hz": 50.0, "dvl_rate_hz": 5.0, "depth_rate_hz": 2.0},
     },
 }
+
+def _variant(base: str, terrain: dict[str, Any], **sections: dict[str, Any]) -> dict[str, Any]:
+    """A preset that differs from `base` in its seabed (and the sections given)."""
+    return deep_merge(SURVEY_PRESETS[base], {"terrain": terrain, **sections})
+
+
+_NO_FEATURES = {"ridges_per_km2": 0.0, "mounds_per_km2": 0.0, "pockmarks_per_km2": 0.0,
+                "roughness_patches_per_km2": 0.0, "boulder_fields_per_km2": 0.0,
+                "ripple_fields_per_km2": 0.0}
+
+# glacial/tectonic: subdued relief crossed by long parallel lineations (one ice-flow direction),
+# iceberg ploughmarks in any direction and a few fault scarps; along a lineation every place
+# looks alike, which is what makes it hard
+SURVEY_PRESETS["glacial"] = _variant("deep", _NO_FEATURES | {
+    "fractal_std_m": 4.0, "fractal_beta": 3.6, "ridges_per_km2": 0.3,
+    "mounds_per_km2": 0.5, "boulder_fields_per_km2": 1.0, "boulders_per_field": 40,
+    "roughness_patches_per_km2": 2.0, "patch_roughness_m": (0.1, 0.8),
+    "lineations_per_km2": 15.0, "ploughmarks_per_km2": 5.0, "scarps_per_km2": 0.5})
+# a sediment plain: smooth, low relief, faint sand waves near the sonar's noise, rare features
+SURVEY_PRESETS["plain"] = _variant("deep", _NO_FEATURES | {
+    "fractal_std_m": 1.5, "fractal_beta": 4.0, "fractal_max_wavelength_m": 3000.0,
+    "fractal_contrast": 0.3, "regional_slope": 0.003,
+    "mounds_per_km2": 0.3, "mound_height_m": (0.5, 2.0), "mound_radius_m": (20.0, 60.0),
+    "pockmarks_per_km2": 0.5, "pockmark_depth_m": (0.3, 1.5),
+    "roughness_patches_per_km2": 3.0, "patch_roughness_m": (0.05, 0.3),
+    "ripple_fields_per_km2": 6.0, "ripple_field_radius_m": (150.0, 400.0),
+    "ripple_wavelength_m": (20.0, 80.0), "ripple_height_m": (0.2, 0.8)})
+# a real seabed grid under a surface vessel (terrain.grid_path, e.g. the NAVO BAG, 51-53 m
+# deep): lines along the grid's rotated survey area, nothing added to the seabed; a calm sea
+# (0.5 deg roll, 5 cm heave), as a survey of centimetre relief needs: in the shallow preset's
+# swell the AHRS's roll error (0.1-0.2 deg, 15-30 cm at the swath's edge) stripes every ping
+SURVEY_PRESETS["bag"] = _variant(
+    "deep", _NO_FEATURES | {"resolution_m": 2.0, "margin_m": 100.0, "base_depth_m": -52.0,
+                            "depth_limits_m": (-80.0, -30.0), "patch_roughness_m": (0.0, 0.0)},
+    trajectory={"vehicle": "surface", "n_lines": 7, "line_length_m": 1600.0,
+                "line_spacing_m": 140.0, "line_heading_deg": 15.0, "speed_mps": 2.5,
+                "turn_radius_m": 30.0, "altitude_m": 52.0, "roll_amplitude_deg": 0.5,
+                "roll_period_s": 6.0, "pitch_amplitude_deg": 0.3, "pitch_period_s": 8.0,
+                "heave_amplitude_m": 0.05},
+    mbes={"max_range_m": 250.0, "range_noise_frac": 0.001})
 
 SENSOR_QUALITY: dict[str, dict[str, Any]] = {
     "good": {

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from bathyslam.config import SimulationConfig
+from bathyslam.errors import ConfigError
 from bathyslam.sim.mbes import simulate_pings
 from bathyslam.sim.sensors import simulate_depth, simulate_dvl, simulate_imu
 from bathyslam.sim.terrain import Terrain, make_terrain
@@ -44,6 +45,7 @@ def simulate(cfg: SimulationConfig, seed: int, name: str = "synthetic") -> Simul
     terrain = make_terrain(cfg.terrain, route_bounds(cfg.trajectory), rng_terrain)
     motion = simulate_motion(cfg.trajectory, terrain.height, rng_motion, cfg.sensors.imu_rate_hz)
     ping_time_s = np.arange(int(motion.t_end_s * cfg.mbes.ping_rate_hz)) / cfg.mbes.ping_rate_hz
+    _check_on_grid(terrain, motion.poses(ping_time_s)[:, :2, 3], cfg)
     soundings, offsets, stats = simulate_pings(cfg.mbes, motion, terrain, ping_time_s, rng_mbes)
     survey = Survey(
         ping_time_s=ping_time_s,
@@ -57,3 +59,12 @@ def simulate(cfg: SimulationConfig, seed: int, name: str = "synthetic") -> Simul
               "simulation": cfg.model_dump(mode="json"), "mbes_stats": stats},
     )
     return SimulationResult(survey=survey, terrain=terrain, motion=motion)
+
+
+def _check_on_grid(terrain: Terrain, track_xy: np.ndarray, cfg: SimulationConfig) -> None:
+    """A survey over a real grid must stay over its data (outside it the seabed is made up)."""
+    off = ~terrain.covers(track_xy[:, 0], track_xy[:, 1])
+    if off.any():
+        raise ConfigError(f"simulation.trajectory: {100 * off.mean():.1f} % of the track leaves "
+                          f"the data of {cfg.terrain.grid_path}; shorten line_length_m or n_lines "
+                          "(or turn line_heading_deg along the grid)")

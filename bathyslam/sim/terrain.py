@@ -5,6 +5,8 @@ The height field lives on a regular grid and is evaluated with a cubic B-spline
 exact intersection. Features (ridges, mounds, pockmarks/scours, sediment patches of other
 roughness, boulder fields, ripple fields of varying wavelength and direction) are placed at
 random so that no two places look alike, which is what a place-recognition test needs.
+Glacial lineations, iceberg ploughmarks and fault scarps give long linear structures (the
+`glacial` preset); a real seabed grid (`grid_path`, a BAG) can replace the fractal base.
 """
 
 from __future__ import annotations
@@ -26,6 +28,19 @@ class Terrain:
     resolution_m: float
     heights: np.ndarray  # (ny, nx) node heights
     coeffs: np.ndarray  # (ny, nx) cubic B-spline coefficients of `heights`
+    measured: np.ndarray | None = None  # (ny, nx) bool: a real grid's own data (None: all)
+
+    def covers(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Whether world x, y lie on nodes of real data (always, for a simulated seabed)."""
+        if self.measured is None:
+            return np.ones(np.shape(x), dtype=bool)
+        i = np.round((np.asarray(x) - self.x0) / self.resolution_m).astype(np.int64)
+        j = np.round((np.asarray(y) - self.y0) / self.resolution_m).astype(np.int64)
+        ny, nx = self.measured.shape
+        inside = (i >= 0) & (i < nx) & (j >= 0) & (j < ny)
+        out = np.zeros(np.shape(x), dtype=bool)
+        out[inside] = self.measured[j[inside], i[inside]]
+        return out
 
     def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Seabed height at world x, y (any shape), cubic spline between nodes."""
@@ -124,19 +139,13 @@ def make_terrain(cfg: TerrainConfig, bounds: tuple[float, float, float, float],
     def centre(n: int):
         return rng.uniform(area[0], area[1], n), rng.uniform(area[2], area[3], n)
 
-    # regional plane and the fractal relief
-    slope_dir = rng.uniform(0, 2 * np.pi)
-    gx = (x0 + np.arange(nx) * res - 0.5 * (area[0] + area[1]))[None, :]
-    gy = (y0 + np.arange(ny) * res - 0.5 * (area[2] + area[3]))[:, None]
-    h = cfg.base_depth_m + cfg.regional_slope * (np.cos(slope_dir) * gx + np.sin(slope_dir) * gy)
-    # the shorter wavelengths' amplitude varies by region (log-normal), so rugged and smooth
-    # areas alternate while the regional depth stays in range
-    split = 2.0 * cfg.patch_radius_m[1]
-    modulation = np.exp(cfg.fractal_contrast * fractal_field((ny, nx), res, 4.0, split, rng))
-    long, short = fractal_field((ny, nx), res, cfg.fractal_beta, cfg.fractal_max_wavelength_m,
-                                rng, split_wavelength_m=split)
-    h = h + cfg.fractal_std_m * (long + modulation * short)
-    del modulation, long, short
+    measured = None
+    if cfg.grid_path is not None:  # a real seabed, centred on the route
+        h, measured, x0, y0 = _real_seabed(cfg, bounds)
+        ny, nx = h.shape
+        area = (x0, x0 + (nx - 1) * res, y0, y0 + (ny - 1) * res)
+    else:
+        h = _fractal_base(cfg, (x0, y0, nx, ny), area, rng)
     canvas = _Canvas(h, x0, y0, res)
 
     # sediment patches: fine relief whose strength changes from patch to patch
@@ -214,6 +223,91 @@ def make_terrain(cfg: TerrainConfig, bounds: tuple[float, float, float, float],
 
         canvas.add(cx, cy, 1.6 * radius * 2, ripples)
 
+    _glacial_and_tectonic(cfg, canvas, count, centre, uniform, rng)
     np.clip(h, cfg.depth_limits_m[0], cfg.depth_limits_m[1], out=h)
     coeffs = ndimage.spline_filter(h, order=3, mode="mirror")
-    return Terrain(x0=x0, y0=y0, resolution_m=res, heights=h, coeffs=coeffs)
+    return Terrain(x0=x0, y0=y0, resolution_m=res, heights=h, coeffs=coeffs, measured=measured)
+
+
+def _fractal_base(cfg: TerrainConfig, grid: tuple[float, float, int, int],
+                  area: tuple[float, float, float, float], rng: np.random.Generator) -> np.ndarray:
+    """Regional plane plus fractal relief on the (x0, y0, nx, ny) grid."""
+    x0, y0, nx, ny = grid
+    res = cfg.resolution_m
+    slope_dir = rng.uniform(0, 2 * np.pi)
+    gx = (x0 + np.arange(nx) * res - 0.5 * (area[0] + area[1]))[None, :]
+    gy = (y0 + np.arange(ny) * res - 0.5 * (area[2] + area[3]))[:, None]
+    h = cfg.base_depth_m + cfg.regional_slope * (np.cos(slope_dir) * gx + np.sin(slope_dir) * gy)
+    # the shorter wavelengths' amplitude varies by region (log-normal), so rugged and smooth
+    # areas alternate while the regional depth stays in range
+    split = 2.0 * cfg.patch_radius_m[1]
+    modulation = np.exp(cfg.fractal_contrast * fractal_field((ny, nx), res, 4.0, split, rng))
+    long, short = fractal_field((ny, nx), res, cfg.fractal_beta, cfg.fractal_max_wavelength_m,
+                                rng, split_wavelength_m=split)
+    return h + cfg.fractal_std_m * (long + modulation * short)
+
+
+def _real_seabed(cfg: TerrainConfig, bounds: tuple[float, float, float, float]
+                 ) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """The grid of `cfg.grid_path` at `resolution_m`, its empty nodes filled from the nearest
+    measured one, placed so the centroid of its data sits at the centre of `bounds`.
+    Returns heights, the measured-node mask and the grid origin (x0, y0)."""
+    from bathyslam.io.bag import read_bag
+
+    grid = read_bag(cfg.grid_path)
+    z = grid.heights
+    empty = np.isnan(z)
+    nearest = ndimage.distance_transform_edt(empty, return_distances=False, return_indices=True)
+    z = z[tuple(nearest)]
+    scale = grid.resolution_m / cfg.resolution_m
+    if scale != 1.0:  # resample the filled grid and its mask at the configured spacing
+        shape = tuple(int((n - 1) * scale) + 1 for n in z.shape)
+        coords = np.stack(np.meshgrid(*(np.arange(n) / scale for n in shape), indexing="ij"))
+        z = ndimage.map_coordinates(z, coords, order=3, mode="nearest")
+        empty = ndimage.map_coordinates(empty.astype(float), coords, order=0) > 0.5
+    jj, ii = np.nonzero(~empty)
+    x0 = 0.5 * (bounds[0] + bounds[1]) - ii.mean() * cfg.resolution_m
+    y0 = 0.5 * (bounds[2] + bounds[3]) - jj.mean() * cfg.resolution_m
+    return z, ~empty, x0, y0
+
+
+def _glacial_and_tectonic(cfg: TerrainConfig, canvas: _Canvas, count, centre, uniform,
+                          rng: np.random.Generator) -> None:
+    """Lineations along the ice flow, ploughmarks in any direction, fault scarps."""
+    flow = np.radians(cfg.lineation_direction_deg)
+    for cx, cy in zip(*centre(count(cfg.lineations_per_km2))):
+        length, width = uniform(cfg.lineation_length_m), uniform(cfg.lineation_width_m)
+        height, angle = uniform(cfg.lineation_height_m), flow + rng.normal(0, np.radians(
+            cfg.lineation_spread_deg))
+
+        def lineation(dx, dy, L=length, w=width, a=height, t=angle):
+            u, v = _rotated(dx, dy, t)
+            taper = np.clip(1.0 - (2.0 * u / L) ** 2, 0.0, None) ** 0.5
+            return a * taper * np.exp(-((v / w) ** 2))
+
+        canvas.add(cx, cy, 0.55 * length + 3 * width, lineation)
+    for cx, cy in zip(*centre(count(cfg.ploughmarks_per_km2))):
+        length, width = uniform(cfg.ploughmark_length_m), uniform(cfg.ploughmark_width_m)
+        depth, angle = uniform(cfg.ploughmark_depth_m), rng.uniform(0, np.pi)
+        wander, wavelength = rng.uniform(0.5, 3.0) * width, rng.uniform(0.3, 1.0) * length
+
+        def ploughmark(dx, dy, L=length, w=width, a=depth, t=angle, s=wander, lam=wavelength):
+            u, v = _rotated(dx, dy, t)
+            v = np.abs(v - s * np.sin(2 * np.pi * u / lam))
+            taper = np.clip(1.0 - (2.0 * u / L) ** 2, 0.0, None) ** 0.5
+            furrow = -np.exp(-((v / (0.5 * w)) ** 2))
+            berms = 0.35 * np.exp(-(((v - 0.9 * w) / (0.35 * w)) ** 2))
+            return a * taper * (furrow + berms)
+
+        canvas.add(cx, cy, 0.55 * length + 2 * width + wander, ploughmark)
+    for cx, cy in zip(*centre(count(cfg.scarps_per_km2))):
+        length, height, angle = uniform(cfg.scarp_length_m), uniform(cfg.scarp_height_m), \
+            rng.uniform(0, np.pi)
+        width = rng.uniform(0.005, 0.02) * length  # the slope of the scarp face
+
+        def scarp(dx, dy, L=length, a=height, t=angle, w=width):
+            u, v = _rotated(dx, dy, t)
+            taper = np.clip(1.0 - (2.0 * u / L) ** 2, 0.0, None)
+            return 0.5 * a * taper * np.tanh(v / w) * np.exp(-((v / (0.25 * L)) ** 2))
+
+        canvas.add(cx, cy, 0.6 * length, scarp)

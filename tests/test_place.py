@@ -1,0 +1,132 @@
+"""Position-free place recognition (`pcss.place`): the FFT search against a brute-force loop
+over every shift and yaw, and what it must find on terrain (a shifted, turned, spiky copy)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy import fft
+
+from bathyslam.config import PlaceConfig
+from bathyslam.pcss import place_score
+from bathyslam.pcss.place import place_grid, place_match
+from bathyslam.sim.terrain import fractal_field
+
+
+def _layers(grid) -> np.ndarray:
+    """The grids (Y, 3, n, n) behind a PlaceGrid's spectra: mask, f, f^2."""
+    P = grid.spectra.shape[-2]
+    return fft.irfft2(grid.spectra, s=(P, P), axes=(-2, -1))[..., :grid.n, :grid.n]
+
+
+def _brute_force(a, b, min_overlap: float) -> tuple[float, float, int, tuple[int, int]]:
+    """Best significance, its NCC, yaw index and shift, by looping over every shift."""
+    A, B = _layers(a)[0], _layers(b)
+    n = a.n
+    need = max(min_overlap * min(a.cells, b.cells), 3.0)
+    best = (-np.inf, -1.0, 0, (0, 0))
+    for y in range(len(B)):
+        for k in range(-(n - 1), n):
+            for m in range(-(n - 1), n):
+                # b[x] lies on a[x + (k, m)]
+                ia, ib = slice(max(k, 0), n + min(k, 0)), slice(max(-k, 0), n - max(k, 0))
+                ja, jb = slice(max(m, 0), n + min(m, 0)), slice(max(-m, 0), n - max(m, 0))
+                both = (A[0][ia, ja] > 0.5) & (B[y, 0][ib, jb] > 0.5)
+                cells = int(both.sum())
+                if cells < need:
+                    continue
+                f, g = A[1][ia, ja][both], B[y, 1][ib, jb][both]
+                if f.std() * g.std() <= 1e-12:
+                    continue
+                r = min(np.corrcoef(f, g)[0, 1], 1 - 1e-9)
+                z = np.arctanh(r) * np.sqrt(cells - 3)
+                if z > best[0] + 1e-9:
+                    best = (z, r, y, (k, m))
+    return best
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2**31), yaw_step=st.sampled_from([0, 10.0]),
+       overlap=st.sampled_from([0.3, 0.6]), highpass=st.sampled_from([0.0, 0.3]))
+def test_fft_search_matches_a_loop_over_every_shift_and_yaw(seed, yaw_step, overlap, highpass):
+    rng = np.random.default_rng(seed)
+    cfg = PlaceConfig(yaw_deg=yaw_step, yaw_step_deg=max(yaw_step, 1.0), min_overlap=overlap,
+                      highpass_frac=highpass)
+    clouds = [np.column_stack([rng.uniform(-10, 10, (n, 2)), rng.normal(size=n)])
+              for n in rng.integers(40, 160, 2)]
+    a, b = (place_grid(c, cfg, cell_m=2.5, radius_m=10.0) for c in clouds)
+    got = place_match(a, b, overlap)
+    z, r, y, (k, m) = _brute_force(a, b, overlap)
+    assert got.score == pytest.approx(z, rel=1e-6, abs=1e-6)
+    assert got.ncc == pytest.approx(r, abs=1e-6)
+    assert got.yaw == pytest.approx(b.yaws[y])
+    np.testing.assert_allclose(got.shift_m, np.array([k, m]) * 2.5)
+
+
+def _seabed(seed: int, size_m: float = 400.0, res: float = 1.0):
+    """A fractal seabed sampled by a function of world x, y (metres, origin at a corner)."""
+    from scipy import ndimage
+
+    n = int(size_m / res)
+    h = 3.0 * fractal_field((n, n), res, 3.2, 200.0, np.random.default_rng(seed))
+    return lambda x, y: ndimage.map_coordinates(h, [y / res, x / res], order=1, mode="nearest")
+
+
+def _crop(height, centre, half: float, yaw_deg: float, rng, n: int = 6000) -> np.ndarray:
+    """Points of a square crop around `centre`, as a vehicle whose heading is off by
+    `yaw_deg` would place them (turned about the centre)."""
+    local = rng.uniform(-half, half, (n, 2))
+    world = local + centre
+    z = height(world[:, 0], world[:, 1]) + rng.normal(0, 0.05, n)
+    t = np.radians(yaw_deg)
+    R = np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+    return np.column_stack([local @ R.T + centre + [1000.0, -500.0], z])
+
+
+def test_a_moved_turned_copy_scores_above_other_seabeds_and_its_transform_undoes_it():
+    rng = np.random.default_rng(4)
+    seabed, other = _seabed(1), _seabed(2)
+    a = _crop(seabed, np.array([200.0, 200.0]), 50.0, 0.0, rng)
+    b = _crop(seabed, np.array([225.0, 185.0]), 50.0, -10.0, rng)  # 29 m away, 10 deg off
+    unrelated = [_crop(other, np.array([200.0, 200.0]), 50.0, 0.0, rng),
+                 _crop(seabed, np.array([80.0, 320.0]), 50.0, 0.0, rng)]
+    same = place_score(a, b)
+    assert all(same > 2 * place_score(a, u) for u in unrelated)
+    cfg = PlaceConfig()
+    ga, gb = (place_grid(c, cfg, cell_m=100.0 / cfg.cells, radius_m=75.0) for c in (a, b))
+    match = place_match(ga, gb, cfg.min_overlap)
+    assert np.degrees(match.yaw) == pytest.approx(10.0)
+    # b's points, moved by the match, land where a saw the same ground
+    T = match.transform(ga, gb)
+    truth = b.copy()
+    t = np.radians(10.0)
+    R = np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+    centre = np.array([225.0, 185.0]) + [1000.0, -500.0]
+    truth[:, :2] = (b[:, :2] - centre) @ R.T + centre
+    moved = b @ T[:3, :3].T + T[:3, 3]
+    assert np.median(np.linalg.norm(moved[:, :2] - truth[:, :2], axis=1)) < 100.0 / cfg.cells
+
+
+def test_sonar_spikes_do_not_hide_the_match():
+    """A few soundings metres off (a multibeam's outliers) on centimetre relief."""
+    rng = np.random.default_rng(5)
+    flat = lambda x, y: 0.05 * _seabed(3)(x, y)  # noqa: E731  a few cm of relief
+    a = _crop(flat, np.array([200.0, 200.0]), 50.0, 0.0, rng)
+    b = _crop(flat, np.array([215.0, 190.0]), 50.0, 0.0, rng)
+    far = _crop(flat, np.array([320.0, 90.0]), 50.0, 0.0, rng)
+    for c in (a, b, far):
+        spikes = rng.choice(len(c), len(c) // 500, replace=False)
+        c[spikes, 2] += rng.choice([-1, 1], len(spikes)) * rng.uniform(5, 20, len(spikes))
+    assert place_score(a, b) > 2 * place_score(a, far)
+
+
+def test_bad_clouds_are_refused_or_score_lowest():
+    rng = np.random.default_rng(6)
+    a = np.column_stack([rng.uniform(-5, 5, (50, 2)), rng.normal(size=50)])
+    b = a.copy()
+    b[3, 2] = np.nan
+    with pytest.raises(ValueError, match="cloud_b has non-finite"):
+        place_score(a, b)
+    assert place_score(a, a[:2]) == -np.inf
