@@ -4,7 +4,7 @@ Per survey: the keyframes of its config, the paper's balanced pairs (positive < 
 negative > 2 d, apart in time), every method scored on exactly those pairs: PCSS as
 configured, the ablations (square vs cylinder crop, a single ping without accumulation, one
 feature map alone, means or variances alone, nearest vs all_pairs, surface variation vs
-quadric) and the baselines (Scan Context, SIFT keypoints, MapClosures when installed). Then
+quadric), the position-free place score and the baselines (Scan Context, SIFT keypoints, MapClosures when installed). Then
 the SLAM table: the SLAM core as it runs, and every method's top DR-frame candidates (as
 many as PCSS proposes) through the same core (verification and graph).
 """
@@ -26,6 +26,7 @@ from bathyslam.evaluation.loops import (average_precision, balanced_pairs, plot_
 from bathyslam.outputs import write_json, write_text
 from bathyslam.pcss.detector import FeatureCache, detect, score_pairs
 from bathyslam.pcss.features import MAP_NAMES
+from bathyslam.pcss.place import PlaceScorer
 from bathyslam.pcss.similarity import Similarity
 from bathyslam.pipeline import Prepared, Run
 from bathyslam.submaps import build_keyframes
@@ -56,6 +57,24 @@ def _pcss_scores(keyframes, pcss_cfg, pairs, pool, feats=None):
     t_pair = (time.perf_counter() - t0) / max(len(pairs), 1)
     positions = np.array([kf.position for kf in keyframes])
     return S, position_free_similarities(feats, positions, pairs, pcss_cfg, pool), t_feat, t_pair, feats
+
+
+def _place_scores(keyframes, cfg, pairs: np.ndarray, d: float):
+    """The place score of each pair with the crops where DR put them and re-centred on their
+    keyframes (the score is shift-invariant: the two agree), seconds per keyframe and pair."""
+    clouds = [kf.points for kf in keyframes]
+    centred = [kf.points - np.r_[kf.position[:2], 0.0] for kf in keyframes]
+    out = []
+    for points in (clouds, centred):
+        scorer = PlaceScorer(points, cfg, half_size_m=d)
+        t0 = time.perf_counter()
+        for k in np.unique(pairs):
+            scorer.grid(int(k))
+        t_feat = (time.perf_counter() - t0) / max(len(np.unique(pairs)), 1)
+        t0 = time.perf_counter()
+        out.append(np.array([scorer.match(int(i), int(j)).score for i, j in pairs]))
+        t_pair = (time.perf_counter() - t0) / max(len(pairs), 1)
+    return out[0], out[1], t_feat, t_pair
 
 
 def _rebuilt(run: Run, prep: Prepared, **submaps) -> tuple[list, np.ndarray]:
@@ -107,6 +126,7 @@ def detector_table(run: Run, prep: Prepared, pairs: np.ndarray, pool, quick: boo
         scores[ok], free[ok] = Sv.sum(axis=1), Fv.sum(axis=1)
         add(name, scores, free, tfv, tpv)
     d = run.d
+    add("place (position-free NCC)", *_place_scores(keyframes, cfg.place, pairs, d))
     for baseline, install in baselines(d):
         if install:
             out[baseline.name] = {"not_installed": install}
@@ -178,6 +198,10 @@ def slam_table(run: Run, prep: Prepared, pool, quick: bool) -> dict[str, dict]:
         n_loops = min(n_loops, 20)
     pairs = np.array([[p.match, p.query] for p in cand], dtype=np.int64).reshape(-1, 2)
     methods = {"PCSS": np.array([p.similarity.gamma for p in cand])}
+    if len(pairs):
+        place = PlaceScorer([kf.points for kf in prep.keyframes], cfg.pcss.place, half_size_m=run.d)
+        methods["place (position-free NCC)"] = np.array([place.match(int(i), int(j)).score
+                                                         for i, j in pairs])
     for baseline, install in baselines(run.d):
         if not install:
             methods[baseline.name] = (baseline.score_pairs(prep.keyframes, pairs) if len(pairs)

@@ -16,6 +16,7 @@ computed once (`PlaceGrid`), so a pair costs a few small inverse FFTs.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 from scipy import fft, ndimage
@@ -157,3 +158,23 @@ def place_score(cloud_a: np.ndarray, cloud_b: np.ndarray, config: PlaceConfig | 
     cell = cell_m if cell_m is not None else 2 * radius / cfg.cells
     grids = [place_grid(c, cfg, cell_m=cell, radius_m=radius) for c in (a, b)]
     return place_match(*grids, cfg.min_overlap).score
+
+
+class PlaceScorer:
+    """`place_match` of keyframe pairs with d-sized grids (cells across 2 d, covering a square
+    crop's corners), each keyframe's grids prepared once, on first use."""
+
+    def __init__(self, clouds: Sequence[np.ndarray], cfg: PlaceConfig, *, half_size_m: float):
+        self.clouds, self.cfg = clouds, cfg
+        self.cell_m, self.radius_m = 2 * half_size_m / cfg.cells, np.sqrt(2) * half_size_m
+        self._grids: dict[int, PlaceGrid] = {}
+
+    def grid(self, k: int) -> PlaceGrid:
+        if k not in self._grids:
+            self._grids[k] = place_grid(self.clouds[k], self.cfg, cell_m=self.cell_m,
+                                        radius_m=self.radius_m)
+        return self._grids[k]
+
+    def match(self, i: int, j: int) -> PlaceMatch:
+        """The best overlay of keyframe j's crop on keyframe i's."""
+        return place_match(self.grid(i), self.grid(j), self.cfg.min_overlap)
