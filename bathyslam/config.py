@@ -262,7 +262,7 @@ class PlaceConfig(StrictModel):
     benchmarks/results/place_recognition.md)."""
 
     cells: int = Field(32, ge=4, le=512, description="grid cells across a crop (2 d)")
-    highpass_frac: float = Field(0.25, ge=0, le=10, description="sigma of the low-pass removed "
+    highpass_frac: float = Field(0.1, ge=0, le=10, description="sigma of the low-pass removed "
                                  "from the heights / grid side (0: the heights as they are)")
     yaw_deg: float = Field(15.0, ge=0, le=180, description="yaws searched: +- this about the "
                            "DR axes (the DR heading error)")
@@ -291,6 +291,13 @@ class PcssConfig(StrictModel):
     epsilon: float = Field(2.220446049250313e-16, gt=0, description="S's denominator guard")
     place: PlaceConfig = Field(default_factory=PlaceConfig,
                                description="the position-free score (pcss.place_score)")
+    place_search: Literal["off", "gate"] = Field(
+        "off", description="gate: also propose, per keyframe, gated candidates PCSS missed whose "
+        "place score passes place_threshold (revisits the estimate puts further apart than the "
+        "crop); ~4 ms per gated pair")
+    place_threshold: float = Field(20.0, description="least place score of a proposal (chosen "
+                                   "on the bench families: negatives' 99th percentile 13-21)")
+    place_top_k: int = Field(1, ge=1, le=64, description="place proposals per keyframe")
 
 
 class VerificationConfig(StrictModel):

@@ -33,6 +33,7 @@ from bathyslam.loops import LoopRecord
 from bathyslam.navigation import DeadReckoning
 from bathyslam.pcss.detector import LoopDetector
 from bathyslam.pcss.features import FeatureMaps
+from bathyslam.pcss.place import PlaceSearch
 from bathyslam.registration import LoopVerifier
 from bathyslam.submaps import Keyframe
 from bathyslam.uncertainty import PairSigma, RelativeSigma
@@ -84,8 +85,8 @@ class SlamCore:
 
     def __init__(self, *, detector: LoopDetector, verifier: LoopVerifier | None,
                  graph: PoseGraph, odometry: Odometry, window: int,
-                 journal: WindowJournal | None = None) -> None:
-        self.detector, self.verifier, self.graph = detector, verifier, graph
+                 journal: WindowJournal | None = None, place: PlaceSearch | None = None) -> None:
+        self.detector, self.verifier, self.graph, self.place = detector, verifier, graph, place
         self.odometry, self.window, self.journal = odometry, window, journal
         self.bound = RelativeSigma(odometry.sigma_m)
         self._dr_inv = np.linalg.inv(odometry.poses)  # once, not per window
@@ -107,9 +108,12 @@ class SlamCore:
             cache_folder=cache_folder)
         verifier = (LoopVerifier.from_config(config.verification, half_size_m=d, crop_of=crop_of)
                     if close_loops and config.verification.enabled else None)
+        pcss = config.pcss
+        place = (PlaceSearch(pcss.place, threshold=pcss.place_threshold, top_k=pcss.place_top_k,
+                             half_size_m=d) if pcss.place_search == "gate" else None)
         return cls(detector=detector, verifier=verifier,
                    graph=PoseGraph.from_config(config.graph), odometry=odometry,
-                   window=config.graph.window_keyframes, journal=journal)
+                   window=config.graph.window_keyframes, journal=journal, place=place)
 
     @contextmanager
     def _timed(self, step: str) -> Iterator[None]:
@@ -125,6 +129,8 @@ class SlamCore:
         pool = pool or SerialExecutor()
         with self._timed("features"):
             features = self.detector.add_keyframes(keyframes, pool, feature_progress)
+            if self.place is not None:
+                self.place.add_keyframes([kf.points for kf in keyframes])
         pings = np.array([kf.ping for kf in keyframes], dtype=np.int64)
         records: list[LoopRecord] = []
         factors: list[int] = []  # record index of each loop factor, in graph order
@@ -182,8 +188,8 @@ class SlamCore:
         sims, verified = outcome.similarities, outcome.verified
         records = []
         for k, ((i, q, gate), sim) in enumerate(zip(found, sims)):
-            v = verified.get(k)
-            if not self.detector.is_loop(sim):
+            v, place = verified.get(k), outcome.place.get(k)
+            if not self.detector.is_loop(sim) and place is None:
                 verdict, reason = "no loop", f"Gamma {sim.gamma:.3f} <= {self.detector.cfg.score_threshold}"
             elif v is None:
                 verdict, reason = "not verified", ("verification off" if self.verifier is None else
@@ -197,7 +203,8 @@ class SlamCore:
                 query=q, match=i, query_ping=int(pings[q]), match_ping=int(pings[i]),
                 similarity=sim, distance_m=float(np.linalg.norm(xy[i] - xy[q])),
                 dr_distance_m=float(np.linalg.norm(P[i, :2, 3] - P[q, :2, 3])), gate_m=gate,
-                verdict=verdict, reason=reason, verification=v))
+                verdict=verdict, reason=reason, verification=v,
+                place_score=None if place is None else place.score))
         with self._timed("graph"):
             self.graph.update()
             self._estimate = self.graph.estimate()
@@ -208,18 +215,33 @@ class SlamCore:
         """Score the window's pairs and verify the loops among them, on the executor."""
         with self._timed("search"):
             sims = self.detector.score(pairs, pool, correction)
-        loops = [k for k, s in enumerate(sims) if self.detector.is_loop(s)]
+            is_loop = np.array([self.detector.is_loop(s) for s in sims], dtype=bool)
+            place = self.place.propose(pairs, is_loop) if self.place is not None else {}
+        loops = list(np.flatnonzero(is_loop))
         chosen = (self.verifier.select([found[k][1] for k in loops], [sims[k].gamma for k in loops])
                   if self.verifier is not None else [])
-        chosen = [loops[c] for c in chosen]
+        chosen = [int(loops[c]) for c in chosen]
+        seeded = sorted(place) if self.verifier is not None else []
         verified = {}
-        if chosen:
+        if chosen or seeded:
             with self._timed("verification"):
                 shifts = [found[k][2] - np.sqrt(2) * self.detector.half_size_m for k in chosen]
-                out = self.verifier.verify([found[k][:2] for k in chosen], poses=est,
-                                           correction=correction, max_shift_m=shifts, pool=pool)
-                verified = dict(zip(chosen, out))
-        return WindowOutcome(pairs=pairs, similarities=list(sims), verified=verified)
+                shifts += [self.place.seed_shift_m for _ in seeded]
+                seeds = [None] * len(chosen) + [self._seed(found[k][:2], place[k], correction)
+                                                 for k in seeded]
+                out = self.verifier.verify([found[k][:2] for k in chosen + seeded], poses=est,
+                                           correction=correction, max_shift_m=shifts,
+                                           seeds=seeds, pool=pool)
+                verified = dict(zip(chosen + seeded, out))
+        return WindowOutcome(pairs=pairs, similarities=list(sims), verified=verified, place=place)
+
+    def _seed(self, pair: tuple[int, int], match, correction: np.ndarray) -> np.ndarray:
+        """The place match of keyframes (i, j), found on their DR crops, as the world
+        transform that moves j's crop onto i's in the estimate's frame."""
+        i, j = pair
+        grids = self.place.scorer
+        T = match.transform(grids.grid(i), grids.grid(j))
+        return correction[i] @ T @ np.linalg.inv(correction[j])
 
     def _predicted(self, start: int, stop: int) -> np.ndarray:
         """Poses (stop, 4, 4) of keyframes 0..stop-1: the graph's estimate up to start, then

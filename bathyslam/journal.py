@@ -7,18 +7,20 @@ from __future__ import annotations
 
 import logging
 import zipfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from bathyslam.outputs import atomic_path
+from bathyslam.pcss.place import PlaceMatch
 from bathyslam.pcss.similarity import Similarity
 from bathyslam.registration import Verification
 
 log = logging.getLogger(__name__)
 
 _FLOATS = ("overlap", "fitness", "rmse_m", "correction_m", "seconds")
+_PLACE_FLOATS = ("score", "ncc", "yaw", "overlap")
 
 
 @dataclass(frozen=True)
@@ -29,6 +31,7 @@ class WindowOutcome:
     pairs: np.ndarray  # (n, 2)
     similarities: list[Similarity]
     verified: dict[int, Verification]
+    place: dict[int, PlaceMatch] = field(default_factory=dict)  # the place search's proposals
 
 
 class WindowJournal:
@@ -54,6 +57,12 @@ class WindowJournal:
                   "covariance": np.array([v.covariance for v in vs], dtype=np.float64).reshape(-1, 6, 6),
                   "degenerate": np.array([v.degenerate for v in vs], dtype=np.int64),
                   **{f: np.array([getattr(v, f) for v in vs], dtype=np.float64) for f in _FLOATS}}
+        places = sorted(outcome.place)
+        ms = [outcome.place[k] for k in places]
+        arrays |= {"place_index": np.array(places, dtype=np.int64),
+                   "place_shift_m": np.array([m.shift_m for m in ms], dtype=np.float64).reshape(-1, 2),
+                   **{f"place_{f}": np.array([getattr(m, f) for m in ms], dtype=np.float64)
+                      for f in _PLACE_FLOATS}}
         with atomic_path(self._path(window)) as tmp:
             np.savez(tmp, **arrays)
 
@@ -70,10 +79,13 @@ class WindowJournal:
                 accepted=bool(a["accepted"][n]), reason=str(a["reason"][n]), T=a["T"][n],
                 covariance=a["covariance"][n], degenerate=int(a["degenerate"][n]),
                 **{f: float(a[f][n]) for f in _FLOATS}) for n, k in enumerate(a["index"])}
+            place = {int(k): PlaceMatch(shift_m=a["place_shift_m"][n],
+                                        **{f: float(a[f"place_{f}"][n]) for f in _PLACE_FLOATS})
+                     for n, k in enumerate(a["place_index"])}
             same = np.array_equal(a["pairs"].reshape(-1, 2), pairs) and len(sims) == len(pairs)
         except (OSError, ValueError, EOFError, KeyError, IndexError, zipfile.BadZipFile):
             same = False
         if not same:
             log.warning("%s: damaged or from other pairs; computing the window again", path)
             return None
-        return WindowOutcome(pairs=pairs, similarities=sims, verified=verified)
+        return WindowOutcome(pairs=pairs, similarities=sims, verified=verified, place=place)

@@ -18,7 +18,7 @@ HEADER = ["query_kf", "match_kf", "query_ping", "match_ping", "gamma", *MAP_NAME
           "distance_m", "gate_m", "dr_distance_m", "true_distance_m", "label", "decision",
           "reason", "icp_overlap", "icp_fitness", "icp_rmse_m", "correction_m", "degenerate_dirs",
           "rel_x_m", "rel_y_m", "rel_z_m", "rel_roll_deg", "rel_pitch_deg", "rel_yaw_deg",
-          "true_pose_error_m", "robust_weight"]
+          "true_pose_error_m", "robust_weight", "place_score"]
 _LABELS = {1: "positive", 0: "negative", -1: "ignored"}
 
 
@@ -32,7 +32,8 @@ def write_loops_csv(path: Path, records: tuple[LoopRecord, ...] | list[LoopRecor
     "accepted", "dropped") with the reason; distance_m is the keyframes' distance in the
     estimate the search used, gate_m what the gate allowed; label 1/0/-1 by the paper's
     protocol when there is truth; the relative pose is the measured T_match^-1 T_query,
-    true_pose_error_m its translation error."""
+    true_pose_error_m its translation error; place_score is set on the place search's
+    proposals."""
     with atomic_path(path) as tmp, open(tmp, "w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(HEADER)
@@ -45,12 +46,12 @@ def write_loops_csv(path: Path, records: tuple[LoopRecord, ...] | list[LoopRecor
                    r.verdict, r.reason]
             v = r.verification
             if v is None:
-                row += [""] * (len(HEADER) - len(row))
+                row += [""] * (len(HEADER) - len(row) - 1)
             else:
                 roll, pitch, yaw = (np.degrees(a) for a in matrix_to_euler(v.T[:3, :3]))
                 row += [_fmt(v.overlap), _fmt(v.fitness), _fmt(v.rmse_m, 4), _fmt(v.correction_m),
                         v.degenerate, *(_fmt(x) for x in v.T[:3, 3]), _fmt(roll), _fmt(pitch),
                         _fmt(yaw), _fmt(truth.pose_error_m[n]) if truth is not None else "",
                         _fmt(r.weight)]
-            writer.writerow(row)
+            writer.writerow(row + [_fmt(r.place_score)])
     return path

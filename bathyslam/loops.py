@@ -19,7 +19,7 @@ VERDICTS: tuple[Verdict, ...] = ("no loop", "not verified", "rejected", "accepte
 class LoopRecord:
     """A scored pair (query later than match) and what became of it.
 
-    verdict: "no loop" (Gamma at or below the threshold), "not verified" (verification off,
+    verdict: "no loop" (Gamma at or below the threshold and not a place proposal), "not verified" (verification off,
     or over `max_per_query`), "rejected" (by verification), "accepted" (a loop factor the
     graph kept), "dropped" (accepted by verification, disowned by the graph); `reason` says
     why in words. `distance_m` is the keyframes' horizontal distance in the estimate the
@@ -37,6 +37,7 @@ class LoopRecord:
     reason: str
     verification: Verification | None = None
     weight: float | None = None  # robust weight at the solution, for loop factors
+    place_score: float | None = None  # proposed by the place search (pcss.place_search)
 
     @property
     def is_loop(self) -> bool:

@@ -303,15 +303,18 @@ class LoopVerifier:
         return sorted(chosen)
 
     def verify(self, pairs: list[tuple[int, int]], *, poses: np.ndarray,
-               correction: np.ndarray | None = None, max_shift_m: list[float], pool
-               ) -> list[Verification]:
+               correction: np.ndarray | None = None, max_shift_m: list[float],
+               seeds: list[np.ndarray | None] | None = None, pool) -> list[Verification]:
         """Register each (i, j) pair: keyframe j's crop onto keyframe i's, starting from the
-        relative pose of `poses` (keyframes, 4, 4); `correction` (keyframes, 4, 4) moves each
-        DR crop into that frame. Runs on `pool` (any `compute.executor`)."""
+        relative pose of `poses` (keyframes, 4, 4), or, where `seeds` has a world transform,
+        from j moved by it (a place match); `correction` (keyframes, 4, 4) moves each DR crop
+        into that frame. Runs on `pool` (any `compute.executor`)."""
         crops: dict[int, np.ndarray] = {}
         for k in {k for pair in pairs for k in pair}:
             pts = self.crop_of(k)
             crops[k] = pts if correction is None else transform(correction[k], pts)
-        items = [(crops[i], crops[j], poses[i], poses[j], shift)
-                 for (i, j), shift in zip(pairs, max_shift_m)]
+        seeds = seeds or [None] * len(pairs)
+        items = [(crops[i], crops[j], poses[i], poses[j], shift) if S is None else
+                 (crops[i], transform(S, crops[j]), poses[i], S @ poses[j], shift)
+                 for (i, j), shift, S in zip(pairs, max_shift_m, seeds)]
         return pool.map(partial(_verify_item, cfg=self.cfg, half_size_m=self.half_size_m), items)

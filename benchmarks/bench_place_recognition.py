@@ -47,7 +47,8 @@ SURVEYS = [("fractal", "deep", "configs/synthetic.yaml", 20.0),
            ("glacial", "glacial", "configs/synthetic_glacial.yaml", 20.0),
            ("plain", "plain", "configs/synthetic_plain.yaml", 20.0),
            ("real grid", "bag", "configs/synthetic_bag.yaml", 16.0)]
-GRID = {"cells": (24, 32, 48), "highpass_frac": (0.0, 0.1, 0.25), "min_overlap": (0.3, 0.5)}
+# cells 48 was measured too (AP within 0.004 of 32, 13 ms per pair: over the 5 ms budget)
+GRID = {"cells": (24, 32), "highpass_frac": (0.0, 0.1, 0.25), "min_overlap": (0.3, 0.5)}
 QUICK_GRID = {"cells": (32,), "highpass_frac": (0.0, 0.25), "min_overlap": (0.5,)}
 
 

@@ -4,6 +4,7 @@ robustness to false loop factors, and the same results on every executor."""
 
 from __future__ import annotations
 
+import csv
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -17,6 +18,7 @@ from bathyslam.evaluation.robustness import false_loops
 from bathyslam.evaluation.trajectory import ate
 from bathyslam.graph import optimise
 from bathyslam.io.native import write_survey
+from bathyslam.loop_table import write_loops_csv
 from bathyslam.pcss.detector import detect
 from bathyslam.pipeline import Mapped, Prepared, Run
 from bathyslam.sim.simulate import simulate
@@ -33,7 +35,7 @@ SMALL = {"seed": 7, "simulation": {"preset": "deep", "sensors": {"quality": "poo
 TURN_JUMP_M = 100.0  # DR error added per 180 degrees of turn
 
 
-def drifted_survey(folder: Path) -> Path:
+def drifted_survey(folder: Path, jump_m: float = TURN_JUMP_M) -> Path:
     """SMALL's survey with its navigation replaced by the truth plus an error that jumps by
     TURN_JUMP_M at every 180 degrees of turn (bottom lock lost in the turns), at 30 degrees:
     the lines are +0, +100, +200 m off and the cross line +250 m, while each crop stays
@@ -45,7 +47,7 @@ def drifted_survey(folder: Path) -> Path:
     yaw = np.unwrap(np.arctan2(T[:, 1, 0], T[:, 0, 0]))
     turns = np.r_[0.0, np.cumsum(np.abs(np.diff(yaw)))] / np.pi
     nav = T.copy()
-    nav[:, :2, 3] += TURN_JUMP_M * turns[:, None] * [np.cos(np.pi / 6), np.sin(np.pi / 6)]
+    nav[:, :2, 3] += jump_m * turns[:, None] * [np.cos(np.pi / 6), np.sin(np.pi / 6)]
     return write_survey(replace(survey, imu=None, dvl=None, depth=None, provided_poses=nav),
                         folder / "survey.npz")
 
@@ -114,6 +116,35 @@ def test_the_online_search_closes_revisits_dead_reckoning_put_beyond_the_crop(sm
     assert len(dr_far) >= 10 and sum(p.is_loop for p in dr_far) <= len(dr_far) // 3
     assert len(closed) >= 0.9 * len(dr_far)
     assert np.all(truth_of.pose_error_m < 0.1 * d)
+
+
+def test_the_place_search_closes_revisits_pcss_cannot_see(tmp_path):
+    """DR jumps 300 m at every turn (the sigma says so: 0.3 of the distance): revisits are
+    1.5-6 crop widths off in DR, and even in the estimate the first ones are too far for
+    PCSS's crops to share ground. The place search proposes them (Gamma below the threshold)
+    from the seabed's shape alone, its shift seeds verification, and they close correctly."""
+    survey = drifted_survey(tmp_path, jump_m=300.0)
+    c = {k: v for k, v in SMALL.items() if k != "simulation"}
+    config = config_from_dict({**c, "dataset": {"format": "bathyslam", "path": str(survey)},
+                               "navigation": {"provided_sigma_frac": 0.3},
+                               "pcss": {**SMALL["pcss"], "place_search": "gate"}})
+    done = _run(config, tmp_path / "run")
+    prep, d, cfg = done.prep, done.run.d, done.run.config.pcss
+    truth, P = prep.survey.true_poses[prep.pings], prep.dr.poses[prep.pings]
+    placed = [r for r in done.result.loops if r.place_score is not None]
+    closed = [r for r in placed if r.verdict == "accepted"]
+    assert len(closed) >= 2 and all(r.place_score > cfg.place_threshold for r in placed)
+    for r in closed:
+        assert r.similarity.gamma <= cfg.score_threshold  # PCSS did not see it
+        dr_error = np.linalg.solve(P[r.match], P[r.query]) - np.linalg.solve(truth[r.match],
+                                                                              truth[r.query])
+        assert np.linalg.norm(dr_error[:2, 3]) > 4 * d  # two crop widths and more
+    assert np.all(done.run.evaluator.loop_truth(closed).pose_error_m < 0.1 * d)
+    ev = done.run.report["evaluation"]
+    assert ev["loops"]["verified"]["error_over_0p1d"] == 0
+    assert ev["optimised"]["ate_rmse_m"] < 0.1 * ev["dr"]["ate_rmse_m"]
+    rows = list(csv.DictReader(open(write_loops_csv(tmp_path / "loops.csv", done.result.loops))))
+    assert sum(row["place_score"] != "" for row in rows) == len(placed)
 
 
 def test_records_carry_every_verdict_consistently(small_run):

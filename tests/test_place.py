@@ -130,3 +130,23 @@ def test_bad_clouds_are_refused_or_score_lowest():
     with pytest.raises(ValueError, match="cloud_b has non-finite"):
         place_score(a, b)
     assert place_score(a, a[:2]) == -np.inf
+
+
+def test_the_journal_keeps_a_windows_place_proposals(tmp_path):
+    """`run --resume` replays the place search's proposals as saved, not recomputed."""
+    from bathyslam.journal import WindowJournal, WindowOutcome
+    from bathyslam.pcss.place import PlaceMatch
+    from bathyslam.pcss.similarity import Similarity
+
+    pairs = np.array([[0, 5], [1, 5], [2, 6]])
+    sims = [Similarity(gamma=float(k), S=np.full(6, k / 6)) for k in range(3)]
+    place = {1: PlaceMatch(score=31.5, ncc=0.8, yaw=np.radians(5), shift_m=np.array([12.5, -6.25]),
+                           overlap=0.7)}
+    journal = WindowJournal(tmp_path)
+    journal.save(3, WindowOutcome(pairs=pairs, similarities=sims, verified={}, place=place))
+    back = journal.load(3, pairs)
+    assert back.verified == {} and list(back.place) == [1]
+    m = back.place[1]
+    assert (m.score, m.ncc, m.yaw, m.overlap) == (31.5, 0.8, np.radians(5), 0.7)
+    np.testing.assert_array_equal(m.shift_m, [12.5, -6.25])
+    assert [s.gamma for s in back.similarities] == [0.0, 1.0, 2.0]

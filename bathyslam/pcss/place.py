@@ -178,3 +178,35 @@ class PlaceScorer:
     def match(self, i: int, j: int) -> PlaceMatch:
         """The best overlay of keyframe j's crop on keyframe i's."""
         return place_match(self.grid(i), self.grid(j), self.cfg.min_overlap)
+
+
+class PlaceSearch:
+    """The place score where PCSS cannot see (`pcss.place_search: gate`): among a window's
+    gated candidate pairs that PCSS did not call loops (crops the estimate puts too far
+    apart to share ground), per query keyframe the `top_k` whose place score passes
+    `threshold`, each with the match that seeds its verification."""
+
+    def __init__(self, cfg: PlaceConfig, *, threshold: float, top_k: int, half_size_m: float):
+        self.cfg, self.threshold, self.top_k, self.half_size_m = cfg, threshold, top_k, half_size_m
+        self.scorer: PlaceScorer | None = None
+
+    def add_keyframes(self, clouds: Sequence[np.ndarray]) -> None:
+        """The keyframes' crops in the DR frame (grids made on first use)."""
+        self.scorer = PlaceScorer(clouds, self.cfg, half_size_m=self.half_size_m)
+
+    def propose(self, pairs: np.ndarray, skip: np.ndarray) -> dict[int, PlaceMatch]:
+        """{pair index: match} of the proposals among `pairs` (n, 2) [match, query], leaving
+        out those where `skip` (n,) is True."""
+        best: dict[int, list[tuple[float, int, PlaceMatch]]] = {}
+        for k, (i, q) in enumerate(np.asarray(pairs).reshape(-1, 2)):
+            if skip[k]:
+                continue
+            m = self.scorer.match(int(i), int(q))
+            if m.score > self.threshold:
+                best.setdefault(int(q), []).append((-m.score, k, m))
+        return {k: m for found in best.values() for _, k, m in sorted(found)[:self.top_k]}
+
+    @property
+    def seed_shift_m(self) -> float:
+        """How far verification's coarse step searches around the seed: two grid cells."""
+        return 2 * self.scorer.cell_m
