@@ -291,8 +291,8 @@ class PcssConfig(StrictModel):
     epsilon: float = Field(2.220446049250313e-16, gt=0, description="S's denominator guard")
     place: PlaceConfig = Field(default_factory=PlaceConfig,
                                description="the position-free score (pcss.place_score)")
-    place_search: Literal["off", "gate"] = Field(
-        "off", description="gate: also propose, per keyframe, gated candidates PCSS missed whose "
+    place_search: bool = Field(
+        False, description="also propose, per keyframe, gated candidates PCSS missed whose "
         "place score passes place_threshold (revisits the estimate puts further apart than the "
         "crop); ~4 ms per gated pair")
     place_threshold: float = Field(20.0, description="least place score of a proposal (chosen "

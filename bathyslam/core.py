@@ -110,7 +110,7 @@ class SlamCore:
                     if close_loops and config.verification.enabled else None)
         pcss = config.pcss
         place = (PlaceSearch(pcss.place, threshold=pcss.place_threshold, top_k=pcss.place_top_k,
-                             half_size_m=d) if pcss.place_search == "gate" else None)
+                             half_size_m=d) if pcss.place_search else None)
         return cls(detector=detector, verifier=verifier,
                    graph=PoseGraph.from_config(config.graph), odometry=odometry,
                    window=config.graph.window_keyframes, journal=journal, place=place)

@@ -127,7 +127,7 @@ def test_the_place_search_closes_revisits_pcss_cannot_see(tmp_path):
     c = {k: v for k, v in SMALL.items() if k != "simulation"}
     config = config_from_dict({**c, "dataset": {"format": "bathyslam", "path": str(survey)},
                                "navigation": {"provided_sigma_frac": 0.3},
-                               "pcss": {**SMALL["pcss"], "place_search": "gate"}})
+                               "pcss": {**SMALL["pcss"], "place_search": True}})
     done = _run(config, tmp_path / "run")
     prep, d, cfg = done.prep, done.run.d, done.run.config.pcss
     truth, P = prep.survey.true_poses[prep.pings], prep.dr.poses[prep.pings]

@@ -167,8 +167,11 @@ class FixedProposals:
 
 def _slam_row(run: Run, prep: Prepared, pool, *, name: str, detector=None) -> dict:
     """One method's loops through the SLAM core (verification, graph) and the map, in a run
-    folder of its own; ATE and consistency."""
-    row = Run(run.config, run.run_dir / name)
+    folder of its own; ATE and consistency. A method's fixed proposals go through alone
+    (without the core's place search)."""
+    config = run.config if detector is None else run.config.model_copy(update={
+        "pcss": run.config.pcss.model_copy(update={"place_search": False})})
+    row = Run(config, run.run_dir / name)
     result = row.slam(prep, pool, detector=detector)
     mapped = row.mapping(prep, result)
     traj = run.evaluator.trajectories(prep.dr.poses, mapped.poses, prep.dr.distance_m,

@@ -181,7 +181,7 @@ class PlaceScorer:
 
 
 class PlaceSearch:
-    """The place score where PCSS cannot see (`pcss.place_search: gate`): among a window's
+    """The place score where PCSS cannot see (`pcss.place_search: true`): among a window's
     gated candidate pairs that PCSS did not call loops (crops the estimate puts too far
     apart to share ground), per query keyframe the `top_k` whose place score passes
     `threshold`, each with the match that seeds its verification."""
