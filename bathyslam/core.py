@@ -9,7 +9,9 @@ shortest chain of DR and loop sigmas between them, so loops narrow the gate wher
 tie the estimate down); the window's pairs are scored and its loops verified on the
 executor, all at once;
 the accepted ones become loop factors and iSAM2 gets only the new factors. A revisit that dead
-reckoning has put hundreds of metres off is then searched where earlier loops have moved it.
+reckoning has put hundreds of metres off is then searched where earlier loops have moved it;
+with `pcss.place_search`, gated pairs whose crops are too far apart for PCSS are proposed by
+the position-free place score, and verified from its match.
 Within a window no keyframe's search depends on another's result, so the window, not the
 executor, fixes what is computed: serial, processes and dask give the same loops and poses.
 The core never sees truth: evaluation reads its `SlamResult`.
@@ -33,7 +35,7 @@ from bathyslam.loops import LoopRecord
 from bathyslam.navigation import DeadReckoning
 from bathyslam.pcss.detector import LoopDetector
 from bathyslam.pcss.features import FeatureMaps
-from bathyslam.pcss.place import PlaceSearch
+from bathyslam.pcss.place import PlaceMatch, PlaceSearch
 from bathyslam.registration import LoopVerifier
 from bathyslam.submaps import Keyframe
 from bathyslam.uncertainty import PairSigma, RelativeSigma
@@ -212,7 +214,8 @@ class SlamCore:
 
     def _measure(self, found: list[tuple[int, int, float]], pairs: np.ndarray, pool: Executor,
                  *, est: np.ndarray, correction: np.ndarray) -> WindowOutcome:
-        """Score the window's pairs and verify the loops among them, on the executor."""
+        """Score the window's pairs, add the place search's proposals among those PCSS
+        left, and verify both (the proposals from their place match), on the executor."""
         with self._timed("search"):
             sims = self.detector.score(pairs, pool, correction)
             is_loop = np.array([self.detector.is_loop(s) for s in sims], dtype=bool)
@@ -235,7 +238,8 @@ class SlamCore:
                 verified = dict(zip(chosen + seeded, out))
         return WindowOutcome(pairs=pairs, similarities=list(sims), verified=verified, place=place)
 
-    def _seed(self, pair: tuple[int, int], match, correction: np.ndarray) -> np.ndarray:
+    def _seed(self, pair: tuple[int, int], match: PlaceMatch, correction: np.ndarray
+              ) -> np.ndarray:
         """The place match of keyframes (i, j), found on their DR crops, as the world
         transform that moves j's crop onto i's in the estimate's frame."""
         i, j = pair
