@@ -219,7 +219,9 @@ class SlamCore:
         with self._timed("search"):
             sims = self.detector.score(pairs, pool, correction)
             is_loop = np.array([self.detector.is_loop(s) for s in sims], dtype=bool)
-            place = self.place.propose(pairs, is_loop) if self.place is not None else {}
+            place = (self.place.propose(pairs, is_loop, correction=correction,
+                                        gates_m=np.array([f[2] for f in found]))
+                     if self.place is not None else {})
         loops = list(np.flatnonzero(is_loop))
         chosen = (self.verifier.select([found[k][1] for k in loops], [sims[k].gamma for k in loops])
                   if self.verifier is not None else [])

@@ -8,7 +8,9 @@ a sediment plain and the NAVO BAG grid under a simulated survey (family `real gr
 when ../shared/data/real is absent). Per survey: the paper's balanced pairs (positive < 0.5 d,
 negative > 2 d apart, true positions) on keyframes denser than the configs'. Protocols:
 `paper` scores the crops where DR put them; `position-free` shifts each crop so its keyframe
-sits at x = y = 0 (what a vehicle whose DR drifted by more than d sees). For each family held
+sits at x = y = 0 (what a vehicle whose DR drifted by more than d sees); the place score
+uses the DR positions in the paper protocol only as a prior (shifts within sqrt(2) d of where
+DR put the crops). For each family held
 out, the place mode's settings are the ones with the best worst-case AP over the other
 families' surveys; its AP on the held-out family is then reported. Timings: median per pair
 with each keyframe's data prepared once, and per keyframe for that preparation.
@@ -81,8 +83,9 @@ def prepare(family: str, name: str, path: str, spacing: float, per_class: int) -
 
 def place_scores(case: Case, cfg: PlaceConfig, *, centred: bool) -> tuple[np.ndarray, float, float]:
     """Place-mode scores of the case's pairs; seconds per keyframe (preparation) and per pair.
-    `centred` moves each crop so its keyframe is at x = y = 0 (the mode is shift-invariant,
-    so this only checks that)."""
+    `centred` moves each crop so its keyframe is at x = y = 0; otherwise (the paper protocol)
+    the crops lie where DR put them and a match may move them by at most sqrt(2) d, the
+    distance at which crops can share ground (as the detector's gate)."""
     ids = np.unique(case.pairs)
     t0 = time.perf_counter()
     grids = {}
@@ -95,7 +98,10 @@ def place_scores(case: Case, cfg: PlaceConfig, *, centred: bool) -> tuple[np.nda
     scores, times = [], []
     for i, j in case.pairs:
         t0 = time.perf_counter()
-        scores.append(place_match(grids[int(i)], grids[int(j)], cfg.min_overlap).score)
+        a, b = grids[int(i)], grids[int(j)]
+        prior = {} if centred else {"around_m": (b.centre - a.centre)[:2],
+                                    "within_m": np.sqrt(2) * case.d}
+        scores.append(place_match(a, b, cfg.min_overlap, **prior).score)
         times.append(time.perf_counter() - t0)
     return np.array(scores), t_kf, statistics.median(times)
 

@@ -21,7 +21,8 @@ def _layers(grid) -> np.ndarray:
     return fft.irfft2(grid.spectra, s=(P, P), axes=(-2, -1))[..., :grid.n, :grid.n]
 
 
-def _brute_force(a, b, min_overlap: float) -> tuple[float, float, int, tuple[int, int]]:
+def _brute_force(a, b, min_overlap: float, around=None, within: float = np.inf
+                 ) -> tuple[float, float, int, tuple[int, int]]:
     """Best significance, its NCC, yaw index and shift, by looping over every shift."""
     A, B = _layers(a)[0], _layers(b)
     n = a.n
@@ -33,6 +34,9 @@ def _brute_force(a, b, min_overlap: float) -> tuple[float, float, int, tuple[int
                 # b[x] lies on a[x + (k, m)]
                 ia, ib = slice(max(k, 0), n + min(k, 0)), slice(max(-k, 0), n - max(k, 0))
                 ja, jb = slice(max(m, 0), n + min(m, 0)), slice(max(-m, 0), n - max(m, 0))
+                if around is not None and np.hypot(k * a.cell_m - around[0],
+                                                   m * a.cell_m - around[1]) > within:
+                    continue
                 both = (A[0][ia, ja] > 0.5) & (B[y, 0][ib, jb] > 0.5)
                 cells = int(both.sum())
                 if cells < need:
@@ -49,16 +53,19 @@ def _brute_force(a, b, min_overlap: float) -> tuple[float, float, int, tuple[int
 
 @settings(max_examples=15, deadline=None)
 @given(seed=st.integers(0, 2**31), yaw_step=st.sampled_from([0, 10.0]),
-       overlap=st.sampled_from([0.3, 0.6]), highpass=st.sampled_from([0.0, 0.3]))
-def test_fft_search_matches_a_loop_over_every_shift_and_yaw(seed, yaw_step, overlap, highpass):
+       overlap=st.sampled_from([0.3, 0.6]), highpass=st.sampled_from([0.0, 0.3]),
+       prior=st.booleans())
+def test_fft_search_matches_a_loop_over_every_shift_and_yaw(seed, yaw_step, overlap, highpass,
+                                                            prior):
     rng = np.random.default_rng(seed)
     cfg = PlaceConfig(yaw_deg=yaw_step, yaw_step_deg=max(yaw_step, 1.0), min_overlap=overlap,
                       highpass_frac=highpass)
     clouds = [np.column_stack([rng.uniform(-10, 10, (n, 2)), rng.normal(size=n)])
               for n in rng.integers(40, 160, 2)]
     a, b = (place_grid(c, cfg, cell_m=2.5, radius_m=10.0) for c in clouds)
-    got = place_match(a, b, overlap)
-    z, r, y, (k, m) = _brute_force(a, b, overlap)
+    around, within = (rng.uniform(-8, 8, 2), 9.0) if prior else (None, np.inf)
+    got = place_match(a, b, overlap, around_m=around, within_m=within)
+    z, r, y, (k, m) = _brute_force(a, b, overlap, around, within)
     assert got.score == pytest.approx(z, rel=1e-6, abs=1e-6)
     assert got.ncc == pytest.approx(r, abs=1e-6)
     assert got.yaw == pytest.approx(b.yaws[y])

@@ -60,21 +60,20 @@ def _pcss_scores(keyframes, pcss_cfg, pairs, pool, feats=None):
 
 
 def _place_scores(keyframes, cfg, pairs: np.ndarray, d: float):
-    """The place score of each pair with the crops where DR put them and re-centred on their
-    keyframes (the score is shift-invariant: the two agree), seconds per keyframe and pair."""
-    clouds = [kf.points for kf in keyframes]
-    centred = [kf.points - np.r_[kf.position[:2], 0.0] for kf in keyframes]
-    out = []
-    for points in (clouds, centred):
-        scorer = PlaceScorer(points, cfg, half_size_m=d)
-        t0 = time.perf_counter()
-        for k in np.unique(pairs):
-            scorer.grid(int(k))
-        t_feat = (time.perf_counter() - t0) / max(len(np.unique(pairs)), 1)
-        t0 = time.perf_counter()
-        out.append(np.array([scorer.match(int(i), int(j)).score for i, j in pairs]))
-        t_pair = (time.perf_counter() - t0) / max(len(pairs), 1)
-    return out[0], out[1], t_feat, t_pair
+    """The place score of each pair under the paper's protocol (crops where DR put them,
+    shifts within sqrt(2) d of that: the distance at which crops share ground) and
+    position-free (any shift), seconds per keyframe and pair."""
+    scorer = PlaceScorer([kf.points for kf in keyframes], cfg, half_size_m=d)
+    t0 = time.perf_counter()
+    for k in np.unique(pairs):
+        scorer.grid(int(k))
+    t_feat = (time.perf_counter() - t0) / max(len(np.unique(pairs)), 1)
+    t0 = time.perf_counter()
+    free = np.array([scorer.match(int(i), int(j)).score for i, j in pairs])
+    t_pair = (time.perf_counter() - t0) / max(len(pairs), 1)
+    paper = np.array([scorer.match(int(i), int(j), relative=np.eye(4),
+                                   within_m=np.sqrt(2) * d).score for i, j in pairs])
+    return paper, free, t_feat, t_pair
 
 
 def _rebuilt(run: Run, prep: Prepared, **submaps) -> tuple[list, np.ndarray]:

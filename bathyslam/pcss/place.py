@@ -106,9 +106,11 @@ def _clipped(f: np.ndarray, mask: np.ndarray, k: float = 3.0) -> np.ndarray:
     return np.where(mask > 0, np.clip(f, med - spread, med + spread), 0.0)
 
 
-def place_match(a: PlaceGrid, b: PlaceGrid, min_overlap: float) -> PlaceMatch:
+def place_match(a: PlaceGrid, b: PlaceGrid, min_overlap: float, *,
+                around_m: np.ndarray | None = None, within_m: float = np.inf) -> PlaceMatch:
     """The most significant NCC of b (at each of its yaws) over a, over every shift that
-    shares at least `min_overlap` of the smaller crop's cells (score -inf when none does)."""
+    shares at least `min_overlap` of the smaller crop's cells (score -inf when none does)
+    and, with `around_m` (2,), lies within `within_m` of it (a prior from positions)."""
     if a.spectra.shape[-2:] != b.spectra.shape[-2:] or a.cell_m != b.cell_m:
         raise ValueError("place grids of different sizes: prepare both with one cell and config")
     P = a.spectra.shape[-2]
@@ -125,6 +127,9 @@ def place_match(a: PlaceGrid, b: PlaceGrid, min_overlap: float) -> PlaceMatch:
     den = np.sqrt(var_f * var_g)
     need = max(min_overlap * min(a.cells, b.cells), 3.0)
     ok = (n_ >= need) & (den > 1e-12)
+    if around_m is not None:
+        cells = np.fft.fftfreq(P, 1.0 / P) * a.cell_m  # shift of each index, metres
+        ok &= np.hypot(cells[:, None] - around_m[0], cells[None, :] - around_m[1]) <= within_m
     ncc = np.clip((sfg - sf * sg / safe) / np.maximum(den, 1e-300), -_R_MAX, _R_MAX)
     # significance of the correlation (Fisher z times sqrt(n - 3)): a peak NCC over few cells
     # is weaker evidence than the same NCC over many
@@ -175,9 +180,16 @@ class PlaceScorer:
                                         radius_m=self.radius_m)
         return self._grids[k]
 
-    def match(self, i: int, j: int) -> PlaceMatch:
-        """The best overlay of keyframe j's crop on keyframe i's."""
-        return place_match(self.grid(i), self.grid(j), self.cfg.min_overlap)
+    def match(self, i: int, j: int, *, relative: np.ndarray | None = None,
+              within_m: float = np.inf) -> PlaceMatch:
+        """The best overlay of keyframe j's crop on keyframe i's; with `relative` (4x4, the
+        transform a position estimate applies to j's crop relative to i's; identity: where
+        the crops lie), only shifts within `within_m` of the placement it implies."""
+        a, b = self.grid(i), self.grid(j)
+        around = None
+        if relative is not None:
+            around = (relative[:3, :3] @ b.centre + relative[:3, 3] - a.centre)[:2]
+        return place_match(a, b, self.cfg.min_overlap, around_m=around, within_m=within_m)
 
 
 class PlaceSearch:
@@ -194,14 +206,17 @@ class PlaceSearch:
         """The keyframes' crops in the DR frame (grids made on first use)."""
         self.scorer = PlaceScorer(clouds, self.cfg, half_size_m=self.half_size_m)
 
-    def propose(self, pairs: np.ndarray, skip: np.ndarray) -> dict[int, PlaceMatch]:
+    def propose(self, pairs: np.ndarray, skip: np.ndarray, *, correction: np.ndarray,
+                gates_m: np.ndarray) -> dict[int, PlaceMatch]:
         """{pair index: match} of the proposals among `pairs` (n, 2) [match, query], leaving
-        out those where `skip` (n,) is True."""
+        out those where `skip` (n,) is True; a match must place the query's crop within the
+        pair's gate of where the estimate does (`correction`: keyframes' DR -> estimate)."""
         best: dict[int, list[tuple[float, int, PlaceMatch]]] = {}
         for k, (i, q) in enumerate(np.asarray(pairs).reshape(-1, 2)):
             if skip[k]:
                 continue
-            m = self.scorer.match(int(i), int(q))
+            relative = np.linalg.solve(correction[i], correction[q])
+            m = self.scorer.match(int(i), int(q), relative=relative, within_m=float(gates_m[k]))
             if m.score > self.threshold:
                 best.setdefault(int(q), []).append((-m.score, k, m))
         return {k: m for found in best.values() for _, k, m in sorted(found)[:self.top_k]}
