@@ -35,7 +35,7 @@ from bathyslam.evaluation.loops import average_precision, balanced_pairs, positi
 from bathyslam.extras import available
 from bathyslam.navigation import dead_reckon
 from bathyslam.pcss.detector import FeatureCache, PairScorer
-from bathyslam.pcss.place import place_grid, place_match
+from bathyslam.pcss.place import PlaceScorer
 from bathyslam.sim.simulate import simulate
 from bathyslam.submaps import build_keyframes
 
@@ -86,22 +86,19 @@ def place_scores(case: Case, cfg: PlaceConfig, *, centred: bool) -> tuple[np.nda
     `centred` moves each crop so its keyframe is at x = y = 0; otherwise (the paper protocol)
     the crops lie where DR put them and a match may move them by at most sqrt(2) d, the
     distance at which crops can share ground (as the detector's gate)."""
+    clouds = [kf.points - np.r_[kf.position[:2], 0.0] if centred else kf.points
+              for kf in case.keyframes]
+    scorer = PlaceScorer(clouds, cfg, half_size_m=case.d)
     ids = np.unique(case.pairs)
     t0 = time.perf_counter()
-    grids = {}
     for k in ids:
-        kf = case.keyframes[k]
-        pts = kf.points - np.r_[kf.position[:2], 0.0] if centred else kf.points
-        grids[int(k)] = place_grid(pts, cfg, cell_m=2 * case.d / cfg.cells,
-                                   radius_m=np.sqrt(2) * case.d)
+        scorer.grid(int(k))
     t_kf = (time.perf_counter() - t0) / len(ids)
+    prior = {} if centred else {"relative": np.eye(4), "within_m": np.sqrt(2) * case.d}
     scores, times = [], []
     for i, j in case.pairs:
         t0 = time.perf_counter()
-        a, b = grids[int(i)], grids[int(j)]
-        prior = {} if centred else {"around_m": (b.centre - a.centre)[:2],
-                                    "within_m": np.sqrt(2) * case.d}
-        scores.append(place_match(a, b, cfg.min_overlap, **prior).score)
+        scores.append(scorer.match(int(i), int(j), **prior).score)
         times.append(time.perf_counter() - t0)
     return np.array(scores), t_kf, statistics.median(times)
 
@@ -154,17 +151,17 @@ def main() -> None:
             "place, held out: paper | place, held out: position-free | place setting "
             "(chosen on the other families) | Scan Context | SIFT | place ms / pair | "
             "place ms / keyframe |", "| --- | --- | ---: |" + " ---: |" * 8 + " ---: |"]
-    sc, sift = ScanContext(1.0), SiftKeypoints(1.0) if available("cv2") else None
+    has_sift = available("cv2")
     for case in cases:
         train = [c.name for c in cases if c.family != case.family] or [case.name]
         s = best(train)
         cfg = settings[s]
         paper, _, _ = place_scores(case, cfg, centred=False)
         pcss_paper, pcss_free = pcss_scores(case, pcss_cfg)
-        sc = ScanContext(case.d)
-        b_sc = average_precision(sc.score_pairs(case.keyframes, case.pairs), case.labels)
+        b_sc = average_precision(ScanContext(case.d).score_pairs(case.keyframes, case.pairs),
+                                 case.labels)
         b_sift = (average_precision(SiftKeypoints(case.d).score_pairs(case.keyframes, case.pairs),
-                                    case.labels) if sift is not None else float("nan"))
+                                    case.labels) if has_sift else float("nan"))
         t_kf, t_pair = timing[s, case.name]
         rows.append(f"| {case.family} | {case.name} | {int(case.labels.sum())} / "
                     f"{int((case.labels == 0).sum())} | {pcss_paper:.3f} | {pcss_free:.3f} | "
