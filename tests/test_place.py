@@ -11,44 +11,43 @@ from scipy import fft
 
 from bathyslam.config import PlaceConfig
 from bathyslam.pcss import place_score
-from bathyslam.pcss.place import place_grid, place_match
+from bathyslam.pcss.place import _R_MAX, GridSize, place_grid, place_match
 from bathyslam.sim.terrain import fractal_field
 
 
 def _layers(grid) -> np.ndarray:
-    """The grids (Y, 3, n, n) behind a PlaceGrid's spectra: mask, f, f^2."""
-    P = grid.spectra.shape[-2]
-    return fft.irfft2(grid.spectra, s=(P, P), axes=(-2, -1))[..., :grid.n, :grid.n]
+    """The grids (Y, 3, n, n) behind a PlaceGrid's spectra: mask, f, f^2 (float64)."""
+    F, n = grid.size.fft_n, grid.size.n
+    return fft.irfft2(grid.spectra.astype(np.complex128), s=(F, F), axes=(-2, -1))[..., :n, :n]
 
 
 def _brute_force(a, b, min_overlap: float, around=None, within: float = np.inf
-                 ) -> tuple[float, float, int, tuple[int, int]]:
-    """Best significance, its NCC, yaw index and shift, by looping over every shift."""
+                 ) -> dict[tuple[int, int, int], tuple[float, float]]:
+    """{(yaw index, shift x, shift y): (significance, NCC)} of every admissible overlay, by
+    looping over every shift in float64."""
     A, B = _layers(a)[0], _layers(b)
-    n = a.n
+    n, cell = a.size.n, a.size.cell_m
     need = max(min_overlap * min(a.cells, b.cells), 3.0)
-    best = (-np.inf, -1.0, 0, (0, 0))
+    found = {}
     for y in range(len(B)):
         for k in range(-(n - 1), n):
             for m in range(-(n - 1), n):
                 # b[x] lies on a[x + (k, m)]
                 ia, ib = slice(max(k, 0), n + min(k, 0)), slice(max(-k, 0), n - max(k, 0))
                 ja, jb = slice(max(m, 0), n + min(m, 0)), slice(max(-m, 0), n - max(m, 0))
-                if around is not None and np.hypot(k * a.cell_m - around[0],
-                                                   m * a.cell_m - around[1]) > within:
+                if around is not None and np.hypot(k * cell - around[0],
+                                                   m * cell - around[1]) > within:
                     continue
                 both = (A[0][ia, ja] > 0.5) & (B[y, 0][ib, jb] > 0.5)
                 cells = int(both.sum())
                 if cells < need:
                     continue
                 f, g = A[1][ia, ja][both], B[y, 1][ib, jb][both]
-                if f.std() * g.std() <= 1e-12:
+                if f.std() * g.std() <= 1e-6:
                     continue
-                r = min(np.corrcoef(f, g)[0, 1], 1 - 1e-9)
-                z = np.arctanh(r) * np.sqrt(cells - 3)
-                if z > best[0] + 1e-9:
-                    best = (z, r, y, (k, m))
-    return best
+                r = min(np.corrcoef(f, g)[0, 1], _R_MAX)
+                found[y, k, m] = (np.arctanh(r) * np.sqrt(cells - 3), r)
+    return found
 
 
 @settings(max_examples=15, deadline=None)
@@ -57,19 +56,27 @@ def _brute_force(a, b, min_overlap: float, around=None, within: float = np.inf
        prior=st.booleans())
 def test_fft_search_matches_a_loop_over_every_shift_and_yaw(seed, yaw_step, overlap, highpass,
                                                             prior):
+    """The float32 FFT search finds the best overlay of a float64 loop (or one that ties
+    with it to float32 precision), with its NCC, however the crops lie in their grids."""
     rng = np.random.default_rng(seed)
     cfg = PlaceConfig(yaw_deg=yaw_step, yaw_step_deg=max(yaw_step, 1.0), min_overlap=overlap,
                       highpass_frac=highpass)
-    clouds = [np.column_stack([rng.uniform(-10, 10, (n, 2)), rng.normal(size=n)])
-              for n in rng.integers(40, 160, 2)]
-    a, b = (place_grid(c, cfg, cell_m=2.5, radius_m=10.0) for c in clouds)
+    clouds = [np.column_stack([rng.uniform(-10, 10, (n, 2)) + rng.uniform(-50, 50, 2),
+                               rng.normal(size=n)]) for n in rng.integers(40, 160, 2)]
+    size = GridSize.for_crops(clouds, cfg, cell_m=2.5)
+    a, b = (place_grid(c, cfg, size) for c in clouds)
     around, within = (rng.uniform(-8, 8, 2), 9.0) if prior else (None, np.inf)
     got = place_match(a, b, overlap, around_m=around, within_m=within)
-    z, r, y, (k, m) = _brute_force(a, b, overlap, around, within)
-    assert got.score == pytest.approx(z, rel=1e-6, abs=1e-6)
-    assert got.ncc == pytest.approx(r, abs=1e-6)
-    assert got.yaw == pytest.approx(b.yaws[y])
-    np.testing.assert_allclose(got.shift_m, np.array([k, m]) * 2.5)
+    found = _brute_force(a, b, overlap, around, within)
+    if not found:
+        assert got.score == -np.inf
+        return
+    best = max(z for z, _ in found.values())
+    assert got.score == pytest.approx(best, rel=1e-4, abs=1e-4)
+    k, m = np.round(got.shift_m / 2.5).astype(int)
+    z, r = found[int(np.flatnonzero(b.yaws == got.yaw)[0]), k, m]
+    assert z == pytest.approx(best, rel=1e-4, abs=1e-4)
+    assert got.ncc == pytest.approx(r, abs=1e-5)
 
 
 def _seabed(seed: int, size_m: float = 400.0, res: float = 1.0):
@@ -102,7 +109,8 @@ def test_a_moved_turned_copy_scores_above_other_seabeds_and_its_transform_undoes
     same = place_score(a, b)
     assert all(same > 2 * place_score(a, u) for u in unrelated)
     cfg = PlaceConfig()
-    ga, gb = (place_grid(c, cfg, cell_m=100.0 / cfg.cells, radius_m=75.0) for c in (a, b))
+    size = GridSize.for_crops((a, b), cfg, cell_m=100.0 / cfg.cells)
+    ga, gb = (place_grid(c, cfg, size) for c in (a, b))
     match = place_match(ga, gb, cfg.min_overlap)
     assert np.degrees(match.yaw) == pytest.approx(10.0)
     # b's points, moved by the match, land where a saw the same ground

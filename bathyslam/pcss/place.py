@@ -24,20 +24,43 @@ from scipy import fft, ndimage
 from bathyslam.config import PlaceConfig
 from bathyslam.registration import height_grid
 
-_R_MAX = 1.0 - 1e-9  # NCC clipped below 1 so that its Fisher z stays finite
+_R_MAX = 1.0 - 1e-6  # NCC clipped below 1 so that its Fisher z stays finite (in float32)
+
+
+@dataclass(frozen=True)
+class GridSize:
+    """The cell, grid side `n` and FFT side of the place grids of a set of crops. Each grid
+    is centred on its crop's box; `n` holds every crop turned by every searched yaw, and the
+    FFT side every shift at which an unturned crop and a turned one touch, so that the
+    circular correlation never wraps one shift onto another."""
+
+    cell_m: float
+    n: int
+    fft_n: int
+
+    @classmethod
+    def for_crops(cls, clouds: Sequence[np.ndarray], cfg: PlaceConfig, *, cell_m: float
+                  ) -> "GridSize":
+        half = np.array([np.ptp(c[:, :2], axis=0) / 2 for c in clouds]).reshape(-1, 2)
+        c, s = np.abs(np.cos(_yaws(cfg)))[:, None], np.abs(np.sin(_yaws(cfg)))[:, None]
+        # half-sides of each crop's box turned by each yaw, x and y (a box's bound)
+        turned = max(float(np.max(c * half[:, 0] + s * half[:, 1], initial=0.0)),
+                     float(np.max(s * half[:, 0] + c * half[:, 1], initial=0.0)))
+        reach = int(np.floor((float(half.max(initial=0.0)) + turned) / cell_m)) + 1
+        return cls(cell_m=cell_m, n=int(np.ceil(2 * turned / cell_m)) + 2,
+                   fft_n=fft.next_fast_len(2 * reach + 2, real=True))
 
 
 @dataclass(frozen=True)
 class PlaceGrid:
-    """A crop prepared for place matching: its centre, grid spacing, and per yaw (first the
-    unrotated one) the spectra of the mask, the high-passed heights and their squares."""
+    """A crop prepared for place matching: its centre, grid size, and per yaw (first the
+    unturned one) the spectra of the mask, the high-passed heights and their squares."""
 
-    centre: np.ndarray  # (3,) the crop's centroid
-    cell_m: float
-    n: int  # grid side (cells)
-    cells: int  # covered cells of the unrotated grid
-    yaws: np.ndarray  # (Y,) radians, the unrotated one first
-    spectra: np.ndarray  # (Y, 3, P, P // 2 + 1) rfft2 of mask, f, f^2
+    centre: np.ndarray  # (3,) the crop's box centre in x, y; its mean height
+    size: GridSize
+    cells: int  # covered cells of the unturned grid
+    yaws: np.ndarray  # (Y,) radians, the unturned one first
+    spectra: np.ndarray  # (Y, 3, F, F // 2 + 1) complex64: rfft2 of mask, f, f^2
 
 
 @dataclass(frozen=True)
@@ -53,7 +76,7 @@ class PlaceMatch:
     overlap: float  # shared cells / the smaller crop's cells
 
     def transform(self, a: PlaceGrid, b: PlaceGrid) -> np.ndarray:
-        """4x4 transform of b's points onto a's (heights aligned at the centroids)."""
+        """4x4 transform of b's points onto a's (heights aligned at the mean heights)."""
         c, s = np.cos(self.yaw), np.sin(self.yaw)
         R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
         T = np.eye(4)
@@ -62,28 +85,31 @@ class PlaceMatch:
         return T
 
 
-def place_grid(points: np.ndarray, cfg: PlaceConfig, *, cell_m: float, radius_m: float
-               ) -> PlaceGrid:
-    """Grids of a crop (N, 3) about its centroid at `cell_m`, one per searched yaw, covering
-    `radius_m` around it (crops to be compared need the same cell and radius)."""
-    centre = points.mean(axis=0)
-    rel = points - centre
-    n = int(np.ceil(2 * radius_m / cell_m)) + 2
-    P = fft.next_fast_len(2 * n - 1, real=True)
+def _yaws(cfg: PlaceConfig) -> np.ndarray:
+    """The searched yaws (rad): 0 first, then +-step, +-2 step, ... up to +-yaw_deg."""
     steps = int(np.floor(cfg.yaw_deg / cfg.yaw_step_deg + 1e-9)) if cfg.yaw_step_deg > 0 else 0
-    yaws = np.radians(cfg.yaw_step_deg * np.r_[0, np.arange(1, steps + 1), -np.arange(1, steps + 1)])
-    origin = np.full(2, -0.5 * n * cell_m)
+    return np.radians(cfg.yaw_step_deg * np.r_[0, np.arange(1, steps + 1), -np.arange(1, steps + 1)])
+
+
+def place_grid(points: np.ndarray, cfg: PlaceConfig, size: GridSize) -> PlaceGrid:
+    """Grids of a crop (N, 3) about its box centre, one per searched yaw (crops to be
+    compared need one `size`, made for all of them by `GridSize.for_crops`)."""
+    lo, hi = points[:, :2].min(axis=0), points[:, :2].max(axis=0)
+    centre = np.r_[(lo + hi) / 2, points[:, 2].mean()]
+    rel = points - centre
+    n, yaws = size.n, _yaws(cfg)
+    origin = np.full(2, -0.5 * n * size.cell_m)
     layers, cells = [], 0
     for k, yaw in enumerate(yaws):
         c, s = np.cos(yaw), np.sin(yaw)
         xy = rel[:, :2] @ np.array([[c, s], [-s, c]])
-        z, mask = height_grid(np.column_stack([xy, rel[:, 2]]), origin, cell_m, (n, n))
+        z, mask = height_grid(np.column_stack([xy, rel[:, 2]]), origin, size.cell_m, (n, n))
         f = _clipped(_high_pass(z, mask, cfg.highpass_frac * n), mask)
         if k == 0:
             cells = int(mask.sum())
         layers.append(np.stack([mask, f, f * f]))
-    spectra = fft.rfft2(np.array(layers), s=(P, P), axes=(-2, -1))
-    return PlaceGrid(centre=centre, cell_m=cell_m, n=n, cells=cells, yaws=yaws, spectra=spectra)
+    spectra = fft.rfft2(np.array(layers, dtype=np.float32), s=(size.fft_n,) * 2, axes=(-2, -1))
+    return PlaceGrid(centre=centre, size=size, cells=cells, yaws=yaws, spectra=spectra)
 
 
 def _high_pass(z: np.ndarray, mask: np.ndarray, sigma_cells: float) -> np.ndarray:
@@ -111,45 +137,61 @@ def place_match(a: PlaceGrid, b: PlaceGrid, min_overlap: float, *,
     """The most significant NCC of b (at each of its yaws) over a, over every shift that
     shares at least `min_overlap` of the smaller crop's cells (score -inf when none does)
     and, with `around_m` (2,), lies within `within_m` of it (a prior from positions)."""
-    if a.spectra.shape[-2:] != b.spectra.shape[-2:] or a.cell_m != b.cell_m:
-        raise ValueError("place grids of different sizes: prepare both with one cell and config")
-    P = a.spectra.shape[-2]
-    A = a.spectra[0]  # a unrotated: mask, f, f^2
-    B = np.conj(b.spectra)  # (Y, 3, ...)
+    if a.size != b.size:
+        raise ValueError("place grids of different sizes: prepare both with one GridSize")
+    F, cell = a.size.fft_n, a.size.cell_m
+    shifts = np.fft.fftfreq(F, 1.0 / F)  # cells of each index (GridSize: no wrapping)
+    allowed = None
+    if around_m is not None:
+        allowed = np.hypot(shifts[:, None] * cell - around_m[0],
+                           shifts[None, :] * cell - around_m[1]) <= within_m
+    need = max(min_overlap * min(a.cells, b.cells), 3.0)
+    # one yaw at a time: the temporaries stay small enough for malloc to reuse (all yaws at
+    # once took 2 or 4 ms a pair by the allocator's history, one at a time 2.3 steadily)
+    best = max((_best_shift(a.spectra[0], b.spectra[y], need, allowed) + (y,)
+                for y in range(len(b.yaws))), key=lambda found: found[0])
+    score, ncc, cells, k, y = best
+    if not np.isfinite(score):
+        return PlaceMatch(score=-np.inf, ncc=-1.0, yaw=0.0, shift_m=np.zeros(2), overlap=0.0)
+    i, j = divmod(k, F)
+    # grid index 0 is x, 1 is y (height_grid's layout); b's grid moved by the shift
+    return PlaceMatch(score=score, ncc=ncc, yaw=float(b.yaws[y]),
+                      shift_m=np.array([shifts[i], shifts[j]]) * cell,
+                      overlap=cells / max(min(a.cells, b.cells), 1))
+
+
+def _best_shift(A: np.ndarray, B: np.ndarray, need: float, allowed: np.ndarray | None
+                ) -> tuple[float, float, float, int]:
+    """(significance, NCC, shared cells, flat shift index) of the best shift of grid b over
+    grid a, from their spectra (3, F, F // 2 + 1) of mask, f, f^2, in float32 (the best
+    shifts' NCC agrees with float64 to ~1e-5 at half the time)."""
+    F = A.shape[-2]
+    B = np.conj(B)
     # correlations c[k] = sum_x a[x + k] b[x]: overlap, sums of f and g, f^2, g^2, f g
-    prods = np.stack([A[0] * B[:, 0], A[1] * B[:, 0], A[0] * B[:, 1],
-                      A[2] * B[:, 0], A[0] * B[:, 2], A[1] * B[:, 1]], axis=1)
-    n_, sf, sg, sff, sgg, sfg = np.moveaxis(fft.irfft2(prods, s=(P, P), axes=(-2, -1)), 1, 0)
-    n_ = np.round(n_)
-    safe = np.maximum(n_, 1.0)
+    prods = np.stack([A[0] * B[0], A[1] * B[0], A[0] * B[1], A[2] * B[0], A[0] * B[2],
+                      A[1] * B[1]])
+    n, sf, sg, sff, sgg, sfg = fft.irfft2(prods, s=(F, F), axes=(-2, -1))
+    n = np.round(n)
+    safe = np.maximum(n, 1.0)
     var_f = np.maximum(sff - sf * sf / safe, 0.0)
     var_g = np.maximum(sgg - sg * sg / safe, 0.0)
     den = np.sqrt(var_f * var_g)
-    need = max(min_overlap * min(a.cells, b.cells), 3.0)
-    ok = (n_ >= need) & (den > 1e-12)
-    if around_m is not None:
-        cells = np.fft.fftfreq(P, 1.0 / P) * a.cell_m  # shift of each index, metres
-        ok &= np.hypot(cells[:, None] - around_m[0], cells[None, :] - around_m[1]) <= within_m
-    ncc = np.clip((sfg - sf * sg / safe) / np.maximum(den, 1e-300), -_R_MAX, _R_MAX)
+    ok = (n >= need) & (den > 1e-12)
+    if allowed is not None:
+        ok &= allowed
+    ncc = np.clip((sfg - sf * sg / safe) / np.maximum(den, 1e-30), -_R_MAX, _R_MAX)
     # significance of the correlation (Fisher z times sqrt(n - 3)): a peak NCC over few cells
     # is weaker evidence than the same NCC over many
-    z = np.where(ok, np.arctanh(ncc) * np.sqrt(np.maximum(n_ - 3.0, 0.0)), -np.inf)
+    z = np.where(ok, np.arctanh(ncc) * np.sqrt(np.maximum(n - 3.0, 0.0)), -np.inf)
     k = int(np.argmax(z))
-    if not np.isfinite(z.flat[k]):
-        return PlaceMatch(score=-np.inf, ncc=-1.0, yaw=0.0, shift_m=np.zeros(2), overlap=0.0)
-    y, i, j = np.unravel_index(k, ncc.shape)
-    shift = np.array([i if i < P // 2 else i - P, j if j < P // 2 else j - P], dtype=float)
-    # grid index 0 is x, 1 is y (height_grid's layout); b's grid moved by `shift` cells
-    return PlaceMatch(score=float(z.flat[k]), ncc=float(ncc.flat[k]), yaw=float(b.yaws[y]),
-                      shift_m=shift * a.cell_m,
-                      overlap=float(n_.flat[k] / max(min(a.cells, b.cells), 1)))
+    return float(z.flat[k]), float(ncc.flat[k]), float(n.flat[k]), k
 
 
 def place_score(cloud_a: np.ndarray, cloud_b: np.ndarray, config: PlaceConfig | None = None,
                 *, cell_m: float | None = None) -> float:
     """How alike two crops' seabeds are (higher = more alike), whatever their
     positions: the crops are given in a common orientation (the DR world axes), not a common
-    position. `cell_m` defaults to the larger crop's diameter over `config.cells`; a crop of
+    position. `cell_m` defaults to the larger crop's widest side over `config.cells`; a crop of
     fewer than 3 points scores -inf."""
     cfg = config or PlaceConfig()
     a, b = (np.asarray(c, dtype=np.float64).reshape(-1, 3) for c in (cloud_a, cloud_b))
@@ -158,26 +200,24 @@ def place_score(cloud_a: np.ndarray, cloud_b: np.ndarray, config: PlaceConfig | 
             raise ValueError(f"place_score: {name} has non-finite coordinates")
     if len(a) < 3 or len(b) < 3:
         return -np.inf
-    radius = max(np.sqrt(((c[:, :2] - c[:, :2].mean(axis=0)) ** 2).sum(axis=1).max())
-                 for c in (a, b))
-    cell = cell_m if cell_m is not None else 2 * radius / cfg.cells
-    grids = [place_grid(c, cfg, cell_m=cell, radius_m=radius) for c in (a, b)]
+    side = max(float(np.ptp(c[:, :2], axis=0).max()) for c in (a, b))
+    size = GridSize.for_crops((a, b), cfg, cell_m=cell_m or max(side, 1e-9) / cfg.cells)
+    grids = [place_grid(c, cfg, size) for c in (a, b)]
     return place_match(*grids, cfg.min_overlap).score
 
 
 class PlaceScorer:
-    """`place_match` of keyframe pairs with d-sized grids (cells across 2 d, covering a square
-    crop's corners), each keyframe's grids prepared once, on first use."""
+    """`place_match` of keyframe pairs with grids of `cells` across 2 d, sized for all the
+    crops, each keyframe's grids prepared once, on first use."""
 
     def __init__(self, clouds: Sequence[np.ndarray], cfg: PlaceConfig, *, half_size_m: float):
         self.clouds, self.cfg = clouds, cfg
-        self.cell_m, self.radius_m = 2 * half_size_m / cfg.cells, np.sqrt(2) * half_size_m
+        self.size = GridSize.for_crops(clouds, cfg, cell_m=2 * half_size_m / cfg.cells)
         self._grids: dict[int, PlaceGrid] = {}
 
     def grid(self, k: int) -> PlaceGrid:
         if k not in self._grids:
-            self._grids[k] = place_grid(self.clouds[k], self.cfg, cell_m=self.cell_m,
-                                        radius_m=self.radius_m)
+            self._grids[k] = place_grid(self.clouds[k], self.cfg, self.size)
         return self._grids[k]
 
     def match(self, i: int, j: int, *, relative: np.ndarray | None = None,
@@ -224,4 +264,4 @@ class PlaceSearch:
     @property
     def seed_shift_m(self) -> float:
         """How far verification's coarse step searches around the seed: two grid cells."""
-        return 2 * self.scorer.cell_m
+        return 2 * self.scorer.size.cell_m
