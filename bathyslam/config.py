@@ -298,6 +298,12 @@ class PcssConfig(StrictModel):
     place_threshold: float = Field(20.0, description="least place score of a proposal (chosen "
                                    "on the bench families: negatives' 99th percentile 13-21)")
     place_top_k: int = Field(1, ge=1, le=64, description="place proposals per keyframe")
+    place_gate_sigmas: float = Field(
+        6.0, gt=0, description="the place search also looks past the detector's gate, out to "
+        "this many sigmas (for DR whose sigma is understated); the graph's robust kernel closes "
+        "loops up to a few sigmas past its gate, not further")
+    place_candidates: int = Field(16, ge=0, le=1024, description="most keyframes past the gate "
+                                  "place-scored per keyframe (those nearest, in sigmas)")
 
 
 class VerificationConfig(StrictModel):

@@ -10,7 +10,8 @@ tie the estimate down); the window's pairs are scored and its loops verified on 
 executor, all at once;
 the accepted ones become loop factors and iSAM2 gets only the new factors. A revisit that dead
 reckoning has put hundreds of metres off is then searched where earlier loops have moved it;
-with `pcss.place_search`, gated pairs whose crops are too far apart for PCSS are proposed by
+with `pcss.place_search`, pairs whose crops are too far apart for PCSS (inside the gate, or
+past it out to `pcss.place_gate_sigmas`, for DR whose sigma is understated) are proposed by
 the position-free place score, and verified from its match.
 Within a window no keyframe's search depends on another's result, so the window, not the
 executor, fixes what is computed: serial, processes and dask give the same loops and poses.
@@ -110,9 +111,8 @@ class SlamCore:
             cache_folder=cache_folder)
         verifier = (LoopVerifier.from_config(config.verification, half_size_m=d, crop_of=crop_of)
                     if close_loops and config.verification.enabled else None)
-        pcss = config.pcss
-        place = (PlaceSearch(pcss.place, threshold=pcss.place_threshold, top_k=pcss.place_top_k,
-                             half_size_m=d) if pcss.place_search else None)
+        place = (PlaceSearch.from_config(config.pcss, half_size_m=d) if config.pcss.place_search
+                 else None)
         return cls(detector=detector, verifier=verifier,
                    graph=PoseGraph.from_config(config.graph), odometry=odometry,
                    window=config.graph.window_keyframes, journal=journal, place=place)
@@ -173,22 +173,30 @@ class SlamCore:
         from_base = self.bound.from_keyframe(base, stop)
         dr = self.odometry.sigma_m
         with self._timed("search"):
-            found = []  # (match, query, gate)
+            found, far = [], []  # (match, query, gate m): the detector's; past its gate
             for q in range(start, stop):
                 def relative(ids: np.ndarray, q: int = q) -> np.ndarray:
                     qs = np.full(len(ids), q)
                     return np.minimum(dr(ids, qs), dr(np.full(len(ids), base), qs) + from_base[ids])
                 ids, gate = self.detector.candidates(q, xy, relative)
                 found += [(int(i), q, float(g)) for i, g in zip(ids, gate)]
+                if self.place is not None:
+                    ids, gate = self.detector.beyond(q, xy, relative, sigmas=self.place.gate_sigmas,
+                                                     limit=self.place.candidates)
+                    far += [(int(i), q, float(g)) for i, g in zip(ids, gate)]
             pairs = np.array([f[:2] for f in found], dtype=np.int64).reshape(-1, 2)
         window = start // self.window
         outcome = self.journal.load(window, pairs) if self.journal is not None else None
+        gates = {f[:2]: f[2] for f in far}
+        if outcome is not None and not all(tuple(p) in gates for p in outcome.pairs[len(found):].tolist()):
+            outcome = None  # a journal of other proposals
         if outcome is None:
-            outcome = self._measure(found, pairs, pool, est=est, correction=correction)
+            outcome = self._measure(found, far, pairs, pool, est=est, correction=correction)
             if self.journal is not None:
                 self.journal.save(window, outcome)
+        found = found + [(i, q, gates[i, q]) for i, q in outcome.pairs[len(found):].tolist()]
         sims, verified = outcome.similarities, outcome.verified
-        records = []
+        records, n_gated = [], len(pairs)
         for k, ((i, q, gate), sim) in enumerate(zip(found, sims)):
             v, place = verified.get(k), outcome.place.get(k)
             if not self.detector.is_loop(sim) and place is None:
@@ -206,22 +214,34 @@ class SlamCore:
                 similarity=sim, distance_m=float(np.linalg.norm(xy[i] - xy[q])),
                 dr_distance_m=float(np.linalg.norm(P[i, :2, 3] - P[q, :2, 3])), gate_m=gate,
                 verdict=verdict, reason=reason, verification=v,
-                place_score=None if place is None else place.score))
+                place_score=None if place is None else place.score, past_gate=k >= n_gated))
         with self._timed("graph"):
             self.graph.update()
             self._estimate = self.graph.estimate()
         return records
 
-    def _measure(self, found: list[tuple[int, int, float]], pairs: np.ndarray, pool: Executor,
-                 *, est: np.ndarray, correction: np.ndarray) -> WindowOutcome:
-        """Score the window's pairs, add the place search's proposals among those PCSS
-        left, and verify both (the proposals from their place match), on the executor."""
+    def _measure(self, found: list[tuple[int, int, float]], far: list[tuple[int, int, float]],
+                 pairs: np.ndarray, pool: Executor, *, est: np.ndarray, correction: np.ndarray
+                 ) -> WindowOutcome:
+        """Score the window's pairs, add the place search's proposals among those PCSS left
+        and those `far` past the gate (scored by PCSS too, appended to the pairs), and verify
+        both (the proposals from their place match), on the executor."""
         with self._timed("search"):
             sims = self.detector.score(pairs, pool, correction)
             is_loop = np.array([self.detector.is_loop(s) for s in sims], dtype=bool)
-            place = (self.place.propose(pairs, is_loop, correction=correction,
-                                        gates_m=np.array([f[2] for f in found]))
-                     if self.place is not None else {})
+            place, extra = {}, []
+            if self.place is not None:
+                unseen = list(np.flatnonzero(~is_loop))
+                proposed = self.place.propose([found[k] for k in unseen] + far,
+                                              correction=correction)
+                place = {int(unseen[c]): m for c, m in proposed.items() if c < len(unseen)}
+                for c in sorted(c for c in proposed if c >= len(unseen)):
+                    place[len(found) + len(extra)] = proposed[c]
+                    extra.append(far[c - len(unseen)])
+                if extra:
+                    sims = sims + self.detector.score(
+                        np.array([e[:2] for e in extra], dtype=np.int64), pool, correction)
+        entries = found + extra
         loops = list(np.flatnonzero(is_loop))
         chosen = (self.verifier.select([found[k][1] for k in loops], [sims[k].gamma for k in loops])
                   if self.verifier is not None else [])
@@ -232,13 +252,14 @@ class SlamCore:
             with self._timed("verification"):
                 shifts = [found[k][2] - np.sqrt(2) * self.detector.half_size_m for k in chosen]
                 shifts += [self.place.seed_shift_m for _ in seeded]
-                seeds = [None] * len(chosen) + [self._seed(found[k][:2], place[k], correction)
+                seeds = [None] * len(chosen) + [self._seed(entries[k][:2], place[k], correction)
                                                  for k in seeded]
-                out = self.verifier.verify([found[k][:2] for k in chosen + seeded], poses=est,
+                out = self.verifier.verify([entries[k][:2] for k in chosen + seeded], poses=est,
                                            correction=correction, max_shift_m=shifts,
                                            seeds=seeds, pool=pool)
                 verified = dict(zip(chosen + seeded, out))
-        return WindowOutcome(pairs=pairs, similarities=list(sims), verified=verified, place=place)
+        return WindowOutcome(pairs=np.array([e[:2] for e in entries], dtype=np.int64).reshape(-1, 2),
+                             similarities=list(sims), verified=verified, place=place)
 
     def _seed(self, pair: tuple[int, int], match: PlaceMatch, correction: np.ndarray
               ) -> np.ndarray:

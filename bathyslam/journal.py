@@ -67,7 +67,8 @@ class WindowJournal:
             np.savez(tmp, **arrays)
 
     def load(self, window: int, pairs: np.ndarray) -> WindowOutcome | None:
-        """The window's saved outcome if it is there, whole, and for these pairs."""
+        """The window's saved outcome if it is there, whole, and for these pairs (then
+        perhaps more: the place search's proposals past the gate, appended)."""
         path = self._path(window)
         if not path.is_file():
             return None
@@ -82,10 +83,11 @@ class WindowJournal:
             place = {int(k): PlaceMatch(shift_m=a["place_shift_m"][n],
                                         **{f: float(a[f"place_{f}"][n]) for f in _PLACE_FLOATS})
                      for n, k in enumerate(a["place_index"])}
-            same = np.array_equal(a["pairs"].reshape(-1, 2), pairs) and len(sims) == len(pairs)
+            saved = a["pairs"].reshape(-1, 2)
+            same = np.array_equal(saved[:len(pairs)], pairs) and len(sims) == len(saved)
         except (OSError, ValueError, EOFError, KeyError, IndexError, zipfile.BadZipFile):
             same = False
         if not same:
             log.warning("%s: damaged or from other pairs; computing the window again", path)
             return None
-        return WindowOutcome(pairs=pairs, similarities=sims, verified=verified, place=place)
+        return WindowOutcome(pairs=saved, similarities=sims, verified=verified, place=place)

@@ -19,11 +19,12 @@ VERDICTS: tuple[Verdict, ...] = ("no loop", "not verified", "rejected", "accepte
 class LoopRecord:
     """A scored pair (query later than match) and what became of it.
 
-    verdict: "no loop" (Gamma at or below the threshold and not a place proposal), "not verified" (verification off,
-    or over `max_per_query`), "rejected" (by verification), "accepted" (a loop factor the
+    verdict: "no loop" (Gamma at or below the threshold and not a place proposal), "not
+    verified" (verification off, or over `max_per_query`), "rejected" (by verification), "accepted" (a loop factor the
     graph kept), "dropped" (accepted by verification, disowned by the graph); `reason` says
     why in words. `distance_m` is the keyframes' horizontal distance in the estimate the
-    search used, `gate_m` the distance the gate allowed there."""
+    search used, `gate_m` the distance the gate allowed there (for a proposal `past_gate`,
+    the place search's wider gate: the detector's did not allow it)."""
 
     query: int
     match: int
@@ -38,6 +39,8 @@ class LoopRecord:
     verification: Verification | None = None
     weight: float | None = None  # robust weight at the solution, for loop factors
     place_score: float | None = None  # proposed by the place search (pcss.place_search)
+    past_gate: bool = False  # ... among keyframes past the detector's gate (`gate_m`: the
+    #   place search's wider one)
 
     @property
     def is_loop(self) -> bool:

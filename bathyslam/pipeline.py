@@ -11,6 +11,7 @@ earlier run intact, and which keeps the SLAM core's window journal for `run --re
 
 from __future__ import annotations
 
+import logging
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -40,6 +41,8 @@ from bathyslam.submaps import Keyframe, build_keyframes, full_crop
 from bathyslam.summary import survey_summary
 from bathyslam.survey import Survey
 from bathyslam.trajectory_io import write_tum
+
+log = logging.getLogger(__name__)
 
 STAGES = ("survey", "navigation", "submaps", "detection", "verification", "graph", "mapping",
           "evaluation", "visualisation")
@@ -114,6 +117,21 @@ class Mapped:
     after: Consistency
     grids: MapGrids
 
+
+
+def _warn_past_gate(loops: list, cfg: BathySlamConfig) -> None:
+    """Loops verified past the navigation gate mean the DR sigma is understated: say so, and
+    how far past (the graph keeps them only where it lets the DR stretch that far)."""
+    if not loops:
+        return
+    reach = np.sqrt(2) * cfg.submaps.crop_half_size_m
+    sigmas = max((r.distance_m - reach) / ((r.gate_m - reach) / cfg.pcss.place_gate_sigmas)
+                 for r in loops)
+    kept = sum(r.verdict == "accepted" for r in loops)
+    log.warning("%d loops verified past the navigation gate (up to %.1f DR sigmas apart in the "
+                "estimate, the gate allows %.1f); the graph kept %d: the navigation's sigma looks "
+                "understated (navigation.provided_sigma_frac, or the DR noise settings)",
+                len(loops), sigmas, cfg.pcss.gate_sigmas, kept)
 
 class Run:
     """One run into one folder: the stages, the report, and (with truth) the evaluator.
@@ -195,7 +213,9 @@ class Run:
         self.log.record("detection", s["features"] + s["search"], feature_seconds=s["features"],
                         pairs_scored=len(loops), loops=len(loops) - n["no loop"],
                         pairs_per_keyframe=round(len(loops) / max(n_kf, 1), 2),
-                        windows=result.windows)
+                        windows=result.windows,
+                        place_proposals=sum(r.place_score is not None for r in loops),
+                        place_past_gate=sum(r.past_gate for r in loops))
         verified = [r for r in loops if r.verification is not None]
         if core.verifier is not None:  # verification on
             self.log.record("verification", s["verification"], verified=len(verified),
@@ -205,6 +225,7 @@ class Run:
                             if verified else 0.0)
         if core.verifier is None:
             return result  # loops proposed, not closed: the graph is the DR chain
+        _warn_past_gate([r for r in loops if r.past_gate and r.is_factor], cfg)
         g = result.graph
         self.log.record("graph", s["graph"], keyframes=n_kf, odometry_factors=len(result.odometry),
                         loop_factors=len(g.loop_weights), loops_dropped=int(np.sum(~g.kept)),

@@ -5,6 +5,7 @@ robustness to false loop factors, and the same results on every executor."""
 from __future__ import annotations
 
 import csv
+import logging
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -145,6 +146,35 @@ def test_the_place_search_closes_revisits_pcss_cannot_see(tmp_path):
     assert ev["optimised"]["ate_rmse_m"] < 0.1 * ev["dr"]["ate_rmse_m"]
     rows = list(csv.DictReader(open(write_loops_csv(tmp_path / "loops.csv", done.result.loops))))
     assert sum(row["place_score"] != "" for row in rows) == len(placed)
+
+
+def test_the_place_search_finds_revisits_past_an_understated_gate(tmp_path, caplog):
+    """The same jumps with a DR sigma a third as large (0.1 of the distance): the revisits lie
+    past the detector's 3-sigma gate, so PCSS never scores them and nothing closes. The place
+    search, looking out to 6 sigma, finds them and verification measures them right; the
+    graph, whose odometry has the same understated sigma, refuses them, and the run says
+    the navigation's sigma looks understated."""
+    survey = drifted_survey(tmp_path, jump_m=300.0)
+    c = {k: v for k, v in SMALL.items() if k != "simulation"}
+    config = config_from_dict({**c, "dataset": {"format": "bathyslam", "path": str(survey)},
+                               "navigation": {"provided_sigma_frac": 0.1},
+                               "pcss": {**SMALL["pcss"], "place_search": True}})
+    with caplog.at_level(logging.WARNING, logger="bathyslam.pipeline"):
+        done = _run(config, tmp_path / "run")
+    d, cfg = done.run.d, done.run.config.pcss
+    past = [r for r in done.result.loops if r.past_gate]
+    assert len(past) >= 2
+    reach = np.sqrt(2) * d
+    for r in past:
+        detector_gate = reach + cfg.gate_sigmas / cfg.place_gate_sigmas * (r.gate_m - reach)
+        assert detector_gate < r.distance_m <= r.gate_m and r.place_score > cfg.place_threshold
+    measured = [r for r in past if r.is_factor]
+    assert len(measured) >= 2
+    assert np.all(done.run.evaluator.loop_truth(measured).pose_error_m < 0.1 * d)
+    assert "past the navigation gate" in caplog.text
+    rows = list(csv.DictReader(open(write_loops_csv(tmp_path / "loops.csv", done.result.loops))))
+    assert sum(row["past_gate"] == "yes" for row in rows) == len(past)
+    assert done.run.log.stages["detection"]["place_past_gate"] == len(past)
 
 
 def test_records_carry_every_verdict_consistently(small_run):

@@ -21,7 +21,7 @@ from typing import Sequence
 import numpy as np
 from scipy import fft, ndimage
 
-from bathyslam.config import PlaceConfig
+from bathyslam.config import PcssConfig, PlaceConfig
 from bathyslam.registration import height_grid
 
 _R_MAX = 1.0 - 1e-6  # NCC clipped below 1 so that its Fisher z stays finite (in float32)
@@ -234,29 +234,36 @@ class PlaceScorer:
 
 class PlaceSearch:
     """The place score where PCSS cannot see (`pcss.place_search: true`): among a window's
-    gated candidate pairs that PCSS did not call loops (crops the estimate puts too far
-    apart to share ground), per query keyframe the `top_k` whose place score passes
-    `threshold`, each with the match that seeds its verification."""
+    candidate pairs that PCSS did not call loops (crops the estimate puts too far apart to
+    share ground: inside the gate, or past it out to `gate_sigmas`), per query keyframe the
+    `top_k` whose place score passes `threshold`, each with the match that seeds its
+    verification."""
 
-    def __init__(self, cfg: PlaceConfig, *, threshold: float, top_k: int, half_size_m: float):
+    def __init__(self, cfg: PlaceConfig, *, threshold: float, top_k: int, half_size_m: float,
+                 gate_sigmas: float = 0.0, candidates: int = 0):
         self.cfg, self.threshold, self.top_k, self.half_size_m = cfg, threshold, top_k, half_size_m
+        self.gate_sigmas, self.candidates = gate_sigmas, candidates
         self.scorer: PlaceScorer | None = None
+
+    @classmethod
+    def from_config(cls, pcss: PcssConfig, *, half_size_m: float) -> "PlaceSearch":
+        return cls(pcss.place, threshold=pcss.place_threshold, top_k=pcss.place_top_k,
+                   half_size_m=half_size_m, gate_sigmas=pcss.place_gate_sigmas,
+                   candidates=pcss.place_candidates)
 
     def add_keyframes(self, clouds: Sequence[np.ndarray]) -> None:
         """The keyframes' crops in the DR frame (grids made on first use)."""
         self.scorer = PlaceScorer(clouds, self.cfg, half_size_m=self.half_size_m)
 
-    def propose(self, pairs: np.ndarray, skip: np.ndarray, *, correction: np.ndarray,
-                gates_m: np.ndarray) -> dict[int, PlaceMatch]:
-        """{pair index: match} of the proposals among `pairs` (n, 2) [match, query], leaving
-        out those where `skip` (n,) is True; a match must place the query's crop within the
-        pair's gate of where the estimate does (`correction`: keyframes' DR -> estimate)."""
+    def propose(self, candidates: Sequence[tuple[int, int, float]], *, correction: np.ndarray
+                ) -> dict[int, PlaceMatch]:
+        """{index into `candidates` (match, query, gate m): match} of the proposals; a match
+        must place the query's crop within the pair's gate of where the estimate does
+        (`correction`: keyframes' DR -> estimate)."""
         best: dict[int, list[tuple[float, int, PlaceMatch]]] = {}
-        for k, (i, q) in enumerate(np.asarray(pairs).reshape(-1, 2)):
-            if skip[k]:
-                continue
+        for k, (i, q, gate) in enumerate(candidates):
             relative = np.linalg.solve(correction[i], correction[q])
-            m = self.scorer.match(int(i), int(q), relative=relative, within_m=float(gates_m[k]))
+            m = self.scorer.match(int(i), int(q), relative=relative, within_m=float(gate))
             if m.score > self.threshold:
                 best.setdefault(int(q), []).append((-m.score, k, m))
         return {k: m for found in best.values() for _, k, m in sorted(found)[:self.top_k]}
