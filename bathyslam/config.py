@@ -294,16 +294,16 @@ class PcssConfig(StrictModel):
     place_search: bool = Field(
         False, description="also propose, per keyframe, gated candidates PCSS missed whose "
         "place score passes place_threshold (revisits the estimate puts further apart than the "
-        "crop); ~4 ms per gated pair")
+        "crop); ~2.5 ms per pair scored")
     place_threshold: float = Field(20.0, description="least place score of a proposal (chosen "
                                    "on the bench families: negatives' 99th percentile 13-21)")
     place_top_k: int = Field(1, ge=1, le=64, description="place proposals per keyframe")
     place_gate_sigmas: float = Field(
         6.0, gt=0, description="the place search also looks past the detector's gate, out to "
-        "this many sigmas (for DR whose sigma is understated); the graph's robust kernel closes "
-        "loops up to a few sigmas past its gate, not further")
+        "this many sigmas: revisits the DR sigma understates are found and verified, and the run "
+        "warns (the graph's odometry has the same sigma and drops them)")
     place_candidates: int = Field(16, ge=0, le=1024, description="most keyframes past the gate "
-                                  "place-scored per keyframe (those nearest, in sigmas)")
+                                  "place-scored per keyframe (those using least of the wider gate)")
 
 
 class VerificationConfig(StrictModel):
