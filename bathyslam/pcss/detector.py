@@ -67,7 +67,7 @@ class FeatureCache:
 
     def key(self, points: np.ndarray) -> str:
         h = hashlib.sha1(np.ascontiguousarray(points).tobytes())
-        h.update(f"{self.cfg.neighbours}:{self.cfg.curvature}:v2".encode())
+        h.update(f"{self.cfg.neighbours}:{self.cfg.curvature}:v3".encode())
         return h.hexdigest()
 
     def __call__(self, points: np.ndarray) -> FeatureMaps:

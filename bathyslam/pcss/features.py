@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.sparse import csr_matrix
 
 from bathyslam.pcss.knn import NeighbourIndex
 
@@ -33,12 +34,41 @@ class FeatureMaps:
         return self.maps[:, MAP_NAMES.index(name)]
 
 
-def neighbourhood_pca(neighbourhoods: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Eigenvalues (n, 3) ascending and eigenvectors (n, 3, 3) (columns) of each
-    neighbourhood's covariance (ddof = 0); neighbourhoods is (n, M, 3)."""
-    centred = neighbourhoods - neighbourhoods.mean(axis=1, keepdims=True)
-    cov = (centred.transpose(0, 2, 1) @ centred) / neighbourhoods.shape[1]
+def neighbourhood_pca(points: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Eigenvalues (n, 3) ascending and eigenvectors (n, 3, 3) (columns) of the covariance
+    (ddof = 0) of each point's neighbours `points[idx]` (idx (n, M)).
+
+    The means of x and of x x^T over each neighbourhood come from one sparse product (the
+    neighbourhood matrix times the points and their products), not from an (n, M, 3)
+    gather; about the cloud's centre, E[x x^T] - E[x] E[x]^T loses nothing that matters
+    (crops of a few hundred metres: 1e-11 m^2 against the smallest eigenvalues' 1e-4)."""
+    n, M = idx.shape
+    q = points - points.mean(axis=0)
+    A = csr_matrix((np.full(idx.size, 1.0 / M), idx.ravel(), np.arange(0, idx.size + 1, M)),
+                   shape=(n, len(points)))
+    rows, cols = np.triu_indices(3)
+    moments = A @ np.column_stack([q, q[:, rows] * q[:, cols]])  # (n, 3 + 6)
+    mean = moments[:, :3]
+    cov = np.empty((n, 3, 3))
+    cov[:, rows, cols] = moments[:, 3:] - mean[:, rows] * mean[:, cols]
+    cov[:, cols, rows] = cov[:, rows, cols]
     return np.linalg.eigh(cov)
+
+
+def normal_quantity(normals: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """1 - 2 arccos(|n . n_j|) / pi of each point's normal with its neighbours' (n, M - 1),
+    one component at a time (gathers of contiguous columns) and in place."""
+    j = idx[:, 1:]
+    cos = np.zeros(j.shape)
+    for k in range(3):
+        c = np.ascontiguousarray(normals[:, k])
+        cos += c[j] * c[:, None]
+    np.abs(cos, out=cos)
+    np.clip(cos, 0.0, 1.0, out=cos)
+    np.arccos(cos, out=cos)
+    cos *= -2.0 / np.pi
+    cos += 1.0
+    return cos
 
 
 def quadric_curvature(points: np.ndarray, neighbourhoods: np.ndarray,
@@ -87,16 +117,14 @@ def compute_maps(points: np.ndarray, neighbours: int = 100,
     if k < 3:
         raise ValueError(f"need at least 3 points for feature maps, got {len(points)}")
     dist, idx = NeighbourIndex(points).query(points, k)
-    nb = points[idx]
-    eigval, eigvec = neighbourhood_pca(nb)
+    eigval, eigvec = neighbourhood_pca(points, idx)
     normals = eigvec[:, :, 0]
     if curvature == "surface_variation":
         curv = eigval[:, 0] / np.maximum(eigval.sum(axis=1), 1e-300)
     elif curvature == "quadric":
-        curv = quadric_curvature(points, nb, eigvec)
+        curv = quadric_curvature(points, points[idx], eigvec)
     else:
         raise ValueError(f"unknown curvature estimator {curvature!r}")
-    cos = np.abs(np.einsum("nj,nmj->nm", normals, normals[idx[:, 1:]]))
-    normal_q = 1.0 - 2.0 * np.arccos(np.clip(cos, 0.0, 1.0)) / np.pi
-    maps = np.column_stack([*_mean_var(dist[:, 1:]), *_mean_var(normal_q), *_mean_var(curv[idx])])
+    maps = np.column_stack([*_mean_var(dist[:, 1:]), *_mean_var(normal_quantity(normals, idx)),
+                            *_mean_var(curv[idx])])
     return FeatureMaps(points=points, maps=maps)
