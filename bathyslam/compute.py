@@ -1,16 +1,20 @@
 """One executor interface for per-keyframe work: serial, local processes, or a Dask cluster.
 
 `executor(cfg)` yields an object with `map(fn, items, progress=None) -> list` that returns
-results in input order, so every backend gives exactly the serial results. `dask` connects
-to an existing dask.distributed scheduler (`compute.scheduler`); no home-made job queue.
+results in input order, so every backend gives exactly the serial results, and
+`shared(key, make)`: data many tasks read (a keyframe's feature maps, its crop), which a
+cluster receives once and keeps, so that tasks carry a reference instead of the arrays.
+`dask` connects to an existing dask.distributed scheduler (`compute.scheduler`); no
+home-made job queue.
 """
 
 from __future__ import annotations
 
 import os
 from contextlib import contextmanager
+from dataclasses import fields, is_dataclass
 from functools import partial
-from typing import Any, Callable, Iterable, Iterator, Protocol, Sequence
+from typing import Any, Callable, Hashable, Iterable, Iterator, Protocol, Sequence
 
 from threadpoolctl import threadpool_limits
 
@@ -24,6 +28,12 @@ class Executor(Protocol):
     """What every backend offers: `fn` over `items`, results in input order."""
 
     def map(self, fn: Callable, items: Sequence, progress: Progress | None = None) -> list: ...
+
+    def shared(self, key: Hashable, make: Callable[[], Any]) -> Any:
+        """What to put in an item for `make()`'s value, which many tasks read: the value
+        itself where tasks run beside it, a reference the cluster resolves on a cluster
+        (made and sent once per key)."""
+        ...
 
 
 def _collect(results: Iterable, total: int, progress: Progress | None) -> list:
@@ -44,14 +54,21 @@ def _one_thread(fn: Callable, item: Any) -> Any:
         return fn(item)
 
 
-class SerialExecutor:
+class _Local:
+    """Executors on this machine: shared data is the value (nothing is kept)."""
+
+    def shared(self, key: Hashable, make: Callable[[], Any]) -> Any:
+        return make()
+
+
+class SerialExecutor(_Local):
     """Runs everything in this process."""
 
     def map(self, fn: Callable, items: Sequence, progress: Progress | None = None) -> list:
         return _collect(map(partial(_one_thread, fn), items), len(items), progress)
 
 
-class ProcessExecutor:
+class ProcessExecutor(_Local):
     """A local process pool (one process per core by default)."""
 
     def __init__(self, pool, workers: int) -> None:
@@ -64,19 +81,36 @@ class ProcessExecutor:
 
 
 class DaskExecutor:
-    """Tasks on a dask.distributed cluster, gathered back in input order."""
+    """Tasks on a dask.distributed cluster, gathered back in input order. Shared data is
+    scattered once per key and stays on the cluster while the executor lives; a dataclass
+    item travels as its fields, so that the references in them reach the task as values."""
 
     def __init__(self, client) -> None:
         self.client = client
+        self._shared: dict[Hashable, Any] = {}
+
+    def shared(self, key: Hashable, make: Callable[[], Any]) -> Any:
+        if key not in self._shared:
+            self._shared[key] = self.client.scatter(make(), hash=False)
+        return self._shared[key]
 
     def map(self, fn: Callable, items: Sequence, progress: Progress | None = None) -> list:
         from distributed import as_completed
 
-        futures = self.client.map(partial(_one_thread, fn), list(items), pure=False)
+        calls = [(type(item), {f.name: getattr(item, f.name) for f in fields(item)})
+                 if is_dataclass(item) and not isinstance(item, type) else (None, item)
+                 for item in items]
+        futures = self.client.map(partial(_remote, fn), calls, pure=False)
         for done, _ in enumerate(as_completed(futures), start=1):
             if progress:
                 progress(done, len(futures))
         return self.client.gather(futures)
+
+
+def _remote(fn: Callable, call: tuple) -> Any:
+    """A dask task: the item rebuilt from its fields (references resolved by now), then fn."""
+    kind, value = call
+    return _one_thread(fn, value if kind is None else kind(**value))
 
 
 def _die_with_parent(parent: int) -> None:

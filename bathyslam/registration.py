@@ -12,6 +12,7 @@ seabed leaves x, y and yaw unobservable), which are inflated instead of trusted.
 from __future__ import annotations
 
 import time
+import uuid
 from dataclasses import dataclass
 from functools import partial
 from typing import Callable
@@ -272,8 +273,14 @@ def verify(target_world: np.ndarray, source_world: np.ndarray, pose_i: np.ndarra
 
 
 def _verify_item(item: tuple, cfg: VerificationConfig, half_size_m: float) -> Verification:
-    """`verify` on one (target crop, source crop, pose_i, pose_j, max shift) tuple."""
-    return verify(*item, cfg=cfg, half_size_m=half_size_m)
+    """`verify` on one (target crop, source crop, moves of the target, moves of the source,
+    pose_i, pose_j, max shift) tuple: the DR crops are moved here, by each 4x4 in turn."""
+    target, source, move_t, move_s, *rest = item
+    for T in move_t:
+        target = transform(T, target)
+    for T in move_s:
+        source = transform(T, source)
+    return verify(target, source, *rest, cfg=cfg, half_size_m=half_size_m)
 
 
 class LoopVerifier:
@@ -284,6 +291,7 @@ class LoopVerifier:
     def __init__(self, cfg: VerificationConfig, *, half_size_m: float,
                  crop_of: Callable[[int], np.ndarray]) -> None:
         self.cfg, self.half_size_m, self.crop_of = cfg, half_size_m, crop_of
+        self._key = uuid.uuid4().hex  # names this verifier's crops among an executor's shared data
 
     @classmethod
     def from_config(cls, cfg: VerificationConfig, *, half_size_m: float,
@@ -309,12 +317,12 @@ class LoopVerifier:
         relative pose of `poses` (keyframes, 4, 4), or, where `seeds` has a world transform,
         from j moved by it (a place match); `correction` (keyframes, 4, 4) moves each DR crop
         into that frame. Runs on `pool` (any `compute.executor`)."""
-        crops: dict[int, np.ndarray] = {}
-        for k in {k for pair in pairs for k in pair}:
-            pts = self.crop_of(k)
-            crops[k] = pts if correction is None else transform(correction[k], pts)
+        crops = {k: pool.shared((self._key, k), partial(self.crop_of, k))
+                 for k in {k for pair in pairs for k in pair}}
+        moves = {k: () if correction is None else (correction[k],) for k in crops}
         seeds = seeds or [None] * len(pairs)
-        items = [(crops[i], crops[j], poses[i], poses[j], shift) if S is None else
-                 (crops[i], transform(S, crops[j]), poses[i], S @ poses[j], shift)
+        items = [(crops[i], crops[j], moves[i], moves[j], poses[i], poses[j], shift)
+                 if S is None else
+                 (crops[i], crops[j], moves[i], moves[j] + (S,), poses[i], S @ poses[j], shift)
                  for (i, j), shift, S in zip(pairs, max_shift_m, seeds)]
         return pool.map(partial(_verify_item, cfg=self.cfg, half_size_m=self.half_size_m), items)

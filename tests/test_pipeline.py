@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import logging
+import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -207,7 +208,9 @@ def test_twenty_percent_false_loops_leave_the_ate_within_ten_percent(small_run):
 @pytest.mark.parametrize("kind", ["processes", "dask"])
 def test_parallel_executors_give_exactly_the_serial_loops(small_run, kind, tmp_path):
     """Feature maps, exact scoring and verification on 2 processes, or on a Dask cluster
-    the test starts, reproduce the serial run bit for bit, poses included."""
+    the test starts, reproduce the serial run bit for bit, poses included; on the cluster
+    each keyframe's maps and crop travel once (no task graph carries them: dask warns of
+    graphs over 10 MB, and that warning fails the test)."""
     distributed = pytest.importorskip("distributed") if kind == "dask" else None
     if kind == "dask":
         cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
@@ -216,7 +219,9 @@ def test_parallel_executors_give_exactly_the_serial_loops(small_run, kind, tmp_p
     else:
         cluster, cfg = None, ComputeConfig(executor="processes", workers=2)
     try:
-        done = _run(small_run.run.config, tmp_path, cfg)
+        with warnings.catch_warnings():
+            warnings.filterwarnings("error", "Sending large graph")
+            done = _run(small_run.run.config, tmp_path, cfg)
     finally:
         if cluster is not None:
             cluster.close()

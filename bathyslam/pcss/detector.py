@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import uuid
 import zipfile
 from dataclasses import dataclass
 from functools import partial
@@ -193,15 +194,21 @@ def score_block(block: ScoreBlock, cfg: PcssConfig) -> np.ndarray:
 
 def score_pairs(pairs: np.ndarray, features: Sequence[FeatureMaps], cfg: PcssConfig, pool,
                 progress: Progress | None = None, *, transform: np.ndarray | None = None,
-                per_block: int = PAIRS_PER_BLOCK) -> np.ndarray:
+                per_block: int = PAIRS_PER_BLOCK, shared_as: str | None = None) -> np.ndarray:
     """The six S (n, 6) of keyframe pairs (n, 2), scored in blocks by `pool` (any executor);
-    `transform` (keyframes, 4, 4) moves each keyframe's points first (another frame)."""
+    `transform` (keyframes, 4, 4) moves each keyframe's points first (another frame). With
+    `shared_as` (a name unique to these features), each keyframe's maps go to the executor's
+    shared data under it: a cluster receives them once, not with every block."""
     pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+
+    def maps(k: int):
+        return features[k] if shared_as is None else pool.shared((shared_as, k),
+                                                                 partial(features.__getitem__, k))
     blocks = []
     for start in range(0, len(pairs), per_block):
         part = pairs[start:start + per_block]
         ids = [int(k) for k in np.unique(part)]
-        blocks.append(ScoreBlock(part, {k: features[k] for k in ids},
+        blocks.append(ScoreBlock(part, {k: maps(k) for k in ids},
                                  None if transform is None else {k: transform[k] for k in ids}))
     if not blocks:
         return np.zeros((0, 6))
@@ -288,6 +295,7 @@ class LoopDetector:
         self.cache = FeatureCache(cfg, cache_folder)
         self.features: list[FeatureMaps] = []
         self._search: CandidateSearch | None = None
+        self._key: str | None = None
 
     @classmethod
     def from_config(cls, cfg: PcssConfig, *, half_size_m: float, window_pings: int = 0,
@@ -300,6 +308,7 @@ class LoopDetector:
         """Feature maps of every keyframe, on `pool`; starts a new candidate search."""
         pool = pool or SerialExecutor()
         self.features = pool.map(self.cache, [kf.points for kf in keyframes], progress=progress)
+        self._key = uuid.uuid4().hex  # names these maps among the executor's shared data
         self._search = CandidateSearch(np.array([kf.ping for kf in keyframes]), self.features,
                                        self.cfg, self.half_size_m, self.window_pings)
         return self.features
@@ -319,7 +328,7 @@ class LoopDetector:
         """Gamma and the six S of keyframe pairs (n, 2), with each keyframe's points moved by
         `transform` (keyframes, 4, 4) into the frame the search used."""
         S = score_pairs(pairs, self.features, self.cfg, pool or SerialExecutor(), progress,
-                        transform=transform)
+                        transform=transform, shared_as=self._key)
         return [Similarity(gamma=float(s.sum()), S=s) for s in S]
 
     def is_loop(self, sim: Similarity) -> bool:
