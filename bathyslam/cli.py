@@ -414,6 +414,9 @@ class _OneLineFormatter(logging.Formatter):
 
 def main() -> None:
     """Entry point: run the app, turning input errors into one line and exit code 2."""
+    from bathyslam.compute import keep_freed_memory
+
+    keep_freed_memory()
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(_OneLineFormatter())
     logging.basicConfig(level=logging.WARNING, handlers=[handler])

@@ -113,6 +113,28 @@ def _remote(fn: Callable, call: tuple) -> Any:
     return _one_thread(fn, value if kind is None else kind(**value))
 
 
+def keep_freed_memory() -> None:
+    """Have glibc keep freed memory for reuse rather than hand it back to the OS at once.
+    By default a process returns large freed blocks (numpy's temporaries: a keyframe's
+    (8192, 100) neighbour arrays) and page-faults them in again on the next call: 25 % of the
+    feature maps' time in a fresh process (136 against 103 ms a keyframe), and the place
+    score took 2 or 4 ms a pair by the allocator's history. Blocks under 32 MB come from the
+    heap, and up to 128 MB of free heap is kept; the CLI and its workers call this. No-op
+    off glibc."""
+    import ctypes
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return
+    m_trim_threshold, m_mmap_threshold = -1, -3
+    libc.mallopt(m_mmap_threshold, 32 << 20)
+    libc.mallopt(m_trim_threshold, 128 << 20)
+
+
 def _die_with_parent(parent: int) -> None:
     """Pool worker start: leave SIGINT to the parent (Ctrl-C reaches the whole process
     group; the parent reports it once) and, on Linux, ask the kernel for SIGKILL when the
@@ -121,6 +143,7 @@ def _die_with_parent(parent: int) -> None:
     import signal
     import sys
 
+    keep_freed_memory()
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if sys.platform.startswith("linux"):
         pr_set_pdeathsig = 1
