@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bathyslam.compute import keep_freed_memory
 from bathyslam.config import load_config
 from bathyslam.navigation import dead_reckon
 from bathyslam.pcss.detector import DescriptorIndex, PairScorer, descriptor
@@ -31,6 +32,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=5)
     args = parser.parse_args()
+    keep_freed_memory()  # as the CLI and its workers run the kernels
     cfg = load_config(ROOT / "configs/synthetic.yaml")
     survey = simulate(cfg.simulation, cfg.seed).survey
     dr = dead_reckon(survey, cfg.navigation)
@@ -40,10 +42,10 @@ def main() -> None:
     for curvature in ("surface_variation", "quadric"):
         t = median_time(lambda: compute_maps(real[0].points, 100, curvature), args.repeat)
         rows.append(f"| features per keyframe, {curvature} (8192 points, M = 100, 1 process) | "
-                    f"{1000 * t:.0f} ms | < 500 ms |")
+                    f"{1000 * t:.0f} ms | < 120 ms |")
         print(rows[-1], flush=True)
     feats = [compute_maps(k.points, 100) for k in real]
-    for pairing, target in (("nearest", "< 20 ms"), ("all_pairs", "< 2 ms")):
+    for pairing, target in (("nearest", "< 2 ms"), ("all_pairs", "< 2 ms")):
         db = PairScorer(feats, cfg.pcss.model_copy(update={"pairing": pairing}))
         [db.score(i, i + 1) for i in range(20)]  # per-keyframe data built once, as in a run
         t = median_time(lambda: [db.score(i, i + 1) for i in range(20)], args.repeat) / 20
