@@ -135,6 +135,16 @@ def prepare(points: np.ndarray, voxel_m: float, threads: int) -> Cloud:
                  pc, tree)
 
 
+def _voxels(a: np.ndarray, b: np.ndarray, voxel_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """The voxels two clouds occupy, each as a sorted array of one integer key per voxel
+    (a row-wise np.unique of the voxel indices gave the same sets at several times the cost)."""
+    ia, ib = (np.floor(c / voxel_m).astype(np.int64) for c in (a, b))
+    lo = np.minimum(ia.min(axis=0), ib.min(axis=0))
+    span = np.maximum(ia.max(axis=0), ib.max(axis=0)) - lo + 1
+    return tuple(np.unique(((i[:, 0] - lo[0]) * span[1] + (i[:, 1] - lo[1])) * span[2]
+                           + (i[:, 2] - lo[2])) for i in (ia, ib))
+
+
 def analyse_alignment(target: np.ndarray, target_normals: np.ndarray, source: np.ndarray,
                       T: np.ndarray, max_distance_m: float, overlap_voxel_m: float) -> Alignment:
     """Point-to-plane view of `source` aligned by T onto `target` (both down-sampled).
@@ -148,11 +158,8 @@ def analyse_alignment(target: np.ndarray, target_normals: np.ndarray, source: np
     ok = np.isfinite(dist)
     centroid = source.mean(axis=0)
     radius = float(np.sqrt(np.mean(np.sum((source - centroid) ** 2, axis=1))))
-    a = np.floor(moved / overlap_voxel_m).astype(np.int64)
-    b = np.floor(target / overlap_voxel_m).astype(np.int64)
-    va, vb = np.unique(a, axis=0), np.unique(b, axis=0)
-    common = len(va) + len(vb) - len(np.unique(np.vstack([va, vb]), axis=0))
-    overlap = common / max(min(len(va), len(vb)), 1)
+    va, vb = _voxels(moved, target, overlap_voxel_m)
+    overlap = len(np.intersect1d(va, vb, assume_unique=True)) / max(min(len(va), len(vb)), 1)
     if ok.sum() < 6:
         return Alignment(float(ok.mean()), np.inf, overlap, np.zeros((6, 6)), centroid, radius)
     n_t = target_normals[idx[ok]]

@@ -7,7 +7,7 @@ import pytest
 
 from bathyslam.config import VerificationConfig
 from bathyslam.geometry import euler_to_matrix, make_poses
-from bathyslam.registration import coarse_offset, masked_ncc, transform, verify
+from bathyslam.registration import _voxels, coarse_offset, masked_ncc, transform, verify
 
 D = 100.0  # crop half-size
 
@@ -109,3 +109,14 @@ def test_unrelated_crops_are_rejected():
     v = verify(target, other, pose_i, dr_j, 30.0, cfg=VerificationConfig(), half_size_m=D)
     assert not v.accepted and v.reason.split(":")[0] in ("coarse", "icp")
     assert np.all(np.isnan(v.covariance))
+
+
+def test_voxel_keys_are_the_occupied_voxels():
+    """`_voxels` (one integer key per voxel) gives the voxel sets a loop over points does."""
+    rng = np.random.default_rng(3)
+    a = rng.uniform(-150, 150, (3000, 3)) * [1, 1, 0.05]
+    b = a[:1500] + rng.normal(0, 3, (1500, 3))
+    ka, kb = _voxels(a, b, 5.0)
+    sa, sb = ({tuple(v) for v in np.floor(c / 5.0).astype(int)} for c in (a, b))
+    assert (len(ka), len(kb)) == (len(sa), len(sb))
+    assert len(np.intersect1d(ka, kb, assume_unique=True)) == len(sa & sb)
