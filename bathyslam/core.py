@@ -188,7 +188,8 @@ class SlamCore:
         window = start // self.window
         outcome = self.journal.load(window, pairs) if self.journal is not None else None
         gates = {f[:2]: f[2] for f in far}
-        if outcome is not None and not all(tuple(p) in gates for p in outcome.pairs[len(found):].tolist()):
+        if outcome is not None and any(tuple(p) not in gates
+                                       for p in outcome.pairs[len(found):].tolist()):
             outcome = None  # a journal of other proposals
         if outcome is None:
             outcome = self._measure(found, far, pairs, pool, est=est, correction=correction)

@@ -30,7 +30,7 @@ from bathyslam.graph import write_g2o
 from bathyslam.io import open_survey
 from bathyslam.journal import WindowJournal
 from bathyslam.loop_table import write_loops_csv
-from bathyslam.loops import counts, rejection_reasons
+from bathyslam.loops import LoopRecord, counts, rejection_reasons
 from bathyslam.mapping import (Consistency, MapGrids, consistency, correct_poses, map_grids,
                                plot_maps, survey_lines, write_map_ply)
 from bathyslam.navigation import DeadReckoning, dead_reckon
@@ -119,7 +119,7 @@ class Mapped:
 
 
 
-def _warn_past_gate(loops: list, cfg: BathySlamConfig) -> None:
+def _warn_past_gate(loops: list[LoopRecord], cfg: BathySlamConfig) -> None:
     """Loops verified past the navigation gate mean the DR sigma is understated: say so, and
     how far past (the graph keeps them only where it lets the DR stretch that far)."""
     if not loops:

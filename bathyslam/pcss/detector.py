@@ -233,20 +233,15 @@ class CandidateSearch:
         self.index = DescriptorIndex()
         self.features = features
 
-    def eligible(self, q: int, xy: np.ndarray, sigma_m: Callable[[np.ndarray], np.ndarray],
-                 sigmas: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def eligible(self, q: int, xy: np.ndarray, sigma_m: Callable[[np.ndarray], np.ndarray]
+                 ) -> tuple[np.ndarray, np.ndarray]:
         """Earlier keyframes outside the recent window that pass the distance gate (a
         distance between positions `xy` within sqrt(2) d, crops that can share ground, plus
-        `sigmas` (default `gate_sigmas`) sigmas of their relative position, `sigma_m(ids)`),
-        and the gate of each. Keyframes whose +-`window_pings` submaps share pings with the
-        query's are never candidates, whatever `exclude_recent_pings` says: they would match
-        themselves."""
-        cfg = self.cfg
-        gap = max(cfg.exclude_recent_pings, 2 * self.window_pings + 1)
-        ids = np.flatnonzero(self.pings[q] - self.pings[:q] >= gap)
-        sigmas = cfg.gate_sigmas if sigmas is None else sigmas
-        gate = np.sqrt(2) * self.half_size_m + sigmas * sigma_m(ids)
-        if not cfg.gating:
+        `gate_sigmas` sigmas of their relative position, `sigma_m(ids)`), and the gate of
+        each."""
+        ids = self._earlier(q)
+        gate = np.sqrt(2) * self.half_size_m + self.cfg.gate_sigmas * sigma_m(ids)
+        if not self.cfg.gating:
             return ids, gate
         keep = np.linalg.norm(xy[ids] - xy[q], axis=1) <= gate
         return ids[keep], gate[keep]
@@ -257,13 +252,21 @@ class CandidateSearch:
         DR sigma understates), the `limit` that use least of that gate, and their gates."""
         if not self.cfg.gating or sigmas <= self.cfg.gate_sigmas or limit == 0:
             return np.zeros(0, dtype=np.int64), np.zeros(0)
-        ids, gate = self.eligible(q, xy, sigma_m, sigmas)
-        inside = self.eligible(q, xy, sigma_m)[0]
-        out = ~np.isin(ids, inside)
-        ids, gate = ids[out], gate[out]
-        used = np.linalg.norm(xy[ids] - xy[q], axis=1) / gate
+        ids = self._earlier(q)
+        sigma, reach = sigma_m(ids), np.sqrt(2) * self.half_size_m
+        dist = np.linalg.norm(xy[ids] - xy[q], axis=1)
+        gate = reach + sigmas * sigma
+        out = (dist > reach + self.cfg.gate_sigmas * sigma) & (dist <= gate)
+        ids, gate, used = ids[out], gate[out], dist[out] / gate[out]
         keep = np.sort(np.argsort(used, kind="stable")[:limit])
         return ids[keep], gate[keep]
+
+    def _earlier(self, q: int) -> np.ndarray:
+        """Keyframes before q outside the recent window. Keyframes whose +-`window_pings`
+        submaps share pings with the query's never are, whatever `exclude_recent_pings`
+        says: they would match themselves."""
+        gap = max(self.cfg.exclude_recent_pings, 2 * self.window_pings + 1)
+        return np.flatnonzero(self.pings[q] - self.pings[:q] >= gap)
 
     def __call__(self, q: int, xy: np.ndarray, sigma_m: Callable[[np.ndarray], np.ndarray]
                  ) -> tuple[np.ndarray, np.ndarray]:

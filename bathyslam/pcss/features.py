@@ -40,8 +40,8 @@ def neighbourhood_pca(points: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, 
 
     The means of x and of x x^T over each neighbourhood come from one sparse product (the
     neighbourhood matrix times the points and their products), not from an (n, M, 3)
-    gather; about the cloud's centre, E[x x^T] - E[x] E[x]^T loses nothing that matters
-    (crops of a few hundred metres: 1e-11 m^2 against the smallest eigenvalues' 1e-4)."""
+    gather. Taken about the cloud's centre, E[x x^T] - E[x] E[x]^T cancels little: on the
+    demo's keyframes the maps agree with the centred (n, M, 3) computation to 1e-7 relative."""
     n, M = idx.shape
     q = points - points.mean(axis=0)
     A = csr_matrix((np.full(idx.size, 1.0 / M), idx.ravel(), np.arange(0, idx.size + 1, M)),
