@@ -14,6 +14,7 @@ file's poses become the survey's provided (dead-reckoned) navigation.
 from __future__ import annotations
 
 import logging
+import math
 import mmap
 import struct
 from pathlib import Path
@@ -34,6 +35,9 @@ _HEAD_A = struct.Struct("<IQ")  # id, time string length
 _HEAD_B = struct.Struct("<qddddBii3dQ")  # stamp, heading, heave, pitch, roll, first, rows, cols, pos, m
 _COUNT = struct.Struct("<Q")
 BEAM = np.dtype([("rows", "<i4"), ("cols", "<i4"), ("xyz", "<f8", (3,))])
+# the same bytes with rows and cols read as one int64, which a 3x1 beam has as 3 + 1 << 32
+_BEAM_PACKED = np.dtype([("shape", "<i8"), ("xyz", "<f8", (3,))])
+_SHAPE_3X1 = 3 + (1 << 32)
 
 
 def _release(buf, start: int, stop: int) -> int:
@@ -120,7 +124,7 @@ def _parse(path: Path, buf) -> Survey:
             raise r.fail(f"beam count {m} exceeds the sane bound {MAX_BEAMS}", r.pos - 8)
         r.need(m * BEAM.itemsize, f"{m} beams")
         stamps[k], attitude[k], positions[k] = stamp, (roll, pitch, heading), (x, y, z)
-        if not (np.all(np.isfinite(attitude[k])) and np.all(np.isfinite(positions[k]))):
+        if not all(map(math.isfinite, (roll, pitch, heading, x, y, z))):
             raise r.fail("pose (position or attitude) is NaN or infinite", head_at)
         beam_at[k], beam_n[k] = r.pos, m
         r.pos += m * BEAM.itemsize
@@ -146,10 +150,11 @@ def _gather_beams(buf, beam_at: np.ndarray, beam_n: np.ndarray):
     bad = None
     released = 0
     for n, k in enumerate(np.flatnonzero(beam_n)):
-        block = np.frombuffer(buf, dtype=BEAM, count=int(beam_n[k]), offset=int(beam_at[k]))
+        block = np.frombuffer(buf, dtype=_BEAM_PACKED, count=int(beam_n[k]),
+                              offset=int(beam_at[k]))
         world[offsets[k]:offsets[k + 1]] = block["xyz"]
-        if bad is None and not (np.all(block["rows"] == 3) and np.all(block["cols"] == 1)):
-            bad = int(offsets[k] + np.argmax((block["rows"] != 3) | (block["cols"] != 1)))
+        if bad is None and (block["shape"] != _SHAPE_3X1).any():
+            bad = int(offsets[k] + np.argmax(block["shape"] != _SHAPE_3X1))
         del block
         if n % 1024 == 1023:
             released = _release(buf, released, int(beam_at[k]))
