@@ -100,6 +100,17 @@ def test_counts_past_the_end_or_absurd(small, tmp_path):
         read_auvlib(_corrupt(path, bytes(bad), tmp_path, "beams2.cereal"))
 
 
+def test_a_beam_that_is_not_3x1_is_named_by_ping_and_offset(small, tmp_path):
+    path, _, _, world, offsets = small
+    data = bytearray(path.read_bytes())
+    beam = offsets[2] + 3  # ping 2's fourth beam
+    at = bytes(data).find(struct.pack("<ii3d", 3, 1, *world[beam]))
+    assert at > 0
+    data[at:at + 4] = struct.pack("<i", 2)
+    with pytest.raises(SurveyFormatError, match=rf"ping 2, byte offset {at}: beam is not a 3x1"):
+        read_auvlib(_corrupt(path, bytes(data), tmp_path, "shape.cereal"))
+
+
 def test_non_finite_values(small, tmp_path):
     path, t, poses, world, offsets = small
     w = world.copy()
