@@ -259,8 +259,8 @@ class SlamCore:
                                            correction=correction, max_shift_m=shifts,
                                            seeds=seeds, pool=pool)
                 verified = dict(zip(chosen + seeded, out))
-        return WindowOutcome(pairs=np.array([e[:2] for e in entries], dtype=np.int64).reshape(-1, 2),
-                             similarities=list(sims), verified=verified, place=place)
+        pairs = np.array([e[:2] for e in entries], dtype=np.int64).reshape(-1, 2)
+        return WindowOutcome(pairs=pairs, similarities=list(sims), verified=verified, place=place)
 
     def _seed(self, pair: tuple[int, int], match: PlaceMatch, correction: np.ndarray
               ) -> np.ndarray:

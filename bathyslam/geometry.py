@@ -66,7 +66,8 @@ def world_to_vehicle_inplace(points: np.ndarray, poses: np.ndarray, offsets: np.
         e = min(s + chunk_pings, len(poses))
         block = points[offsets[s]:offsets[e]]
         block -= np.repeat(poses[s:e, :3, 3], counts[s:e], axis=0)
-        block[:] = np.matmul(block[:, None, :], np.repeat(poses[s:e, :3, :3], counts[s:e], axis=0))[:, 0]
+        R = np.repeat(poses[s:e, :3, :3], counts[s:e], axis=0)
+        block[:] = np.matmul(block[:, None, :], R)[:, 0]
 
 
 def _hat(w: np.ndarray) -> np.ndarray:

@@ -20,11 +20,12 @@ class LoopRecord:
     """A scored pair (query later than match) and what became of it.
 
     verdict: "no loop" (Gamma at or below the threshold and not a place proposal), "not
-    verified" (verification off, or over `max_per_query`), "rejected" (by verification), "accepted" (a loop factor the
-    graph kept), "dropped" (accepted by verification, disowned by the graph); `reason` says
-    why in words. `distance_m` is the keyframes' horizontal distance in the estimate the
-    search used, `gate_m` the distance the gate allowed there (for a proposal `past_gate`,
-    the place search's wider gate: the detector's did not allow it)."""
+    verified" (verification off, or over `max_per_query`), "rejected" (by verification),
+    "accepted" (a loop factor the graph kept), "dropped" (accepted by verification,
+    disowned by the graph); `reason` says why in words. `distance_m` is the keyframes'
+    horizontal distance in the estimate the search used, `gate_m` the distance the gate
+    allowed there (for a proposal `past_gate`, the place search's wider gate: the
+    detector's did not allow it)."""
 
     query: int
     match: int

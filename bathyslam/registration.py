@@ -293,7 +293,8 @@ def _verify_item(item: tuple, cfg: VerificationConfig, half_size_m: float) -> Ve
 class LoopVerifier:
     """Registers proposed loops (at most `max_per_query` per query keyframe, highest Gamma
     first) in the frame the caller places the keyframes in; crops come from `crop_of(k)`
-    (the keyframe's full crop in the DR frame), made once per keyframe per call."""
+    (the keyframe's full crop in the DR frame), made once per keyframe per call (on a
+    cluster once per keyframe, kept there) and moved into that frame by the task."""
 
     def __init__(self, cfg: VerificationConfig, *, half_size_m: float,
                  crop_of: Callable[[int], np.ndarray]) -> None:

@@ -88,7 +88,8 @@ class PlaceMatch:
 def _yaws(cfg: PlaceConfig) -> np.ndarray:
     """The searched yaws (rad): 0 first, then +-step, +-2 step, ... up to +-yaw_deg."""
     steps = int(np.floor(cfg.yaw_deg / cfg.yaw_step_deg + 1e-9)) if cfg.yaw_step_deg > 0 else 0
-    return np.radians(cfg.yaw_step_deg * np.r_[0, np.arange(1, steps + 1), -np.arange(1, steps + 1)])
+    turns = np.arange(1, steps + 1)
+    return np.radians(cfg.yaw_step_deg * np.r_[0, turns, -turns])
 
 
 def place_grid(points: np.ndarray, cfg: PlaceConfig, size: GridSize) -> PlaceGrid:
