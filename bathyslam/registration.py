@@ -18,7 +18,7 @@ from functools import partial
 from typing import Callable
 
 import numpy as np
-from scipy.signal import fftconvolve
+from scipy import fft as sp_fft
 from scipy.spatial import cKDTree
 
 from bathyslam.config import VerificationConfig
@@ -72,21 +72,33 @@ def height_grid(points: np.ndarray, origin: np.ndarray, cell_m: float,
     return np.where(mask, z / np.maximum(n, 1), 0.0), mask.astype(float)
 
 
-def masked_ncc(ref: np.ndarray, ref_mask: np.ndarray, mov: np.ndarray, mov_mask: np.ndarray
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Normalised cross-correlation of two masked grids for every integer shift.
+def masked_ncc(ref: np.ndarray, ref_mask: np.ndarray, mov: np.ndarray, mov_mask: np.ndarray,
+               max_lag: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Normalised cross-correlation of two masked grids of one shape for every integer shift
+    up to `max_lag` cells along each axis (None: every shift that overlaps).
 
-    Element [k, l] is the NCC over the cells both cover when `mov` is moved by
-    (k - (n0 - 1), l - (n1 - 1)) cells, with its overlap count and the mean difference
-    ref - mov there (Padfield's masked NCC, all sums as FFT correlations).
+    Element [k, l] is the NCC over the cells both cover when `mov` is moved by (k - L0,
+    l - L1) cells, L = min(max_lag, n - 1) per axis, with its overlap count and the mean
+    difference ref - mov there (Padfield's masked NCC, all sums as FFT correlations). Six
+    forward and six inverse real FFTs, each of a side n + L: a circular correlation that
+    long equals the linear one at every lag up to L.
     """
-    def xcorr(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        return fftconvolve(a, b[::-1, ::-1], mode="full")
+    lags = [n - 1 if max_lag is None else min(int(max_lag), n - 1) for n in ref.shape]
+    size = [sp_fft.next_fast_len(n + L, real=True) for n, L in zip(ref.shape, lags)]
+    rows, cols = (np.r_[N - L:N, :L + 1] for N, L in zip(size, lags))
+
+    def spectrum(a: np.ndarray) -> np.ndarray:
+        return sp_fft.rfft2(a, s=size)
+
+    def xcorr(fa: np.ndarray, fb: np.ndarray) -> np.ndarray:  # sum_x a[x] b[x - shift]
+        return sp_fft.irfft2(fa * np.conj(fb), s=size)[np.ix_(rows, cols)]
 
     f, g = ref * ref_mask, mov * mov_mask
-    n = np.round(xcorr(ref_mask, mov_mask))
-    sf, sg = xcorr(f, mov_mask), xcorr(ref_mask, g)
-    sff, sgg, sfg = xcorr(f * f, mov_mask), xcorr(ref_mask, g * g), xcorr(f, g)
+    F_m, F_f, F_ff = spectrum(ref_mask), spectrum(f), spectrum(f * f)
+    G_m, G_g, G_gg = spectrum(mov_mask), spectrum(g), spectrum(g * g)
+    n = np.round(xcorr(F_m, G_m))
+    sf, sg = xcorr(F_f, G_m), xcorr(F_m, G_g)
+    sff, sgg, sfg = xcorr(F_ff, G_m), xcorr(F_m, G_gg), xcorr(F_f, G_g)
     safe = np.maximum(n, 1.0)
     var_f = np.maximum(sff - sf * sf / safe, 0.0)
     var_g = np.maximum(sgg - sg * sg / safe, 0.0)
@@ -105,9 +117,10 @@ def coarse_offset(target: np.ndarray, source: np.ndarray, cell_m: float, max_shi
     shape = tuple(int(v) for v in np.ceil((hi - lo) / cell_m) + 1)
     ref, ref_mask = height_grid(target, lo, cell_m, shape)
     mov, mov_mask = height_grid(source, lo, cell_m, shape)
-    ncc, n, dz = masked_ncc(ref, ref_mask, mov, mov_mask)
-    sx, sy = np.meshgrid(np.arange(ncc.shape[0]) - (shape[0] - 1),
-                         np.arange(ncc.shape[1]) - (shape[1] - 1), indexing="ij")
+    lag = [min(n - 1, max(int(min(max_shift_m / cell_m, n)), 0)) for n in shape]
+    ncc, n, dz = masked_ncc(ref, ref_mask, mov, mov_mask, max_lag=max(lag))
+    sx, sy = np.meshgrid(np.arange(ncc.shape[0]) - lag[0], np.arange(ncc.shape[1]) - lag[1],
+                         indexing="ij")
     need = min_overlap * min(ref_mask.sum(), mov_mask.sum())
     valid = (np.hypot(sx, sy) * cell_m <= max_shift_m) & (n >= need)
     if not valid.any():
@@ -291,13 +304,16 @@ def _verify_item(item: tuple, cfg: VerificationConfig, half_size_m: float) -> Ve
 
 
 class LoopVerifier:
-    """Registers proposed loops (at most `max_per_query` per query keyframe, highest Gamma
-    first) in the frame the caller places the keyframes in; crops come from `crop_of(k)`
+    """Registers proposed loops (at most `max_per_query` per query keyframe, those using
+    least of their gate first) in the frame the caller places the keyframes in; crops come from `crop_of(k)`
     (the keyframe's full crop in the DR frame), made once per keyframe per call (on a
     cluster once per keyframe, kept there) and moved into that frame by the task."""
 
     def __init__(self, cfg: VerificationConfig, *, half_size_m: float,
                  crop_of: Callable[[int], np.ndarray]) -> None:
+        if cfg.max_per_query == "auto":
+            raise ValueError("verification.max_per_query is auto: pass "
+                             "BathySlamConfig.resolved().verification")
         self.cfg, self.half_size_m, self.crop_of = cfg, half_size_m, crop_of
         self._key = uuid.uuid4().hex  # names this verifier's crops among an executor's shared data
 
@@ -306,16 +322,16 @@ class LoopVerifier:
                     crop_of: Callable[[int], np.ndarray]) -> "LoopVerifier":
         return cls(cfg, half_size_m=half_size_m, crop_of=crop_of)
 
-    def select(self, queries: list[int], gammas: list[float]) -> list[int]:
-        """Indices of the proposals to register: per query, its `max_per_query` highest
-        Gamma (all with 0), in input order otherwise."""
+    def select(self, queries: list[int], used: list[float]) -> list[int]:
+        """Indices of the proposals to register: per query, the `max_per_query` (all with 0)
+        that use least of their gate (`used`: distance / gate), in input order."""
         if not self.cfg.max_per_query:
             return list(range(len(queries)))
         by_query: dict[int, list[int]] = {}
         for n, q in enumerate(queries):
             by_query.setdefault(q, []).append(n)
         chosen = [n for ns in by_query.values()
-                  for n in sorted(ns, key=lambda n: -gammas[n])[:self.cfg.max_per_query]]
+                  for n in sorted(ns, key=lambda n: used[n])[:self.cfg.max_per_query]]
         return sorted(chosen)
 
     def verify(self, pairs: list[tuple[int, int]], *, poses: np.ndarray,

@@ -7,7 +7,8 @@ import pytest
 
 from bathyslam.config import VerificationConfig
 from bathyslam.geometry import euler_to_matrix, make_poses
-from bathyslam.registration import _voxels, coarse_offset, masked_ncc, transform, verify
+from bathyslam.registration import (LoopVerifier, _voxels, coarse_offset, masked_ncc, transform,
+                                    verify)
 
 D = 100.0  # crop half-size
 
@@ -47,14 +48,17 @@ def scenario(h, dr_error=(8.0, -5.0, 0.5)):
     return target, source_dr, pose_i, dr_j, np.linalg.solve(pose_i, true_j)
 
 
-def test_masked_ncc_matches_brute_force():
+@pytest.mark.parametrize("max_lag", [None, 0, 2, 4, 9])
+def test_masked_ncc_matches_brute_force(max_lag):
     rng = np.random.default_rng(0)
     ref, mov = rng.normal(size=(5, 6)), rng.normal(size=(5, 6))
     rm, mm = (rng.random((5, 6)) > 0.3).astype(float), (rng.random((5, 6)) > 0.3).astype(float)
-    ncc, n, dz = masked_ncc(ref, rm, mov, mm)
+    ncc, n, dz = masked_ncc(ref, rm, mov, mm, max_lag=max_lag)
+    lag = [s - 1 if max_lag is None else min(max_lag, s - 1) for s in (5, 6)]
+    assert ncc.shape == n.shape == dz.shape == (2 * lag[0] + 1, 2 * lag[1] + 1)
     for k in range(ncc.shape[0]):
         for l in range(ncc.shape[1]):
-            sx, sy = k - 4, l - 5
+            sx, sy = k - lag[0], l - lag[1]
             a, b = [], []
             for x in range(5):
                 for y in range(6):
@@ -120,3 +124,24 @@ def test_voxel_keys_are_the_occupied_voxels():
     sa, sb = ({tuple(v) for v in np.floor(c / 5.0).astype(int)} for c in (a, b))
     assert (len(ka), len(kb)) == (len(sa), len(sb))
     assert len(np.intersect1d(ka, kb, assume_unique=True)) == len(sa & sb)
+
+
+@pytest.mark.parametrize("cap", [0, 1, 3])
+def test_select_keeps_per_query_the_proposals_using_least_of_their_gate(cap):
+    rng = np.random.default_rng(cap)
+    queries = rng.integers(0, 5, 40).tolist()
+    used = rng.random(40).tolist()
+    verifier = LoopVerifier(VerificationConfig(max_per_query=cap), half_size_m=10.0,
+                            crop_of=lambda k: np.zeros((0, 3)))
+    chosen = verifier.select(queries, used)
+    brute = []  # slow version: for each proposal, count its query's proposals ranked before it
+    for n, q in enumerate(queries):
+        before = sum(1 for m, p in enumerate(queries) if p == q and (used[m], m) < (used[n], n))
+        if cap == 0 or before < cap:
+            brute.append(n)
+    assert chosen == brute
+
+
+def test_verifier_refuses_an_unresolved_auto_cap():
+    with pytest.raises(ValueError, match="resolved"):
+        LoopVerifier(VerificationConfig(), half_size_m=10.0, crop_of=lambda k: np.zeros((0, 3)))
