@@ -13,10 +13,10 @@ from __future__ import annotations
 import os
 from contextlib import contextmanager
 from dataclasses import fields, is_dataclass
-from functools import partial
+from functools import cache, partial
 from typing import Any, Callable, Hashable, Iterable, Iterator, Protocol, Sequence
 
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController
 
 from bathyslam.config import ComputeConfig
 from bathyslam.errors import BathyslamError
@@ -46,11 +46,17 @@ def _collect(results: Iterable, total: int, progress: Progress | None) -> list:
     return out
 
 
+@cache
+def _blas() -> ThreadpoolController:
+    """The process's thread pools, found once (finding them costs 0.5 ms a call)."""
+    return ThreadpoolController()
+
+
 def _one_thread(fn: Callable, item: Any) -> Any:
     """fn(item) with BLAS on one thread, in every executor: the workers already fill the
     cores (two BLAS threads per worker made feature maps 25 % slower on 2 cores), and BLAS
     results can differ in the last bit with the thread count, so serial must match."""
-    with threadpool_limits(1):
+    with _blas().limit(limits=1):
         return fn(item)
 
 
