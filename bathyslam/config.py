@@ -8,14 +8,15 @@ from __future__ import annotations
 
 import copy
 import difflib
+import math
 import reprlib
 import typing
 from pathlib import Path
 from typing import Annotated, Any, Literal, Sequence
 
 import yaml
-from pydantic import (AfterValidator, BaseModel, ConfigDict, Field, PrivateAttr, ValidationError,
-                      model_validator)
+from pydantic import (AfterValidator, BaseModel, ConfigDict, Field, PlainValidator, PrivateAttr,
+                      ValidationError, model_validator)
 
 from bathyslam.errors import ConfigError
 from bathyslam.sim.presets import SENSOR_QUALITY, SURVEY_PRESETS, deep_merge
@@ -27,6 +28,15 @@ def _ordered(value: tuple[float, float]) -> tuple[float, float]:
 
 
 Range = Annotated[tuple[float, float], AfterValidator(_ordered)]
+
+
+def _cap(value: Any) -> int | str:
+    if value == "auto" or (type(value) is int and value >= 0):
+        return value
+    raise ValueError("expected auto or a whole number >= 0 (0: no cap)")
+
+
+Cap = Annotated[int | Literal["auto"], PlainValidator(_cap)]  # a per-keyframe cap
 MAX_WORKERS = 1024
 
 
@@ -283,8 +293,11 @@ class PcssConfig(StrictModel):
     exclude_recent_pings: int = Field(1000, ge=0, description="skip candidates this close in time")
     gating: bool = Field(True, description="skip pairs whose DR distance is implausible")
     gate_sigmas: float = Field(3.0, gt=0, description="DR uncertainty allowed by the gate")
-    retrieval_top_k: int = Field(0, ge=0, description="score only the k best gated candidates "
-                                 "per keyframe (0 = every one: cost grows with the survey)")
+    retrieval_top_k: Cap = Field(
+        "auto", description="score only the k best gated candidates per keyframe (0 = every "
+        "one: cost grows with the survey; auto = the keyframes of retrieval_passes passes)")
+    retrieval_passes: int = Field(4, ge=1, le=1000, description="auto retrieval_top_k: passes "
+                                  "over the query's crop whose keyframes are scored")
     retrieval: Literal["position", "descriptor"] = Field(
         "position", description="how the top k are ranked: position (least of the DR gate used) "
         "or descriptor (nearest map quantiles, position-free)")
@@ -310,8 +323,11 @@ class VerificationConfig(StrictModel):
     """ICP verification of detected loops; lengths given as fractions scale with d."""
 
     enabled: bool = Field(True, description="register loops before they enter the graph")
-    max_per_query: int = Field(0, ge=0, description="verify at most this many loops per query "
-                               "keyframe, highest Gamma first (0 = all)")
+    max_per_query: Cap = Field(
+        "auto", description="verify at most this many loops per query keyframe, those "
+        "using least of their gate first (0 = all; auto = the keyframes of passes passes)")
+    passes: int = Field(2, ge=1, le=1000, description="auto max_per_query: passes over the "
+                        "query's crop whose loops are registered")
     method: Literal["small_gicp", "open3d_gicp", "kiss_icp"] = Field(
         "small_gicp", description="fine registration back end (small_gicp measured best)")
     coarse_cell_frac: float = Field(0.02, gt=0, description="height-grid cell of the coarse search / d")
@@ -411,6 +427,31 @@ class BathySlamConfig(StrictModel):
     def name(self) -> str:
         """Short name of the config (its file stem), used for run folders."""
         return self._source.stem if self._source else "bathyslam"
+
+    def resolved(self) -> BathySlamConfig:
+        """This config with each "auto" cap replaced by its number (`search_caps`)."""
+        top_k, per_query = search_caps(self)
+        out = self.model_copy(update={
+            "pcss": self.pcss.model_copy(update={"retrieval_top_k": top_k}),
+            "verification": self.verification.model_copy(update={"max_per_query": per_query})})
+        out._source = self._source
+        return out
+
+
+def keyframes_per_pass(submaps: SubmapConfig) -> int:
+    """Keyframes of one straight pass whose crops can share ground with a keyframe's: those
+    within sqrt(2) d of it, either side: ceil(2 sqrt(2) d / spacing)."""
+    return math.ceil(2 * math.sqrt(2) * submaps.crop_half_size_m / submaps.keyframe_spacing_m)
+
+
+def search_caps(config: BathySlamConfig) -> tuple[int, int]:
+    """Pairs scored and loops registered per keyframe at most (0: no cap). "auto" is the
+    keyframes of `pcss.retrieval_passes` / `verification.passes` passes over the keyframe's
+    crop: a number set by d and the spacing, not by the survey's length or its DR sigma."""
+    per_pass = keyframes_per_pass(config.submaps)
+    top_k, per_query = config.pcss.retrieval_top_k, config.verification.max_per_query
+    return (config.pcss.retrieval_passes * per_pass if top_k == "auto" else top_k,
+            config.verification.passes * per_pass if per_query == "auto" else per_query)
 
 
 def _parse_override(item: str) -> tuple[list[str], Any]:
@@ -530,5 +571,11 @@ def load_config(path: str | Path, overrides: Sequence[str] = ()) -> BathySlamCon
 
 
 def dump_config(config: BathySlamConfig) -> str:
-    """The effective config as YAML (what a run used, every default filled in)."""
-    return yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False)
+    """The effective config as YAML (what a run used, every default filled in), and in a
+    closing comment the numbers its "auto" caps stand for."""
+    top_k, per_query = search_caps(config)
+    return (yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False)
+            + f"# caps per keyframe ({keyframes_per_pass(config.submaps)} keyframes a pass): "
+            f"pcss.retrieval_top_k {config.pcss.retrieval_top_k} = {top_k}, "
+            f"verification.max_per_query {config.verification.max_per_query} = {per_query}"
+            " (0: no cap)\n")

@@ -105,6 +105,7 @@ class SlamCore:
         DR frame, for verification (off when `close_loops` is False or in the config);
         `detector` replaces the PCSS one (anything with its interface); `journal` keeps
         each window's measurements, replayed instead of computed where it has them."""
+        config = config.resolved()
         d = config.submaps.crop_half_size_m
         detector = detector or LoopDetector.from_config(
             config.pcss, half_size_m=d, window_pings=config.submaps.half_window_pings,
@@ -244,7 +245,9 @@ class SlamCore:
                         np.array([e[:2] for e in extra], dtype=np.int64), pool, correction)
         entries = found + extra
         loops = list(np.flatnonzero(is_loop))
-        chosen = (self.verifier.select([found[k][1] for k in loops], [sims[k].gamma for k in loops])
+        xy = est[:, :2, 3]
+        used = [np.linalg.norm(xy[found[k][0]] - xy[found[k][1]]) / found[k][2] for k in loops]
+        chosen = (self.verifier.select([found[k][1] for k in loops], used)
                   if self.verifier is not None else [])
         chosen = [int(loops[c]) for c in chosen]
         seeded = sorted(place) if self.verifier is not None else []

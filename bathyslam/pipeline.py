@@ -21,7 +21,7 @@ from typing import Any, Callable, Iterator
 import numpy as np
 
 from bathyslam.compute import Executor, executor
-from bathyslam.config import BathySlamConfig, dump_config
+from bathyslam.config import BathySlamConfig, dump_config, search_caps
 from bathyslam.core import Odometry, SlamCore, SlamResult
 from bathyslam.errors import BathyslamError, Interrupted
 from bathyslam.evaluation.evaluator import LoopTruth, RunEvaluator
@@ -210,7 +210,9 @@ class Run:
                           feature_progress=self.log.progress("detection", "feature maps"))
         s, loops, n_kf = result.seconds, result.loops, len(prep.keyframes)
         n = counts(loops)
+        top_k, per_query = search_caps(cfg)
         self.log.record("detection", s["features"] + s["search"], feature_seconds=s["features"],
+                        retrieval_top_k=top_k,
                         pairs_scored=len(loops), loops=len(loops) - n["no loop"],
                         pairs_per_keyframe=round(len(loops) / max(n_kf, 1), 2),
                         windows=result.windows,
@@ -218,7 +220,8 @@ class Run:
                         place_past_gate=sum(r.past_gate for r in loops))
         verified = [r for r in loops if r.verification is not None]
         if core.verifier is not None:  # verification on
-            self.log.record("verification", s["verification"], verified=len(verified),
+            self.log.record("verification", s["verification"], max_per_query=per_query,
+                            verified=len(verified),
                             accepted=n["accepted"] + n["dropped"], rejected=n["rejected"],
                             reasons=rejection_reasons(loops),
                             seconds_per_loop=round(s["verification"] / len(verified), 4)

@@ -2,7 +2,8 @@
 # antarctica_2019.cereal), read through the same auvlib .cereal path as the real file.
 #   python -m bathyslam simulate configs/synthetic_antarctica.yaml --format auvlib -o data/antarctica_sim
 #   python -m bathyslam run configs/synthetic_antarctica.yaml
-# `benchmarks/bench_scale.py` runs it at 10 %, 30 % and 100 % (simulation.scale 2.3, 6.9, 23).
+# `benchmarks/bench_scale.py` simulates it at 10 %, 30 % and 100 % (simulation.scale 1.85, 6.3,
+# 23) and runs configs/antarctica.yaml on each.
 seed: 7
 dataset:
   format: auvlib
@@ -13,10 +14,6 @@ simulation:
   scale: 23                 # area factor over the demo survey: 24 lines of 5.8 km
   sensors:
     quality: poor
-submaps:
-  keyframe_spacing_m: 100.0   # crops 2 d = 200 m wide still overlap by half; ~1,550 keyframes
+submaps:                    # as configs/antarctica.yaml: every other setting is a default
+  keyframe_spacing_m: 50.0    # ~3,100 keyframes
   crop_half_size_m: 100.0
-pcss:
-  retrieval_top_k: 8          # score each keyframe against its 8 most plausible revisits only
-verification:
-  max_per_query: 2            # register the 2 best loops of each keyframe (highest Gamma)

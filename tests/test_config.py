@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from bathyslam.config import apply_overrides, dump_config, load_config
+from bathyslam.config import apply_overrides, dump_config, load_config, search_caps
 from bathyslam.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -50,6 +50,23 @@ def test_dumped_config_reloads_identically(tmp_path):
     assert load_config(path).model_dump() == cfg.model_dump()
 
 
+def test_auto_caps_follow_d_and_the_spacing_not_the_survey():
+    deep = load_config(ROOT / "configs/antarctica.yaml")
+    assert (deep.pcss.retrieval_top_k, deep.verification.max_per_query) == ("auto", "auto")
+    # 2 sqrt(2) d / spacing = 5.66 -> 6 keyframes a pass; 4 passes scored, 2 registered
+    assert search_caps(deep) == (24, 12)
+    dense = load_config(ROOT / "configs/antarctica.yaml", ["submaps.keyframe_spacing_m=25"])
+    assert search_caps(dense) == (48, 24)
+    fixed = load_config(ROOT / "configs/antarctica.yaml", ["pcss.retrieval_top_k=0",
+                                                            "verification.max_per_query=5"])
+    assert search_caps(fixed) == (0, 5)
+    resolved = deep.resolved()
+    assert (resolved.pcss.retrieval_top_k, resolved.verification.max_per_query) == (24, 12)
+    assert resolved.name == deep.name
+    assert dump_config(deep).rstrip().endswith(
+        "pcss.retrieval_top_k auto = 24, verification.max_per_query auto = 12 (0: no cap)")
+
+
 @pytest.mark.parametrize("override, fragment", [
     ("simulation.mbes.n_beamz=3",
      "simulation.mbes.n_beamz: unknown key (did you mean simulation.mbes.n_beams?)"),
@@ -61,6 +78,8 @@ def test_dumped_config_reloads_identically(tmp_path):
     ("dataset.format=s7k", "dataset.format"),
     ("submaps.crop_half_size_m=0", "submaps.crop_half_size_m"),
     ("nosection.key=1", "nosection: unknown key"),
+    ("pcss.retrieval_top_k=-2", "pcss.retrieval_top_k: Value error, expected auto or a whole"),
+    ("verification.max_per_query=many", "verification.max_per_query: Value error, expected auto"),
 ])
 def test_bad_values_name_file_and_key(override, fragment):
     with pytest.raises(ConfigError) as err:

@@ -134,7 +134,7 @@ def _keyframes(n: int, spacing: float = 10.0) -> list[Keyframe]:
 def test_detector_excludes_recent_and_gates_by_distance():
     kfs = _keyframes(20)
     feats = [compute_maps(k.points, 10) for k in kfs]
-    cfg = PcssConfig(neighbours=10, exclude_recent_pings=500, gate_sigmas=1.0)
+    cfg = PcssConfig(neighbours=10, exclude_recent_pings=500, gate_sigmas=1.0, retrieval_top_k=0)
     pairs = detect(kfs, feats, cfg, gate_sigma_m=lambda ids, q: np.ones(len(ids)), half_size_m=5.0)
     for p in pairs:
         assert kfs[p.query].ping - kfs[p.match].ping >= 500
@@ -188,7 +188,7 @@ def test_position_retrieval_keeps_the_k_candidates_using_least_of_their_gate():
 def test_parallel_scoring_is_identical_to_serial_and_transforms_like_moving_the_points():
     kfs = _keyframes(30)
     feats = [compute_maps(k.points, 10) for k in kfs]
-    cfg = PcssConfig(neighbours=10, exclude_recent_pings=0, gating=False)
+    cfg = PcssConfig(neighbours=10, exclude_recent_pings=0, gating=False, retrieval_top_k=0)
     serial = detect(kfs, feats, cfg, lambda ids, q: np.zeros(len(ids)), 5.0)
     with executor(ComputeConfig(executor="processes", workers=2)) as pool:
         parallel = detect(kfs, feats, cfg, lambda ids, q: np.zeros(len(ids)), 5.0, pool=pool)

@@ -108,7 +108,7 @@ def test_the_online_search_closes_revisits_dead_reckoning_put_beyond_the_crop(sm
                 and np.linalg.norm(truth[i, :2, 3] - truth[q, :2, 3]) < 0.5 * d)
 
     dr = prep.dr
-    in_dr = detect(prep.keyframes, res.features, small_run.run.config.pcss,
+    in_dr = detect(prep.keyframes, res.features, small_run.run.config.resolved().pcss,
                    lambda ids, q: dr.relative_horizontal_sigma(prep.pings[ids], prep.pings[q]), d,
                    window_pings=small_run.run.config.submaps.half_window_pings)
     dr_far = [p for p in in_dr if far(p.match, p.query)]

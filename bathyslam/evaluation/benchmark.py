@@ -192,7 +192,7 @@ def slam_table(run: Run, prep: Prepared, pool, quick: bool) -> dict[str, dict]:
     rows = {} if quick else {"PCSS, online search": _slam_row(run, prep, pool, name="slam-online")}
     features = pool.map(FeatureCache(cfg.pcss), [kf.points for kf in prep.keyframes])
     dr = prep.dr
-    cand = detect(prep.keyframes, features, cfg.pcss,
+    cand = detect(prep.keyframes, features, cfg.resolved().pcss,
                   lambda ids, q: dr.relative_horizontal_sigma(prep.pings[ids], int(prep.pings[q])),
                   run.d, window_pings=cfg.submaps.half_window_pings, pool=pool)
     n_loops = sum(p.is_loop for p in cand)

@@ -228,6 +228,8 @@ class CandidateSearch:
 
     def __init__(self, pings: np.ndarray, features: Sequence[FeatureMaps], cfg: PcssConfig,
                  half_size_m: float, window_pings: int = 0) -> None:
+        if cfg.retrieval_top_k == "auto":
+            raise ValueError("pcss.retrieval_top_k is auto: pass BathySlamConfig.resolved().pcss")
         self.cfg, self.half_size_m, self.window_pings = cfg, half_size_m, window_pings
         self.pings = np.asarray(pings, dtype=np.int64)
         self.index = DescriptorIndex()
