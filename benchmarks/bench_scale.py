@@ -1,13 +1,16 @@
-"""Scaling: the Antarctica-sized survey end to end at 10 %, 30 % and 100 % of its pings.
+"""Scaling: `configs/antarctica.yaml` as shipped on an Antarctica-sized survey at 10, 30, 100 %.
 
     .venv/bin/python benchmarks/bench_scale.py [--data data/scale] [--fractions 10 30 100]
 
 Each size is `configs/synthetic_antarctica.yaml` simulated at a smaller `simulation.scale`
 (same preset, density and line pattern; written once as .cereal under --data and read back
-through the auvlib reader), then `run` in a fresh process. A thread samples the memory (PSS) of
-that process and its workers every second, so each stage gets its wall time and its peak memory.
-The 10 % survey is also run without retrieval (every gated candidate scored exactly): the
-reference the retrieval runs must match. Writes benchmarks/results/scale.md.
+through the auvlib reader), then `run configs/antarctica.yaml` (50 m keyframes, d = 100 m,
+every other setting a default) with only the dataset path and its truth set, in a fresh
+process. A thread samples the memory (PSS) of that process and its workers every second, so
+each stage gets its wall time and its peak memory. The 10 % survey is also run with no caps
+(every gated candidate scored, every loop registered: the reference the capped defaults
+must match) and on a 2-worker dask LocalCluster. Writes benchmarks/results/scale.md with the
+commit it ran on.
 """
 
 from __future__ import annotations
@@ -25,18 +28,29 @@ from results_table import save_table
 from bathyslam.report import RunReport
 
 ROOT = Path(__file__).resolve().parents[1]
-CONFIG = ROOT / "configs" / "synthetic_antarctica.yaml"
+SIMULATED = ROOT / "configs" / "synthetic_antarctica.yaml"
+CONFIG = ROOT / "configs" / "antarctica.yaml"
 SCALE = {10: 1.85, 30: 6.3, 100: 23.0}  # simulation.scale giving ~10 / 30 / 100 % of the pings
 STAGES = ("survey", "navigation", "submaps", "detection", "verification", "graph", "mapping",
           "evaluation", "visualisation")
 
 
 def child(run_dir: str, overrides: list[str]) -> None:
-    """Run the pipeline here, sampling the process tree's RSS per stage; print JSON."""
+    """Run the pipeline here, sampling the process tree's PSS per stage; print JSON. With
+    the override `cluster=N` the run goes to a dask LocalCluster of N one-thread workers."""
     import psutil
 
     from bathyslam.config import load_config
     from bathyslam.pipeline import run
+
+    cluster = [o for o in overrides if o.startswith("cluster=")]
+    if cluster:
+        from distributed import LocalCluster
+
+        overrides.remove(cluster[0])
+        local = LocalCluster(n_workers=int(cluster[0].split("=")[1]), threads_per_worker=1,
+                             processes=True, dashboard_address=None)
+        overrides += ["compute.executor=dask", f"compute.scheduler={local.scheduler_address}"]
 
     me = psutil.Process()
     current, peak, done = ["setup"], {}, threading.Event()
@@ -72,7 +86,7 @@ def survey(data: Path, fraction: int) -> Path:
     """The .cereal of one size, simulated on first use."""
     folder = data / f"{fraction}pct"
     if not (folder / "synthetic_antarctica.cereal").exists():
-        subprocess.run([sys.executable, "-m", "bathyslam", "simulate", str(CONFIG), "--format",
+        subprocess.run([sys.executable, "-m", "bathyslam", "simulate", str(SIMULATED), "--format",
                         "auvlib", "-o", str(folder), "--set", f"simulation.scale={SCALE[fraction]}"],
                        cwd=ROOT, check=True)
     return folder
@@ -97,35 +111,56 @@ def main() -> None:
     results = []
     for fraction in args.fractions:
         folder = survey(args.data, fraction)
-        cases = [("retrieval", [])]
+        cases = [("shipped", "shipped", [])]
         if fraction == 10:
-            cases.append(("no retrieval", ["pcss.retrieval_top_k=0"]))
-        for label, extra in cases:
+            cases += [("no caps", "no-caps", ["pcss.retrieval_top_k=0", "verification.max_per_query=0"]),
+                      ("shipped, dask LocalCluster (2 workers)", "dask", ["cluster=2"])]
+        for label, slug, extra in cases:
             print(f"{fraction} %, {label} ...", flush=True)
-            results.append((fraction, label, measure(folder, f"{fraction}pct-{label.replace(' ', '-')}", extra)))
-    save_table("scale", "Scaling to an Antarctica-sized survey (2 cores)", table(results))
+            results.append((fraction, label, measure(folder, f"{fraction}pct-{slug}", extra)))
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, text=True,
+                            stdout=subprocess.PIPE).stdout.strip()
+    save_table("scale", f"`run configs/antarctica.yaml` on Antarctica-sized surveys (2 cores, "
+               f"commit {commit})", table(results))
 
 
 def table(results: list) -> list[str]:
     """Three tables: time per stage, peak memory per stage, what was found and how well."""
-    head = "| survey | search | pings | keyframes | pairs scored exactly | per keyframe |"
-    rows = [head + "".join(f" {s} (s) |" for s in STAGES) + " total (s) |",
-            "| --- | --- |" + " ---: |" * (4 + len(STAGES) + 1)]
+    rows = ["| survey | run | pings | keyframes | caps: top k / per query | pairs scored | per "
+            "keyframe | loops registered |" + "".join(f" {s} (s) |" for s in STAGES)
+            + " total (s) | without evaluation (s) |",
+            "| --- | --- |" + " ---: |" * (6 + len(STAGES) + 2)]
     for f, label, r in results:
         st = r["stages"]
+        det, ver = st["detection"], st.get("verification", {})
         rows.append(f"| {f} % | {label} | {st['survey']['pings']:,} | {st['submaps']['keyframes']:,} | "
-                    f"{st['detection']['pairs_scored']:,} | {st['detection']['pairs_per_keyframe']:.1f} |"
+                    f"{det['retrieval_top_k']} / {ver.get('max_per_query', '-')} | "
+                    f"{det['pairs_scored']:,} | {det['pairs_per_keyframe']:.1f} | "
+                    f"{ver.get('verified', 0):,} |"
                     + "".join(f" {st[s]['seconds']:.1f} |" if s in st else " - |" for s in STAGES)
-                    + f" {r['wall_s']:.0f} |")
+                    + f" {r['wall_s']:.0f} | {r['wall_s'] - st.get('evaluation', {}).get('seconds', 0):.0f} |")
+    rows += ["", "Evaluation (truth only: loop labels, the paper's protocol, ATE) is not part of "
+             "a run on real data, hence the last column.", "", "Per item, wall time over the item count (2 workers, so about half the one-core "
+             "time): feature maps per keyframe, search and Gamma per pair scored, verification "
+             "per loop registered.", "",
+             "| survey | run | feature maps (ms / keyframe) | search + Gamma (ms / pair) | "
+             "verification (ms / loop) |", "| --- | --- | ---: | ---: | ---: |"]
+    for f, label, r in results:
+        st = r["stages"]
+        det, ver = st["detection"], st.get("verification", {})
+        n_kf, pairs = st["submaps"]["keyframes"], max(det["pairs_scored"], 1)
+        rows.append(f"| {f} % | {label} | {1e3 * det['feature_seconds'] / n_kf:.0f} | "
+                    f"{1e3 * (det['seconds'] - det['feature_seconds']) / pairs:.1f} | "
+                    f"{1e3 * ver.get('seconds_per_loop', 0):.0f} |")
     rows += ["", "Peak memory (PSS of the run and its worker processes, GiB) per stage:", "",
-             "| survey | search |" + "".join(f" {s} |" for s in STAGES) + " peak |",
+             "| survey | run |" + "".join(f" {s} |" for s in STAGES) + " peak |",
              "| --- | --- |" + " ---: |" * (len(STAGES) + 1)]
     for f, label, r in results:
         peak = r["peak_rss"]
         rows.append(f"| {f} % | {label} |" + "".join(
             f" {peak[s] / 2**30:.2f} |" if s in peak else " - |" for s in STAGES)
             + f" {max(peak.values()) / 2**30:.2f} |")
-    rows += ["", "| survey | search | loops proposed | candidate AP | AP, paper protocol | "
+    rows += ["", "| survey | run | loops proposed | candidate AP | AP, paper protocol | "
              "AP, position-free | accepted by verification | kept | precision kept | "
              "ATE DR -> optimised (m) | consistency before -> after (m) |",
              "| --- | --- |" + " ---: |" * 9]
