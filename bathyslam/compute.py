@@ -16,6 +16,7 @@ from dataclasses import fields, is_dataclass
 from functools import cache, partial
 from typing import Any, Callable, Hashable, Iterable, Iterator, Protocol, Sequence
 
+import numpy as np
 from threadpoolctl import ThreadpoolController
 
 from bathyslam.config import ComputeConfig
@@ -89,7 +90,8 @@ class ProcessExecutor(_Local):
 class DaskExecutor:
     """Tasks on a dask.distributed cluster, gathered back in input order. Shared data is
     scattered once per key and stays on the cluster while the executor lives; a dataclass
-    item travels as its fields, so that the references in them reach the task as values."""
+    item travels as its fields, so that the references in them reach the task as values;
+    an array item (a keyframe's points) is scattered, so the task graph holds references."""
 
     def __init__(self, client) -> None:
         self.client = client
@@ -106,6 +108,11 @@ class DaskExecutor:
         calls = [(type(item), {f.name: getattr(item, f.name) for f in fields(item)})
                  if is_dataclass(item) and not isinstance(item, type) else (None, item)
                  for item in items]
+        arrays = [n for n, (kind, value) in enumerate(calls) if isinstance(value, np.ndarray)]
+        if arrays:
+            scattered = self.client.scatter([calls[n][1] for n in arrays], hash=False)
+            for n, ref in zip(arrays, scattered):
+                calls[n] = (None, ref)
         futures = self.client.map(partial(_remote, fn), calls, pure=False)
         for done, _ in enumerate(as_completed(futures), start=1):
             if progress:

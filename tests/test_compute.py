@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -44,6 +46,18 @@ def test_dask_local_cluster_equals_serial():
                                   dashboard_address=None, host="127.0.0.1") as cluster:
         remote = _maps(ComputeConfig(executor="dask", scheduler=cluster.scheduler_address), clouds)
     assert all(np.array_equal(a, b) for a, b in zip(serial, remote))
+
+
+def test_dask_scatters_array_items_instead_of_putting_them_in_the_graph():
+    distributed = pytest.importorskip("distributed")
+    arrays = [np.full((500_000, 3), float(k)) for k in range(4)]  # 48 MB in all
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None, host="127.0.0.1") as cluster:
+        with executor(ComputeConfig(executor="dask", scheduler=cluster.scheduler_address)) as pool:
+            with warnings.catch_warnings():
+                warnings.filterwarnings("error", "Sending large graph")
+                sums = pool.map(np.sum, arrays)
+    assert sums == [1_500_000.0 * k for k in range(4)]
 
 
 def test_dask_needs_a_reachable_scheduler():
