@@ -31,6 +31,7 @@ Range = Annotated[tuple[float, float], AfterValidator(_ordered)]
 
 
 def _cap(value: Any) -> int | str:
+    """A per-keyframe cap: "auto" or a count (one message, not one per union branch)."""
     if value == "auto" or (type(value) is int and value >= 0):
         return value
     raise ValueError("expected auto or a whole number >= 0 (0: no cap)")
