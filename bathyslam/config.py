@@ -253,6 +253,10 @@ class NavigationConfig(StrictModel):
     provided_sigma_frac: float = Field(
         0.01, gt=0, description="provided poses: horizontal sigma per metre travelled")
     provided_sigma_z_m: float = Field(0.5, gt=0, description="provided poses: vertical sigma")
+    jump_m: float = Field(
+        1.0, ge=0, description="a ping-to-ping step that departs from the local motion by more "
+        "than this is a navigation jump (a fix, a bottom-lock regain): submaps stop there and "
+        "poses across it get its size as sigma (0 = off)")
 
 
 class SubmapConfig(StrictModel):

@@ -11,6 +11,11 @@ wandering heading) are carried as *consider* terms added to the filter's covaria
 `DeadReckoning.relative_covariance`. Provided mode uses a dataset's own poses with a
 covariance growing with travelled distance. Covariances are in gtsam's Pose3 tangent order
 [rotation, translation], expressed in the body frame of the (later) pose.
+
+Either way the track can jump: a filter that regains bottom lock corrects its position in a
+step, and a vehicle's own navigation jumps at fixes. `position_jumps` finds those steps;
+submaps do not span them, and the covariance of any relative pose across one gains the
+jump's size as a sigma (the filter's covariance says nothing about a correction's error).
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 from scipy.spatial.transform import Rotation, Slerp
 
 from bathyslam.config import NavigationConfig
@@ -28,6 +34,9 @@ from bathyslam.survey import Survey
 # Madgwick's world frame is x = magnetic north, y = west, z = up; ENU = Rz(+90 deg) of it
 _NWU_TO_ENU = Rotation.from_euler("z", 90, degrees=True)
 _FLOOR = 1e-10  # keeps covariances positive definite at zero distance
+JUMP_WINDOW = 5  # steps either side whose median velocity is the local motion
+JUMP_FRAC = 0.5  # ... and a jump departs from it by more than this share of the step too,
+# so that sparse pings (seconds apart, speed changing between them) are not jumps
 
 
 @dataclass(frozen=True)
@@ -41,6 +50,9 @@ class DeadReckoning:
     deviation_levers: np.ndarray  # (P, 2, 4) d[yaw, p] / d(cos, sin deviation coefficient)
     config: NavigationConfig
     mode: str
+    jumps: np.ndarray  # (J,) steps k (ping k to k + 1) where the position jumps, increasing
+    jump_sizes_m: np.ndarray  # (J,) how far each departs from the local motion
+    jump_variance: np.ndarray  # (P,) sum of the squared jump sizes before each ping
 
     def relative(self, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
         """Relative pose T_i^-1 T_j and its 6x6 covariance (frame j, [rot, trans])."""
@@ -82,7 +94,7 @@ class DeadReckoning:
         deviation = (np.radians(cfg.compass_deviation_sigma_deg) ** 2
                      * (g[..., 1:3] ** 2).sum(axis=(-2, -1)))
         var = (random + cfg.dvl_scale_sigma**2 * (D**2).sum(axis=-1) + 2 * q_psi * L**3 / 3.0
-               + deviation)
+               + deviation + 2 * (self.jump_variance[j] - self.jump_variance[i]))
         return np.sqrt(var)
 
     def _world_covariance(self, i: int | None, j: int) -> np.ndarray:
@@ -102,7 +114,7 @@ class DeadReckoning:
             random = self.random_position_cov[j]
         else:
             random = _psd(self.random_position_cov[j] - self.random_position_cov[i])
-        lever = q_psi * L**3 / 3.0
+        lever = q_psi * L**3 / 3.0 + self.jump_variance[j] - self.jump_variance[i0]
         cov[3:, 3:] = (random + cfg.dvl_scale_sigma**2 * np.outer(D, D)
                        + np.diag([lever, lever, 0.0]) + _FLOOR * np.eye(3))
         g = self.deviation_levers[j] - (0.0 if i is None else self.deviation_levers[i])
@@ -289,6 +301,25 @@ def deviation_levers(poses: np.ndarray) -> np.ndarray:
     return out
 
 
+def position_jumps(poses: np.ndarray, t_s: np.ndarray, jump_m: float
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Steps k (ping k to k + 1) whose horizontal displacement departs from the local motion
+    (the median velocity of the JUMP_WINDOW steps either side, times the step's duration) by
+    more than `jump_m` and by more than JUMP_FRAC of that motion; and by how much (m).
+    `jump_m` 0 finds none."""
+    step = np.diff(poses[:, :2, 3], axis=0)
+    if jump_m <= 0 or len(step) < 2:
+        return np.zeros(0, dtype=np.int64), np.zeros(0)
+    dt = np.maximum(np.diff(t_s), 0.0)
+    velocity = step / np.maximum(dt, 1e-9)[:, None]
+    w = JUMP_WINDOW
+    around = sliding_window_view(np.pad(velocity, ((w, w), (0, 0)), mode="edge"), 2 * w + 1, axis=0)
+    expected = np.median(np.delete(around, w, axis=2), axis=2) * dt[:, None]
+    off = np.linalg.norm(step - expected, axis=1)
+    jumps = np.flatnonzero((off > jump_m) & (off > JUMP_FRAC * np.linalg.norm(expected, axis=1)))
+    return jumps, off[jumps]
+
+
 def dead_reckon(survey: Survey, cfg: NavigationConfig) -> DeadReckoning:
     """Dead-reckoned pose, covariance and distance for every ping of the survey."""
     if survey.n_pings < 2:
@@ -313,9 +344,13 @@ def dead_reckon(survey: Survey, cfg: NavigationConfig) -> DeadReckoning:
         random_cov = np.zeros((survey.n_pings, 3, 3))
         random_cov[:] = np.diag([0.0, 0.0, cfg.provided_sigma_z_m**2])
     distance = travelled(poses[:, :3, 3])
+    jumps, sizes = position_jumps(poses, survey.ping_time_s, cfg.jump_m)
+    variance = np.zeros(survey.n_pings)
+    np.add.at(variance, jumps + 1, sizes**2)
     dr = DeadReckoning(poses=poses, covariances=np.empty(0), distance_m=distance,
                        random_position_cov=random_cov, deviation_levers=deviation_levers(poses),
-                       config=cfg, mode=mode)
+                       config=cfg, mode=mode, jumps=jumps, jump_sizes_m=sizes,
+                       jump_variance=np.cumsum(variance))
     return replace(dr, covariances=_absolute_covariances(dr))
 
 

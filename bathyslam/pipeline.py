@@ -171,11 +171,13 @@ class Run:
         with self.log.stage("navigation") as entry:
             dr = dead_reckon(data, cfg.navigation)
             write_tum(self.folder.path("trajectory_dr.tum"), data.ping_time_s, dr.poses)
-            entry.update(mode=dr.mode, distance_m=round(float(dr.distance_m[-1]), 2))
+            entry.update(mode=dr.mode, distance_m=round(float(dr.distance_m[-1]), 2),
+                         jumps=len(dr.jumps), largest_jump_m=round(float(dr.jump_sizes_m.max(
+                             initial=0.0)), 2))
         with self.log.stage("submaps") as entry:
             world = data.world_soundings(dr.poses)
             keyframes, skipped = build_keyframes(data, dr.poses, dr.distance_m, cfg.submaps,
-                                                 cfg.seed, world=world)
+                                                 cfg.seed, world=world, breaks=dr.jumps)
             entry.update(keyframes=len(keyframes), skipped_too_few_points=skipped)
             if len(keyframes) < 2:
                 entry["no_loops_because"] = (
@@ -197,7 +199,8 @@ class Run:
 
         def crop_of(k: int) -> np.ndarray:
             kf = prep.keyframes[k]
-            return full_crop(prep.world_dr, prep.survey.ping_offsets, kf.ping, kf.pose, cfg.submaps)
+            return full_crop(prep.world_dr, prep.survey.ping_offsets, kf.ping, kf.pose, cfg.submaps,
+                             breaks=prep.dr.jumps)
 
         journal = None if self.folder.state is None else WindowJournal(
             self.folder.state / ("loops" if close_loops else "proposals"))  # `run` or `loops`

@@ -4,7 +4,9 @@ Pings are accumulated with the dead-reckoned poses (relative poses to the keyfra
 back to the DR world frame, which is the same as georeferencing each ping with its own DR
 pose). The crop is a square of half-size d around the keyframe, axis-aligned in the world
 (default: revisits at other headings crop the same ground) or in the vehicle's heading, or
-a cylinder of radius d (the paper's ablation).
+a cylinder of radius d (the paper's ablation). The +-n pings stop at the navigation's jumps
+(`DeadReckoning.jumps`): soundings placed on both sides of a jump disagree by its size, and a
+crop that held both would carry that error into every loop it takes part in.
 """
 
 from __future__ import annotations
@@ -63,23 +65,36 @@ def unique_rows(points: np.ndarray) -> np.ndarray:
     return p[keep]
 
 
+def ping_window(ping: int, n: int, n_pings: int, breaks: np.ndarray = ()) -> tuple[int, int]:
+    """Pings lo..hi-1: the +-n around `ping`, stopping at the `breaks` (sorted steps k: the
+    track jumps between ping k and k + 1)."""
+    lo, hi = max(ping - n, 0), min(ping + n + 1, n_pings)
+    k = int(np.searchsorted(breaks, ping))  # breaks[k - 1] < ping <= breaks[k]
+    if k > 0:
+        lo = max(lo, int(breaks[k - 1]) + 1)
+    if k < len(breaks):
+        hi = min(hi, int(breaks[k]) + 1)
+    return lo, hi
+
+
 def full_crop(world: np.ndarray, offsets: np.ndarray, ping: int, pose: np.ndarray,
-              cfg: SubmapConfig) -> np.ndarray:
-    """The keyframe's whole crop (before sampling): the +-n pings around `ping`, cropped."""
-    n = cfg.half_window_pings
-    lo, hi = max(ping - n, 0), min(ping + n + 1, len(offsets) - 1)
+              cfg: SubmapConfig, *, breaks: np.ndarray = ()) -> np.ndarray:
+    """The keyframe's whole crop (before sampling): the +-n pings around `ping` (not past a
+    break, see `ping_window`), cropped."""
+    lo, hi = ping_window(ping, cfg.half_window_pings, len(offsets) - 1, breaks)
     return crop(world[offsets[lo]:offsets[hi]], pose, cfg)
 
 
 def build_keyframes(survey: Survey, poses: np.ndarray, distance_m: np.ndarray,
-                    cfg: SubmapConfig, seed: int, *, world: np.ndarray | None = None
-                    ) -> tuple[list[Keyframe], int]:
+                    cfg: SubmapConfig, seed: int, *, world: np.ndarray | None = None,
+                    breaks: np.ndarray = ()) -> tuple[list[Keyframe], int]:
     """Keyframes with sampled submaps from DR poses; returns (keyframes, skipped count).
-    `world` is the soundings georeferenced with `poses`, when the caller has them."""
+    `world` is the soundings georeferenced with `poses`, when the caller has them; no
+    submap spans a step in `breaks` (the navigation's jumps)."""
     world = survey.world_soundings(poses) if world is None else world
     keyframes, skipped = [], 0
     for ping in keyframe_pings(distance_m, cfg.keyframe_spacing_m):
-        cropped = full_crop(world, survey.ping_offsets, int(ping), poses[ping], cfg)
+        cropped = full_crop(world, survey.ping_offsets, int(ping), poses[ping], cfg, breaks=breaks)
         if len(cropped) < cfg.min_points:
             skipped += 1
             continue

@@ -39,7 +39,8 @@ def main() -> None:
         cfg = load_config(ROOT / path, [f"submaps.keyframe_spacing_m={spacing}"])
         survey = simulate(cfg.simulation, cfg.seed).survey
         dr = dead_reckon(survey, cfg.navigation)
-        kfs, _ = build_keyframes(survey, dr.poses, dr.distance_m, cfg.submaps, cfg.seed)
+        kfs, _ = build_keyframes(survey, dr.poses, dr.distance_m, cfg.submaps, cfg.seed,
+                                 breaks=dr.jumps)
         pings = np.array([k.ping for k in kfs])
         truth_xy = survey.true_poses[pings, :2, 3]
         pairs, labels = balanced_pairs(truth_xy, pings, cfg.submaps.crop_half_size_m,

@@ -73,7 +73,8 @@ def prepare(family: str, name: str, path: str, spacing: float, per_class: int) -
     cfg = load_config(ROOT / path, overrides)
     survey = simulate(cfg.simulation, cfg.seed).survey
     dr = dead_reckon(survey, cfg.navigation)
-    kfs, _ = build_keyframes(survey, dr.poses, dr.distance_m, cfg.submaps, cfg.seed)
+    kfs, _ = build_keyframes(survey, dr.poses, dr.distance_m, cfg.submaps, cfg.seed,
+                                 breaks=dr.jumps)
     pings = np.array([k.ping for k in kfs])
     pairs, labels = balanced_pairs(survey.true_poses[pings, :2, 3], pings,
                                    cfg.submaps.crop_half_size_m, cfg.pcss.exclude_recent_pings,

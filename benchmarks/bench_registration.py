@@ -60,9 +60,11 @@ def main() -> None:
         truth = survey.true_poses
         dr = dead_reckon(survey, cfg.navigation)
         world = survey.world_soundings(dr.poses)
-        kfs, _ = build_keyframes(survey, dr.poses, dr.distance_m, cfg.submaps, cfg.seed, world=world)
+        kfs, _ = build_keyframes(survey, dr.poses, dr.distance_m, cfg.submaps, cfg.seed, world=world,
+                                 breaks=dr.jumps)
         pos, neg = pairs_by_truth(kfs, truth, dr, cfg, args.pairs, np.random.default_rng(cfg.seed))
-        crops = {k: full_crop(world, survey.ping_offsets, kfs[k].ping, kfs[k].pose, cfg.submaps)
+        crops = {k: full_crop(world, survey.ping_offsets, kfs[k].ping, kfs[k].pose, cfg.submaps,
+                             breaks=dr.jumps)
                  for pair in pos + neg for k in pair}
         for method in METHODS:
             vc = cfg.verification.model_copy(update={"method": method})

@@ -7,7 +7,9 @@ import pytest
 
 from bathyslam.config import NavigationConfig
 from bathyslam.evaluation.drift import drift_metrics
-from bathyslam.navigation import dead_reckon, integrate_dvl_gyro
+from bathyslam.geometry import make_poses
+from bathyslam.navigation import (JUMP_FRAC, JUMP_WINDOW, dead_reckon, integrate_dvl_gyro,
+                                  position_jumps)
 from bathyslam.sim.simulate import simulate
 from bathyslam.survey import DvlData, Survey
 from conftest import tiny_config
@@ -119,3 +121,70 @@ def test_provided_mode_uses_the_poses_and_a_distance_model():
     assert sigma_h == pytest.approx(np.sqrt(2) * 0.02 * dr.distance_m[k], rel=0.2)
     with pytest.raises(Exception, match="nothing to dead-reckon"):
         dead_reckon(Survey(**{**vars(s), "imu": None, "dvl": None}), cfg)
+
+
+def _track(n: int = 300, dt: float = 1.0, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Poses of a vehicle turning at 1 deg a ping with 2 cm position noise, and ping times."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) * dt
+    yaw = np.radians(np.arange(n) * 1.0)
+    speed = 2.0 * (1 + 0.1 * np.sin(t / 30.0))
+    xy = np.cumsum(np.column_stack([np.cos(yaw), np.sin(yaw)]) * (speed * dt)[:, None], axis=0)
+    xy += rng.normal(0.0, 0.02, xy.shape)
+    R = np.array([[[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]] for a in yaw])
+    return make_poses(R, np.column_stack([xy, np.full(n, -50.0)])), t
+
+
+def _slow_jumps(poses, t, jump_m):
+    """position_jumps one step at a time (steps past either end repeat the end step)."""
+    n = len(poses) - 1
+
+    def velocity(m):
+        m = min(max(m, 0), n - 1)
+        return (poses[m + 1, :2, 3] - poses[m, :2, 3]) / (t[m + 1] - t[m])
+
+    out = []
+    for k in range(n):
+        around = [velocity(m) for m in range(k - JUMP_WINDOW, k + JUMP_WINDOW + 1) if m != k]
+        expected = np.median(around, axis=0) * (t[k + 1] - t[k])
+        off = np.linalg.norm(poses[k + 1, :2, 3] - poses[k, :2, 3] - expected)
+        if off > jump_m and off > JUMP_FRAC * np.linalg.norm(expected):
+            out.append((k, off))
+    return out
+
+
+def test_position_jumps_finds_steps_off_the_local_motion_as_a_slow_loop_does():
+    poses, t = _track()
+    assert len(position_jumps(poses, t, 1.0)[0]) == 0  # turning, speed changing, noise: none
+    for k, size in ((2, 3.0), (120, 9.0), (121, 4.0), (297, 1.5)):
+        poses[k + 1:, 0, 3] += size  # the track jumps between ping k and k + 1
+    jumps, sizes = position_jumps(poses, t, 1.0)
+    assert jumps.tolist() == [2, 120, 121, 297]
+    assert np.allclose(sizes, [3.0, 9.0, 4.0, 1.5], atol=0.15)
+    slow = _slow_jumps(poses, t, 1.0)
+    assert [k for k, _ in slow] == jumps.tolist()
+    assert np.allclose([s for _, s in slow], sizes)
+    assert len(position_jumps(poses, t, 0.0)[0]) == 0  # 0 turns it off
+
+
+def test_sparse_pings_changing_speed_are_not_jumps():
+    poses, t = _track(n=12, dt=9.0)  # a cut-out with pings seconds apart
+    poses[6:, 0, 3] += 4.0  # 4 m against 18 m steps: a speed change, not a jump
+    assert len(position_jumps(poses, t, 1.0)[0]) == 0
+
+
+def test_a_jump_widens_every_relative_covariance_across_it():
+    _, s = _survey()
+    cfg = NavigationConfig(provided_sigma_frac=0.01)
+    provided = Survey(**{**vars(s), "imu": None, "dvl": None, "provided_poses": s.true_poses.copy()})
+    smooth = dead_reckon(provided, cfg)
+    provided.provided_poses[201:, :2, 3] += [6.0, 8.0]  # a 10 m fix between pings 200 and 201
+    dr = dead_reckon(provided, cfg)
+    assert dr.jumps.tolist() == [200] and dr.jump_sizes_m[0] == pytest.approx(10.0, abs=0.2)
+    across = dr.relative_covariance(150, 250)[3:5, 3:5] - smooth.relative_covariance(150, 250)[3:5, 3:5]
+    assert np.allclose(np.diag(across), dr.jump_sizes_m[0] ** 2, rtol=0.05)
+    assert np.allclose(dr.relative_covariance(210, 250), smooth.relative_covariance(210, 250),
+                       rtol=1e-3)  # both after it
+    i = np.array([0, 150, 199, 201, 300])
+    full = [np.sqrt(np.trace(dr._world_covariance(int(k), 400)[3:5, 3:5])) for k in i]
+    assert np.allclose(dr.relative_horizontal_sigma(i, 400), full, rtol=1e-6)

@@ -12,7 +12,8 @@ import pytest
 
 from bathyslam.config import SubmapConfig
 from bathyslam.evaluation.loops import average_precision, balanced_pairs, evaluate, pair_labels
-from bathyslam.submaps import build_keyframes, crop, keyframe_pings, unique_rows
+from bathyslam.submaps import (build_keyframes, crop, full_crop, keyframe_pings, ping_window,
+                               unique_rows)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -53,6 +54,29 @@ def test_build_keyframes_is_seeded_and_skips_thin_crops(tiny_deep):
     assert all(len(k.points) == 2048 and k.n_cropped > 2048 for k in a)
     strict = SubmapConfig(keyframe_spacing_m=100, crop_half_size_m=100, min_points=10**7)
     assert build_keyframes(s, poses, dist, strict, seed=1) == ([], len(a))
+
+
+def test_submaps_stop_at_the_navigation_jumps(tiny_deep):
+    assert ping_window(50, 10, 100) == (40, 61)
+    assert ping_window(50, 10, 100, np.array([44, 55, 80])) == (45, 56)  # jumps 44|45, 55|56
+    assert ping_window(45, 10, 100, np.array([44])) == (45, 56)
+    assert ping_window(44, 10, 100, np.array([44])) == (34, 45)
+    assert ping_window(5, 10, 8, np.array([2])) == (3, 8)
+    s = tiny_deep.survey
+    poses = s.true_poses
+    cfg = SubmapConfig(keyframe_spacing_m=100, crop_half_size_m=100, half_window_pings=60)
+    world = s.world_soundings(poses)
+    k = 200
+    whole = full_crop(world, s.ping_offsets, k, poses[k], cfg)
+    cut = full_crop(world, s.ping_offsets, k, poses[k], cfg, breaks=np.array([180, 230]))
+    own = crop(world[s.ping_offsets[181]:s.ping_offsets[231]], poses[k], cfg)
+    assert len(cut) < len(whole) and np.array_equal(cut, own)
+    dist = np.r_[0, np.cumsum(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1))]
+    kfs, _ = build_keyframes(s, poses, dist, cfg, seed=1, world=world, breaks=np.array([180, 230]))
+    near = next(kf for kf in kfs if 181 <= kf.ping <= 230)
+    assert near.n_cropped == len(full_crop(world, s.ping_offsets, near.ping, near.pose, cfg,
+                                           breaks=np.array([180, 230])))
+    assert near.n_cropped < len(full_crop(world, s.ping_offsets, near.ping, near.pose, cfg))
 
 
 def test_average_precision_matches_brute_force():

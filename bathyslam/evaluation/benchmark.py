@@ -81,7 +81,7 @@ def _rebuilt(run: Run, prep: Prepared, **submaps) -> tuple[list, np.ndarray]:
     (by ping; -1 where the variant has no keyframe there)."""
     cfg = run.config.submaps.model_copy(update=submaps)
     kfs, _ = build_keyframes(prep.survey, prep.dr.poses, prep.dr.distance_m, cfg, run.config.seed,
-                             world=prep.world_dr)
+                             world=prep.world_dr, breaks=prep.dr.jumps)
     where = {kf.ping: k for k, kf in enumerate(kfs)}
     return kfs, np.array([where.get(int(p), -1) for p in prep.pings])
 
