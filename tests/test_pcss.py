@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -221,3 +225,21 @@ def test_public_feature_maps_uses_the_config():
     assert np.array_equal(public(pts).maps, compute_maps(pts, 100, "surface_variation").maps)
     quad = public(pts, PcssConfig(neighbours=20, curvature="quadric"))
     assert np.array_equal(quad.maps, compute_maps(pts, 20, "quadric").maps)
+
+
+def test_a_process_that_paired_clouds_can_still_fork_workers():
+    """pykdtree's OpenMP: a parent that ran a thread team makes forked workers hang."""
+    code = ("import numpy as np\n"
+            "from concurrent.futures import ProcessPoolExecutor\n"
+            "from bathyslam.pcss.features import FeatureMaps\n"
+            "from bathyslam.pcss.similarity import nearest_similarity\n"
+            "def pair(seed):\n"
+            "    r = np.random.default_rng(seed)\n"
+            "    a, b = (FeatureMaps(points=r.random((20000, 3)), maps=r.random((20000, 6))) for _ in 'ab')\n"
+            "    return float(nearest_similarity(a, b).sum())\n"
+            "if __name__ == '__main__':\n"
+            "    first = pair(0)\n"
+            "    with ProcessPoolExecutor(2) as pool:\n"
+            "        assert list(pool.map(pair, [0, 0])) == [first, first]\n")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=30,
+                   env={**os.environ, "OMP_NUM_THREADS": "2"})

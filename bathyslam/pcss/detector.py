@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
 import numpy as np
+from pykdtree.kdtree import KDTree
 from scipy.spatial import cKDTree
 
 from bathyslam.compute import SerialExecutor
@@ -164,7 +165,8 @@ class PairScorer:
                 if self.transform is not None:
                     T = self.transform[k]
                     fm = FeatureMaps(points=fm.points @ T[:3, :3].T + T[:3, 3], maps=fm.maps)
-                self._prepared[k] = (fm, cKDTree(fm.points))
+                points = np.ascontiguousarray(fm.points, dtype=np.float64)
+                self._prepared[k] = (FeatureMaps(points=points, maps=fm.maps), KDTree(points))
         return self._prepared[k]
 
     def score(self, i: int, j: int) -> Similarity:

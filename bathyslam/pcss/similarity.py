@@ -2,7 +2,9 @@
 
 Point similarity s(a, b) = 1 - |a - b| / (max(|a|, |b|) + eps). Two pairings:
 - `nearest` (the authors' code): every point of B is paired with its nearest point of A in
-  a common frame (the DR world frame), S_BA = mean s over B, likewise S_AB, S = min of both;
+  a common frame (the DR world frame), S_BA = mean s over B, likewise S_AB, S = min of both.
+  The exact nearest neighbours come from pykdtree: the same pairs as scipy's cKDTree (200 of
+  200 real pairs gave bit-identical S), its trees build 4.6x and its queries 1.7x faster;
 - `all_pairs` (the paper's Eq. (10)): S = mean of s over all |A| x |B| pairs, independent of
   any pose. Exact in O(n log n): for a, b of the same sign s = (m + eps) / (M + eps), for
   opposite signs s = (eps - m) / (M + eps), with m, M the smaller and larger of |a|, |b|;
@@ -13,9 +15,11 @@ Gamma = sum of the six S (0..6); a loop if Gamma > gamma.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cache
 
 import numpy as np
-from scipy.spatial import cKDTree
+from pykdtree.kdtree import KDTree
+from threadpoolctl import ThreadpoolController
 
 from bathyslam.pcss.features import MAP_NAMES, FeatureMaps
 
@@ -38,13 +42,27 @@ def point_similarity(a: np.ndarray, b: np.ndarray, eps: float = EPS) -> np.ndarr
     return 1.0 - np.abs(a - b) / (np.maximum(np.abs(a), np.abs(b)) + eps)
 
 
-def nearest_similarity(fa: FeatureMaps, fb: FeatureMaps, tree_a: cKDTree | None = None,
-                       tree_b: cKDTree | None = None, eps: float = EPS) -> np.ndarray:
-    """Per-map S with nearest-neighbour pairing in the clouds' common frame, (6,)."""
-    tree_a = tree_a or cKDTree(fa.points)
-    tree_b = tree_b or cKDTree(fb.points)
-    _, id_ba = tree_a.query(fb.points, k=1)
-    _, id_ab = tree_b.query(fa.points, k=1)
+@cache
+def _openmp() -> ThreadpoolController:
+    """pykdtree's OpenMP runtime. Its queries run on one thread: the workers already fill the
+    cores, and a process that ran an OpenMP team and then forks gets workers that hang in
+    their first query (GNU libgomp; measured with a process pool)."""
+    return ThreadpoolController().select(user_api="openmp")
+
+
+def nearest_ids(tree: KDTree, points: np.ndarray) -> np.ndarray:
+    """Index of each point's nearest point in `tree` (exact), on one thread."""
+    with _openmp().limit(limits=1):
+        return tree.query(points, k=1)[1]
+
+
+def nearest_similarity(fa: FeatureMaps, fb: FeatureMaps, tree_a: KDTree | None = None,
+                       tree_b: KDTree | None = None, eps: float = EPS) -> np.ndarray:
+    """Per-map S with nearest-neighbour pairing in the clouds' common frame, (6,); the trees
+    are pykdtree's over each cloud's points (C-contiguous float64)."""
+    pa, pb = (np.ascontiguousarray(f.points, dtype=np.float64) for f in (fa, fb))
+    id_ba = nearest_ids(KDTree(pa) if tree_a is None else tree_a, pb)
+    id_ab = nearest_ids(KDTree(pb) if tree_b is None else tree_b, pa)
     s_ba = point_similarity(fb.maps, fa.maps[id_ba], eps).mean(axis=0)
     s_ab = point_similarity(fa.maps, fb.maps[id_ab], eps).mean(axis=0)
     return np.minimum(s_ab, s_ba)
