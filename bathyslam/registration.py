@@ -61,31 +61,48 @@ def transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def height_grid(points: np.ndarray, origin: np.ndarray, cell_m: float,
-                shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """Mean z per cell of a grid starting at `origin` (x, y), and the covered-cell mask."""
-    ij = np.floor((points[:, :2] - origin) / cell_m).astype(np.int64)
-    ok = np.all((ij >= 0) & (ij < shape), axis=1)
-    flat = ij[ok, 0] * shape[1] + ij[ok, 1]
+                shape: tuple[int, int], first: np.ndarray | tuple[int, int] = (0, 0)
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Mean z per cell of the grid of `shape` whose cell (0, 0) is cell `first` of the lattice
+    starting at `origin` (x, y), and the covered-cell mask."""
+    ij = np.floor((points[:, :2] - origin) / cell_m).astype(np.int64) - np.asarray(first)
+    i, j = ij[:, 0], ij[:, 1]
+    ok = (i >= 0) & (i < shape[0]) & (j >= 0) & (j < shape[1])  # not np.all(axis=1): 10x slower
+    flat = i[ok] * shape[1] + j[ok]
     n = np.bincount(flat, minlength=shape[0] * shape[1]).reshape(shape)
     z = np.bincount(flat, weights=points[ok, 2], minlength=shape[0] * shape[1]).reshape(shape)
     mask = n > 0
     return np.where(mask, z / np.maximum(n, 1), 0.0), mask.astype(float)
 
 
-def masked_ncc(ref: np.ndarray, ref_mask: np.ndarray, mov: np.ndarray, mov_mask: np.ndarray,
-               max_lag: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Normalised cross-correlation of two masked grids of one shape for every integer shift
-    up to `max_lag` cells along each axis (None: every shift that overlaps).
+def overlapping(ref_shape: tuple[int, int], mov_shape: tuple[int, int],
+                lags: tuple[tuple[int, int], tuple[int, int]] | None = None
+                ) -> list[tuple[int, int]]:
+    """The shifts of `lags` ((lo, hi) per axis; None: all) at which grids of these shapes
+    can overlap (a range with lo > hi where none does)."""
+    reach = [(-(b - 1), a - 1) for a, b in zip(ref_shape, mov_shape)]
+    return reach if lags is None else [(max(lo, r0), min(hi, r1))
+                                       for (lo, hi), (r0, r1) in zip(lags, reach)]
 
-    Element [k, l] is the NCC over the cells both cover when `mov` is moved by (k - L0,
-    l - L1) cells, L = min(max_lag, n - 1) per axis, with its overlap count and the mean
-    difference ref - mov there (Padfield's masked NCC, all sums as FFT correlations). Six
-    forward and six inverse real FFTs, each of a side n + L: a circular correlation that
-    long equals the linear one at every lag up to L.
+
+def masked_ncc(ref: np.ndarray, ref_mask: np.ndarray, mov: np.ndarray, mov_mask: np.ndarray,
+               lags: tuple[tuple[int, int], tuple[int, int]] | None = None
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Normalised cross-correlation of two masked grids (shapes may differ) for every integer
+    shift t in `lags` ((lo, hi) per axis, inclusive; None: every shift that overlaps), where
+    `mov` moved by t puts its cell v on `ref`'s cell v + t.
+
+    Element [k, l] is the NCC over the cells both cover at t = (lo0 + k, lo1 + l), with its
+    overlap count and the mean difference ref - mov there (Padfield's masked NCC, all sums as
+    FFT correlations). Six forward and six inverse real FFTs of the least size whose circular
+    correlation equals the linear one at every shift asked for.
     """
-    lags = [n - 1 if max_lag is None else min(int(max_lag), n - 1) for n in ref.shape]
-    size = [sp_fft.next_fast_len(n + L, real=True) for n, L in zip(ref.shape, lags)]
-    rows, cols = (np.r_[N - L:N, :L + 1] for N, L in zip(size, lags))
+    lags = overlapping(ref.shape, mov.shape, lags)
+    if any(lo > hi for lo, hi in lags):
+        return np.zeros((0, 0)), np.zeros((0, 0)), np.zeros((0, 0))
+    size = [sp_fft.next_fast_len(max(a - lo, hi + b), real=True)
+            for a, b, (lo, hi) in zip(ref.shape, mov.shape, lags)]
+    rows, cols = (np.arange(lo, hi + 1) % N for N, (lo, hi) in zip(size, lags))
 
     def spectrum(a: np.ndarray) -> np.ndarray:
         return sp_fft.rfft2(a, s=size)
@@ -111,16 +128,31 @@ def coarse_offset(target: np.ndarray, source: np.ndarray, cell_m: float, max_shi
                   min_overlap: float) -> tuple[np.ndarray, float] | None:
     """World translation (3,) that best overlays `source` on `target` by height-grid NCC,
     searching horizontal shifts up to `max_shift_m`, and its NCC; None when no shift
-    overlaps enough."""
-    lo = np.minimum(target[:, :2].min(axis=0), source[:, :2].min(axis=0))
-    hi = np.maximum(target[:, :2].max(axis=0), source[:, :2].max(axis=0))
-    shape = tuple(int(v) for v in np.ceil((hi - lo) / cell_m) + 1)
-    ref, ref_mask = height_grid(target, lo, cell_m, shape)
-    mov, mov_mask = height_grid(source, lo, cell_m, shape)
-    lag = [min(n - 1, max(int(min(max_shift_m / cell_m, n)), 0)) for n in shape]
-    ncc, n, dz = masked_ncc(ref, ref_mask, mov, mov_mask, max_lag=max(lag))
-    sx, sy = np.meshgrid(np.arange(ncc.shape[0]) - lag[0], np.arange(ncc.shape[1]) - lag[1],
-                         indexing="ij")
+    overlaps enough. Each cloud is gridded over its own extent, on one lattice, so a wide
+    shift bound costs FFTs of the two crops' size, not of their union plus the bound."""
+    def extent(points: np.ndarray) -> np.ndarray:  # (2, 2): min and max of x and y
+        # per column: numpy's axis-0 reduction over (n, 2) runs an inner loop of 2, 10x slower
+        return np.array([[points[:, c].min() for c in (0, 1)], [points[:, c].max() for c in (0, 1)]])
+
+    box_t, box_s = extent(target), extent(source)
+    lo = np.minimum(box_t[0], box_s[0])
+
+    def grid(points: np.ndarray, box: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        first = np.floor((box[0] - lo) / cell_m).astype(np.int64)
+        last = np.floor((box[1] - lo) / cell_m).astype(np.int64)
+        return (*height_grid(points, lo, cell_m, tuple(int(v) for v in last - first + 1), first),
+                first)
+
+    ref, ref_mask, first_ref = grid(target, box_t)
+    mov, mov_mask, first_mov = grid(source, box_s)
+    bound = int(max(np.floor(max_shift_m / cell_m), 0))
+    offset = first_mov - first_ref  # a world shift s is the grids' shift s + offset
+    lags = overlapping(ref.shape, mov.shape, [(int(o) - bound, int(o) + bound) for o in offset])
+    ncc, n, dz = masked_ncc(ref, ref_mask, mov, mov_mask, lags=lags)
+    if not ncc.size:
+        return None
+    sx, sy = np.meshgrid(np.arange(lags[0][0], lags[0][1] + 1) - offset[0],
+                         np.arange(lags[1][0], lags[1][1] + 1) - offset[1], indexing="ij")
     need = min_overlap * min(ref_mask.sum(), mov_mask.sum())
     valid = (np.hypot(sx, sy) * cell_m <= max_shift_m) & (n >= need)
     if not valid.any():

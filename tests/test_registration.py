@@ -7,8 +7,8 @@ import pytest
 
 from bathyslam.config import VerificationConfig
 from bathyslam.geometry import euler_to_matrix, make_poses
-from bathyslam.registration import (LoopVerifier, _voxels, coarse_offset, masked_ncc, transform,
-                                    verify)
+from bathyslam.registration import (LoopVerifier, _voxels, coarse_offset, masked_ncc, overlapping,
+                                    transform, verify)
 
 D = 100.0  # crop half-size
 
@@ -48,22 +48,24 @@ def scenario(h, dr_error=(8.0, -5.0, 0.5)):
     return target, source_dr, pose_i, dr_j, np.linalg.solve(pose_i, true_j)
 
 
-@pytest.mark.parametrize("max_lag", [None, 0, 2, 4, 9])
-def test_masked_ncc_matches_brute_force(max_lag):
+@pytest.mark.parametrize("lags", [None, ((-2, 3), (1, 4)), ((-20, 20), (-1, 1)), ((3, 9), (0, 0))])
+@pytest.mark.parametrize("mov_shape", [(5, 6), (3, 8)])
+def test_masked_ncc_matches_brute_force(mov_shape, lags):
     rng = np.random.default_rng(0)
-    ref, mov = rng.normal(size=(5, 6)), rng.normal(size=(5, 6))
-    rm, mm = (rng.random((5, 6)) > 0.3).astype(float), (rng.random((5, 6)) > 0.3).astype(float)
-    ncc, n, dz = masked_ncc(ref, rm, mov, mm, max_lag=max_lag)
-    lag = [s - 1 if max_lag is None else min(max_lag, s - 1) for s in (5, 6)]
-    assert ncc.shape == n.shape == dz.shape == (2 * lag[0] + 1, 2 * lag[1] + 1)
+    ref, mov = rng.normal(size=(5, 6)), rng.normal(size=mov_shape)
+    rm, mm = (rng.random((5, 6)) > 0.3).astype(float), (rng.random(mov_shape) > 0.3).astype(float)
+    ncc, n, dz = masked_ncc(ref, rm, mov, mm, lags=lags)
+    (lo0, hi0), (lo1, hi1) = overlapping((5, 6), mov_shape, lags)
+    assert ncc.shape == n.shape == dz.shape == (max(hi0 - lo0 + 1, 0), max(hi1 - lo1 + 1, 0))
+    assert lo0 >= -(mov_shape[0] - 1) and hi0 <= 4  # only shifts that can overlap
     for k in range(ncc.shape[0]):
         for l in range(ncc.shape[1]):
-            sx, sy = k - lag[0], l - lag[1]
+            sx, sy = lo0 + k, lo1 + l
             a, b = [], []
             for x in range(5):
                 for y in range(6):
                     u, v = x - sx, y - sy
-                    if 0 <= u < 5 and 0 <= v < 6 and rm[x, y] and mm[u, v]:
+                    if 0 <= u < mov_shape[0] and 0 <= v < mov_shape[1] and rm[x, y] and mm[u, v]:
                         a.append(ref[x, y])
                         b.append(mov[u, v])
             assert n[k, l] == len(a)
