@@ -9,11 +9,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from bathyslam.config import SubmapConfig
 from bathyslam.evaluation.loops import average_precision, balanced_pairs, evaluate, pair_labels
-from bathyslam.submaps import (build_keyframes, crop, full_crop, keyframe_pings, ping_window,
-                               unique_rows)
+from bathyslam.submaps import (build_keyframes, crop, full_crop, keyframe_pings,
+                               lexicographic_order, ping_window, unique_rows)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -38,6 +40,19 @@ def test_crops_square_cylinder_vehicle_and_duplicates():
     local = veh[:, :2] @ pose[:2, :2]
     assert np.all(np.abs(local) <= 10 + 1e-9)
     assert not np.all(np.abs(veh[:, :2]) <= 10)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 60), st.integers(1, 5), st.integers(0, 2**32 - 1))
+def test_lexicographic_order_and_unique_rows_match_lexsort(n, levels, seed):
+    rng = np.random.default_rng(seed)
+    p = rng.integers(0, levels, (n, 3)) * 0.5  # few values: ties and exact duplicates
+    p[rng.random(n) < 0.3, 0] = -0.0  # -0.0 and 0.0 tie too
+    p[:, 1:] += rng.random((n, 2)) < 0.2
+    expect = np.lexsort((p[:, 2], p[:, 1], p[:, 0]))
+    assert np.array_equal(lexicographic_order(p), expect)
+    rows = sorted({tuple(r) for r in p.tolist()})
+    assert np.array_equal(unique_rows(p), np.array(rows).reshape(-1, 3))
 
 
 def test_build_keyframes_is_seeded_and_skips_thin_crops(tiny_deep):
