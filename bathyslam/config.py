@@ -301,7 +301,7 @@ class PcssConfig(StrictModel):
     retrieval_top_k: Cap = Field(
         "auto", description="score only the k best gated candidates per keyframe (0 = every "
         "one: cost grows with the survey; auto = the keyframes of retrieval_passes passes)")
-    retrieval_passes: int = Field(2, ge=1, le=1000, description="auto retrieval_top_k: passes "
+    retrieval_passes: int = Field(4, ge=1, le=1000, description="auto retrieval_top_k: passes "
                                   "over the query's crop whose keyframes are scored")
     retrieval: Literal["position", "descriptor"] = Field(
         "position", description="how the top k are ranked: position (least of the DR gate used) "

@@ -53,19 +53,18 @@ def test_dumped_config_reloads_identically(tmp_path):
 def test_auto_caps_follow_d_and_the_spacing_not_the_survey():
     deep = load_config(ROOT / "configs/antarctica.yaml")
     assert (deep.pcss.retrieval_top_k, deep.verification.max_per_query) == ("auto", "auto")
-    # 2 sqrt(2) d / spacing = 5.66 -> 6 keyframes a pass; 2 passes scored, 2 registered
-    assert search_caps(deep) == (12, 12)
-    dense = load_config(ROOT / "configs/antarctica.yaml", ["submaps.keyframe_spacing_m=25",
-                                                            "pcss.retrieval_passes=3"])
-    assert search_caps(dense) == (36, 24)
+    # 2 sqrt(2) d / spacing = 5.66 -> 6 keyframes a pass; 4 passes scored, 2 registered
+    assert search_caps(deep) == (24, 12)
+    dense = load_config(ROOT / "configs/antarctica.yaml", ["submaps.keyframe_spacing_m=25"])
+    assert search_caps(dense) == (48, 24)
     fixed = load_config(ROOT / "configs/antarctica.yaml", ["pcss.retrieval_top_k=0",
                                                             "verification.max_per_query=5"])
     assert search_caps(fixed) == (0, 5)
     resolved = deep.resolved()
-    assert (resolved.pcss.retrieval_top_k, resolved.verification.max_per_query) == (12, 12)
+    assert (resolved.pcss.retrieval_top_k, resolved.verification.max_per_query) == (24, 12)
     assert resolved.name == deep.name
     assert dump_config(deep).rstrip().endswith(
-        "pcss.retrieval_top_k auto = 12, verification.max_per_query auto = 12 (0: no cap)")
+        "pcss.retrieval_top_k auto = 24, verification.max_per_query auto = 12 (0: no cap)")
 
 
 @pytest.mark.parametrize("override, fragment", [
