@@ -13,15 +13,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bathyslam.compute import executor
+from bathyslam.compute import SerialExecutor, executor
 from bathyslam.config import ComputeConfig, config_from_dict
 from bathyslam.core import SlamResult
+from bathyslam.evaluation.evaluator import RunEvaluator
 from bathyslam.evaluation.robustness import false_loops
 from bathyslam.evaluation.trajectory import ate
 from bathyslam.graph import optimise
 from bathyslam.io.native import write_survey
 from bathyslam.loop_table import write_loops_csv
 from bathyslam.pcss.detector import detect
+from bathyslam.pcss.features import FeatureMaps
 from bathyslam.pipeline import Mapped, Prepared, Run
 from bathyslam.sim.simulate import simulate
 
@@ -203,6 +205,32 @@ def test_twenty_percent_false_loops_leave_the_ate_within_ten_percent(small_run):
     injected = optimise(prep.dr.poses[pings], list(res.odometry), [*loops, *bad], cfg)
     assert np.all(injected.loop_weights[len(loops):] < 0.1)  # every false loop disowned
     assert ate(injected.poses, truth[pings])["ate_rmse_m"] <= 1.1 * ate(clean.poses, truth[pings])["ate_rmse_m"]
+
+
+def test_the_protocol_sends_a_cluster_each_keyframes_maps_once():
+    """The evaluator's balanced protocol on a cluster: the maps go to the shared data, not
+    into every task graph (60 MB of them here: dask warns of graphs over 10 MB)."""
+    distributed = pytest.importorskip("distributed")
+    rng = np.random.default_rng(0)
+    n, pts = 40, 20_000
+    xy = np.column_stack([300.0 * (np.arange(n) % 20), np.zeros(n)])  # two passes over 20 places
+    features = [FeatureMaps(points=np.column_stack([xy[k] + rng.uniform(-100, 100, (pts, 2)),
+                                                    rng.normal(size=pts)]),
+                            maps=rng.random((pts, 6))) for k in range(n)]
+    pings = np.arange(n) * 2000
+    truth = np.tile(np.eye(4), (pings[-1] + 1, 1, 1))
+    truth[pings, :2, 3] = xy
+    cfg = config_from_dict({"submaps": {"keyframe_spacing_m": 50.0, "crop_half_size_m": 100.0}})
+    evaluator = RunEvaluator(cfg, truth, pings)
+    positions = np.column_stack([xy, np.zeros(n)])
+    expect, _ = evaluator.protocol(features, positions, SerialExecutor())
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None, host="127.0.0.1") as cluster:
+        with executor(ComputeConfig(executor="dask", scheduler=cluster.scheduler_address)) as pool:
+            with warnings.catch_warnings():
+                warnings.filterwarnings("error", "Sending large graph")
+                got, _ = evaluator.protocol(features, positions, pool)
+    assert got == expect and expect["paper_protocol"]["positives"] > 0
 
 
 @pytest.mark.parametrize("kind", ["processes", "dask"])

@@ -10,6 +10,7 @@ Trajectories: ATE / RPE of DR and the optimised poses, DR drift.
 
 from __future__ import annotations
 
+import uuid
 from dataclasses import dataclass
 
 import numpy as np
@@ -93,8 +94,9 @@ class RunEvaluator:
                                        cfg.exclude_recent_pings, rng)
         if not len(pairs):
             return {}, {}
-        paper = score_pairs(pairs, features, cfg, pool, progress).sum(axis=1)
-        free = position_free_scores(features, positions, pairs, cfg, pool)
+        key = uuid.uuid4().hex  # these maps' name in the executor's shared data: sent once
+        paper = score_pairs(pairs, features, cfg, pool, progress, shared_as=key).sum(axis=1)
+        free = position_free_scores(features, positions, pairs, cfg, pool, shared_as=key)
         return ({"paper_protocol": evaluate(paper, labels, cfg.score_threshold),
                  "position_free_protocol": evaluate(free, labels, cfg.score_threshold)},
                 {"paper protocol": (paper, labels), "position-free protocol": (free, labels)})

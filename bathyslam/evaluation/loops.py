@@ -117,16 +117,18 @@ def plot_pr(curves: dict[str, tuple[np.ndarray, np.ndarray]], path: Path, title:
 
 
 def position_free_scores(features, positions: np.ndarray, pairs: np.ndarray, cfg,
-                         pool=None) -> np.ndarray:
+                         pool=None, *, shared_as: str | None = None) -> np.ndarray:
     """Gamma of each pair with both crops shifted so their keyframes sit at x = y = 0."""
-    return position_free_similarities(features, positions, pairs, cfg, pool).sum(axis=1)
+    return position_free_similarities(features, positions, pairs, cfg, pool,
+                                      shared_as=shared_as).sum(axis=1)
 
 
 def position_free_similarities(features, positions: np.ndarray, pairs: np.ndarray, cfg,
-                               pool=None) -> np.ndarray:
+                               pool=None, *, shared_as: str | None = None) -> np.ndarray:
     """The six S (pairs, 6) of each pair with both crops shifted so their keyframes sit at
-    x = y = 0 (what a vehicle whose DR drifted by more than d sees); `positions` (K, 3)."""
+    x = y = 0 (what a vehicle whose DR drifted by more than d sees); `positions` (K, 3).
+    `shared_as` as for `score_pairs`."""
     centre = np.tile(np.eye(4), (len(positions), 1, 1))
     centre[:, :2, 3] = -positions[:, :2]
-    return score_pairs(pairs, features, cfg, pool or SerialExecutor(),
+    return score_pairs(pairs, features, cfg, pool or SerialExecutor(), shared_as=shared_as,
                        transform=None if cfg.pairing == "all_pairs" else centre)
