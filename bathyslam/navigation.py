@@ -70,7 +70,8 @@ class DeadReckoning:
           e(psi) z x dp along the track between i and j (the levers, accumulated per ping);
         - a slowly wandering remainder: heading variance q L, position q L^3 / 3;
         - the growth of the filter's own (random) position covariance from i to j, and the
-          DVL scale error along the displacement D (sigma_s^2 D D^T).
+          DVL scale error along the displacement D (sigma_s^2 D D^T);
+        - the track's jumps between i and j, each its size squared on both horizontal axes.
         A constant compass error rotates both poses alike and cancels. In provided mode the
         random part is (sigma_frac * L)^2 horizontally.
         """
@@ -114,9 +115,9 @@ class DeadReckoning:
             random = self.random_position_cov[j]
         else:
             random = _psd(self.random_position_cov[j] - self.random_position_cov[i])
-        lever = q_psi * L**3 / 3.0 + self.jump_variance[j] - self.jump_variance[i0]
+        horizontal = q_psi * L**3 / 3.0 + self.jump_variance[j] - self.jump_variance[i0]
         cov[3:, 3:] = (random + cfg.dvl_scale_sigma**2 * np.outer(D, D)
-                       + np.diag([lever, lever, 0.0]) + _FLOOR * np.eye(3))
+                       + np.diag([horizontal, horizontal, 0.0]) + _FLOOR * np.eye(3))
         g = self.deviation_levers[j] - (0.0 if i is None else self.deviation_levers[i])
         cov[2:, 2:] += np.radians(cfg.compass_deviation_sigma_deg) ** 2 * (g.T @ g)
         return cov
