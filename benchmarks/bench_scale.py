@@ -6,8 +6,9 @@ Each size is `configs/synthetic_antarctica.yaml` simulated at a smaller `simulat
 (same preset, density and line pattern; written once as .cereal under --data and read back
 through the auvlib reader), then `run configs/antarctica.yaml` (50 m keyframes, d = 100 m,
 every other setting a default) with only the dataset path and its truth set, in a fresh
-process. A thread samples the memory (PSS) of that process and its workers every second, so
-each stage gets its wall time and its peak memory. The 10 % survey is also run with no caps
+process and cold (an earlier run's folder, feature cache included, is removed first). A
+thread samples the memory (PSS) of that process and its workers every second, so each stage
+gets its wall time and its peak memory. The 10 % survey is also run with no caps
 (every gated candidate scored, every loop registered: the reference the capped defaults
 must match) and on a 2-worker dask LocalCluster. Writes benchmarks/results/scale.md with the
 commit it ran on.
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import subprocess
 import sys
 import threading
@@ -93,10 +95,13 @@ def survey(data: Path, fraction: int) -> Path:
 
 
 def measure(folder: Path, name: str, extra: list[str]) -> dict:
+    """One row, run cold: an earlier run's folder (and its feature cache) is removed first."""
     overrides = [f"dataset.path={folder / 'synthetic_antarctica.cereal'}",
                  f"dataset.truth={folder / 'truth'}", *extra]
-    out = subprocess.run([sys.executable, __file__, "--child", str(ROOT / "runs" / "bench-scale" / name),
-                          *overrides], cwd=ROOT, check=True, stdout=subprocess.PIPE, text=True)
+    run_dir = ROOT / "runs" / "bench-scale" / name
+    shutil.rmtree(run_dir, ignore_errors=True)
+    out = subprocess.run([sys.executable, __file__, "--child", str(run_dir), *overrides], cwd=ROOT,
+                         check=True, stdout=subprocess.PIPE, text=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
