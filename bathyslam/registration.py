@@ -60,6 +60,13 @@ def transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     return points @ T[:3, :3].T + T[:3, 3]
 
 
+def extent(points: np.ndarray) -> np.ndarray:
+    """(2, k): the least and greatest value of each column of (n, k) points, column by
+    column (numpy's axis-0 reduction over so few columns runs 10x slower)."""
+    cols = range(points.shape[1])
+    return np.array([[points[:, c].min() for c in cols], [points[:, c].max() for c in cols]])
+
+
 def height_grid(points: np.ndarray, origin: np.ndarray, cell_m: float,
                 shape: tuple[int, int], first: np.ndarray | tuple[int, int] = (0, 0)
                 ) -> tuple[np.ndarray, np.ndarray]:
@@ -130,11 +137,7 @@ def coarse_offset(target: np.ndarray, source: np.ndarray, cell_m: float, max_shi
     searching horizontal shifts up to `max_shift_m`, and its NCC; None when no shift
     overlaps enough. Each cloud is gridded over its own extent, on one lattice, so a wide
     shift bound costs FFTs of the two crops' size, not of their union plus the bound."""
-    def extent(points: np.ndarray) -> np.ndarray:  # (2, 2): min and max of x and y
-        # per column: numpy's axis-0 reduction over (n, 2) runs an inner loop of 2, 10x slower
-        return np.array([[points[:, c].min() for c in (0, 1)], [points[:, c].max() for c in (0, 1)]])
-
-    box_t, box_s = extent(target), extent(source)
+    box_t, box_s = extent(target[:, :2]), extent(source[:, :2])
     lo = np.minimum(box_t[0], box_s[0])
 
     def grid(points: np.ndarray, box: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -184,8 +187,9 @@ def _voxels(a: np.ndarray, b: np.ndarray, voxel_m: float) -> tuple[np.ndarray, n
     """The voxels two clouds occupy, each as a sorted array of one integer key per voxel
     (a row-wise np.unique of the voxel indices gave the same sets at several times the cost)."""
     ia, ib = (np.floor(c / voxel_m).astype(np.int64) for c in (a, b))
-    lo = np.minimum(ia.min(axis=0), ib.min(axis=0))
-    span = np.maximum(ia.max(axis=0), ib.max(axis=0)) - lo + 1
+    ea, eb = extent(ia), extent(ib)
+    lo = np.minimum(ea[0], eb[0])
+    span = np.maximum(ea[1], eb[1]) - lo + 1
     return tuple(np.unique(((i[:, 0] - lo[0]) * span[1] + (i[:, 1] - lo[1])) * span[2]
                            + (i[:, 2] - lo[2])) for i in (ia, ib))
 
