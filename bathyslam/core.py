@@ -38,7 +38,7 @@ from bathyslam.pcss.detector import LoopDetector
 from bathyslam.pcss.features import FeatureMaps
 from bathyslam.pcss.place import PlaceMatch, PlaceSearch
 from bathyslam.registration import LoopVerifier
-from bathyslam.submaps import Keyframe
+from bathyslam.submaps import Keyframe, overlap_reach_m
 from bathyslam.uncertainty import PairSigma, RelativeSigma
 
 Progress = Callable[[int, int], None]
@@ -107,9 +107,12 @@ class SlamCore:
         each window's measurements, replayed instead of computed where it has them."""
         config = config.resolved()
         d = config.submaps.crop_half_size_m
+        # PCSS scores only crops that can share ground in the estimate, unless the place
+        # search looks at those it leaves (their records then carry Gamma too)
+        reach = np.inf if config.pcss.place_search else overlap_reach_m(config.submaps)
         detector = detector or LoopDetector.from_config(
             config.pcss, half_size_m=d, window_pings=config.submaps.half_window_pings,
-            cache_folder=cache_folder)
+            cache_folder=cache_folder, reach_m=reach)
         verifier = (LoopVerifier.from_config(config.verification, half_size_m=d, crop_of=crop_of)
                     if close_loops and config.verification.enabled else None)
         place = (PlaceSearch.from_config(config.pcss, half_size_m=d) if config.pcss.place_search

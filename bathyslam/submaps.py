@@ -55,6 +55,12 @@ def crop(points: np.ndarray, pose: np.ndarray, cfg: SubmapConfig) -> np.ndarray:
     return unique_rows(points[keep])
 
 
+def overlap_reach_m(cfg: SubmapConfig) -> float:
+    """The farthest apart two keyframes can be and their crops still share ground: 2 sqrt(2) d
+    for squares (corner to corner, whatever their headings), 2 d for cylinders."""
+    return 2.0 * cfg.crop_half_size_m * (1.0 if cfg.crop == "cylinder" else np.sqrt(2.0))
+
+
 def lexicographic_order(points: np.ndarray) -> np.ndarray:
     """np.lexsort((z, y, x)) of (N, 3) rows, 5x faster: a stable sort by x, then lexsort only
     for the rows whose x is tied (exact duplicates among them)."""

@@ -13,13 +13,14 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from bathyslam.compute import SerialExecutor, executor
-from bathyslam.config import ComputeConfig, PcssConfig
+from bathyslam.config import ComputeConfig, PcssConfig, SubmapConfig
 from bathyslam.pcss import feature_maps, similarity
 from bathyslam.pcss.features import FeatureMaps, compute_maps
-from bathyslam.pcss.detector import CandidateSearch, descriptor, detect, score_pairs
+from bathyslam.pcss.detector import (CandidateSearch, LoopDetector, descriptor, detect,
+                                     score_pairs)
 from bathyslam.pcss.similarity import (all_pairs_mean, nearest_similarity, point_similarity,
                                        sort_map)
-from bathyslam.submaps import Keyframe
+from bathyslam.submaps import Keyframe, overlap_reach_m
 
 
 def terrain_cloud(n: int, seed: int, size: float = 40.0) -> np.ndarray:
@@ -187,6 +188,35 @@ def test_position_retrieval_keeps_the_k_candidates_using_least_of_their_gate():
         ids, gate = search(q, xy, lambda ids: sigma(ids, q))
         assert list(ids) == sorted(i for _, i in sorted(brute)[:4])
         assert np.allclose(gate, np.sqrt(2) * 5.0 + 3.0 * sigma(ids, q))
+
+
+def test_the_reach_leaves_out_of_the_top_k_those_whose_crops_share_no_ground():
+    """Wide gates (sigma 10 m, crops 5 m): the top 4 by gate use, then only those within
+    the reach; the budget is not refilled from further down the ranking."""
+    kfs = _keyframes(40, spacing=3.0)
+    feats = [compute_maps(k.points, 10) for k in kfs]
+    cfg = PcssConfig(neighbours=10, exclude_recent_pings=300, retrieval_top_k=4)
+    xy = np.array([k.position[:2] for k in kfs])
+    sigma = lambda ids: np.full(len(ids), 10.0)
+    pings = np.array([k.ping for k in kfs])
+    wide = CandidateSearch(pings, feats, cfg, 5.0)
+    near = CandidateSearch(pings, feats, cfg, 5.0, reach_m=8.0)
+    cut = 0
+    for q in range(40):
+        ids, gate = wide(q, xy, sigma)
+        keep = np.linalg.norm(xy[ids] - xy[q], axis=1) <= 8.0
+        got, got_gate = near(q, xy, sigma)
+        assert list(got) == list(ids[keep]) and np.array_equal(got_gate, gate[keep])
+        cut += int((~keep).sum())
+    assert cut  # some of the top 4 were past the reach
+
+
+def test_the_reach_is_where_two_crops_stop_sharing_ground_and_only_for_the_nearest_pairing():
+    assert overlap_reach_m(SubmapConfig(keyframe_spacing_m=5.0, crop_half_size_m=10.0)) == pytest.approx(20 * np.sqrt(2))
+    assert overlap_reach_m(SubmapConfig(keyframe_spacing_m=5.0, crop_half_size_m=10.0,
+                                        crop="cylinder")) == 20.0
+    assert LoopDetector(PcssConfig(), half_size_m=10.0, reach_m=28.0).reach_m == 28.0
+    assert LoopDetector(PcssConfig(pairing="all_pairs"), half_size_m=10.0, reach_m=28.0).reach_m == np.inf
 
 
 def test_parallel_scoring_is_identical_to_serial_and_transforms_like_moving_the_points():

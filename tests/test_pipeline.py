@@ -97,6 +97,14 @@ def test_loops_fix_the_trajectory_and_the_map(small_run):
     assert mp["after"]["consistency_mean_m"] <= 0.5 * mp["before"]["consistency_mean_m"]
 
 
+def test_the_core_scores_only_crops_that_can_share_ground_in_its_estimate(small_run):
+    """Without the place search, no pair is scored whose crops the estimate puts too far
+    apart to overlap (2 sqrt(2) d for square crops), though the gates reach further."""
+    loops, d = small_run.result.loops, small_run.run.d
+    assert max(r.distance_m for r in loops) <= 2 * np.sqrt(2) * d
+    assert max(r.gate_m for r in loops) > 2 * np.sqrt(2) * d
+
+
 def test_the_online_search_closes_revisits_dead_reckoning_put_beyond_the_crop(small_run):
     """Revisits (truly < d/2 apart) that DR puts more than 2 d off, so their DR crops share
     no ground: the detector in the DR frame proposes few of them; the core, searching where

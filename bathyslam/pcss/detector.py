@@ -226,13 +226,17 @@ def score_pairs(pairs: np.ndarray, features: Sequence[FeatureMaps], cfg: PcssCon
 
 class CandidateSearch:
     """Which earlier keyframes a keyframe is scored against (step 2 above), in whatever
-    frame the caller places them: the SLAM core's current estimate, or DR."""
+    frame the caller places them: the SLAM core's current estimate, or DR. With `reach_m`,
+    only keyframes that close in that frame: the nearest pairing compares the two crops
+    where the frame puts them, so crops that share no ground there cannot score as a loop
+    for a reason of their own."""
 
     def __init__(self, pings: np.ndarray, features: Sequence[FeatureMaps], cfg: PcssConfig,
-                 half_size_m: float, window_pings: int = 0) -> None:
+                 half_size_m: float, window_pings: int = 0, *, reach_m: float = np.inf) -> None:
         if cfg.retrieval_top_k == "auto":
             raise ValueError("pcss.retrieval_top_k is auto: pass BathySlamConfig.resolved().pcss")
         self.cfg, self.half_size_m, self.window_pings = cfg, half_size_m, window_pings
+        self.reach_m = reach_m
         self.pings = np.asarray(pings, dtype=np.int64)
         self.index = DescriptorIndex()
         self.features = features
@@ -276,7 +280,16 @@ class CandidateSearch:
                  ) -> tuple[np.ndarray, np.ndarray]:
         """The candidates of keyframe q and their gates; call in survey order (the
         descriptor index grows). `position` retrieval keeps the k that use the least of
-        their gate."""
+        their gate; of the k, those past `reach_m` are left out afterwards (the budget is
+        not refilled: it stays the one the caps were chosen for)."""
+        ids, gate = self._retrieved(q, xy, sigma_m)
+        if np.isfinite(self.reach_m):
+            near = np.linalg.norm(xy[ids] - xy[q], axis=1) <= self.reach_m
+            ids, gate = ids[near], gate[near]
+        return ids, gate
+
+    def _retrieved(self, q: int, xy: np.ndarray, sigma_m: Callable[[np.ndarray], np.ndarray]
+                   ) -> tuple[np.ndarray, np.ndarray]:
         cfg, k = self.cfg, self.cfg.retrieval_top_k
         ids, gate = self.eligible(q, xy, sigma_m)
         if cfg.retrieval == "descriptor":
@@ -294,11 +307,14 @@ class CandidateSearch:
 class LoopDetector:
     """The PCSS detector as the SLAM core uses it: feature maps of every keyframe computed
     once (in parallel, optionally cached on disk), then per keyframe in survey order the
-    gated candidates around its position and the exact Gamma of those pairs."""
+    gated candidates around its position and the exact Gamma of those pairs. With the
+    `nearest` pairing, candidates are also within `reach_m` (the farthest apart two crops
+    can be and still share ground) in the frame the search uses."""
 
     def __init__(self, cfg: PcssConfig, *, half_size_m: float, window_pings: int = 0,
-                 cache_folder: Path | None = None) -> None:
+                 cache_folder: Path | None = None, reach_m: float = np.inf) -> None:
         self.cfg, self.half_size_m, self.window_pings = cfg, half_size_m, window_pings
+        self.reach_m = reach_m if cfg.pairing == "nearest" else np.inf
         self.cache = FeatureCache(cfg, cache_folder)
         self.features: list[FeatureMaps] = []
         self._search: CandidateSearch | None = None
@@ -306,9 +322,9 @@ class LoopDetector:
 
     @classmethod
     def from_config(cls, cfg: PcssConfig, *, half_size_m: float, window_pings: int = 0,
-                    cache_folder: Path | None = None) -> "LoopDetector":
+                    cache_folder: Path | None = None, reach_m: float = np.inf) -> "LoopDetector":
         return cls(cfg, half_size_m=half_size_m, window_pings=window_pings,
-                   cache_folder=cache_folder)
+                   cache_folder=cache_folder, reach_m=reach_m)
 
     def add_keyframes(self, keyframes: Sequence[Keyframe], pool=None,
                       progress: Progress | None = None) -> list[FeatureMaps]:
@@ -317,7 +333,8 @@ class LoopDetector:
         self.features = pool.map(self.cache, [kf.points for kf in keyframes], progress=progress)
         self._key = uuid.uuid4().hex  # names these maps among the executor's shared data
         self._search = CandidateSearch(np.array([kf.ping for kf in keyframes]), self.features,
-                                       self.cfg, self.half_size_m, self.window_pings)
+                                       self.cfg, self.half_size_m, self.window_pings,
+                                       reach_m=self.reach_m)
         return self.features
 
     def candidates(self, q: int, xy: np.ndarray, sigma_m: Callable[[np.ndarray], np.ndarray]
