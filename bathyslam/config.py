@@ -337,10 +337,13 @@ class VerificationConfig(StrictModel):
         "small_gicp", description="fine registration back end (small_gicp measured best)")
     coarse_cell_frac: float = Field(0.02, gt=0, description="height-grid cell of the coarse search / d")
     min_coarse_ncc: float = Field(0.85, ge=-1, le=1, description="least height-grid NCC to try ICP")
-    voxel_frac: float = Field(0.02, gt=0, description="ICP down-sampling voxel / d")
     correspondence_schedule: list[Annotated[float, Field(gt=0)]] = Field(
         [2.0, 0.5], min_length=1, description="ICP max correspondence distance per round / cell")
-    max_iterations: int = Field(30, ge=1, description="ICP iterations per round")
+    voxel_schedule: list[Annotated[float, Field(gt=0)]] = Field(
+        [0.04, 0.02], min_length=1, description="ICP down-sampling voxel per round / d (the "
+        "last round's clouds are also the checks')")
+    iteration_schedule: list[Annotated[int, Field(ge=1)]] = Field(
+        [30, 15], min_length=1, description="ICP iterations per round at most")
     threads: int = Field(1, ge=1, le=MAX_WORKERS, description="threads of the ICP back end")
     min_overlap: float = Field(0.3, gt=0, le=1, description="voxel intersection / smaller cloud")
     overlap_voxel_frac: float = Field(0.05, gt=0, description="voxel of the overlap measure / d")
@@ -351,6 +354,15 @@ class VerificationConfig(StrictModel):
                                     "correlated soundings")
     degeneracy_ratio: float = Field(0.002, gt=0, lt=1, description="weak if eigenvalue / largest < this")
     inflate_sigma_m: float = Field(1000.0, gt=0, description="sigma given to weak directions")
+
+    @model_validator(mode="after")
+    def _one_length_per_round(self) -> "VerificationConfig":
+        n = len(self.correspondence_schedule)
+        if not len(self.voxel_schedule) == len(self.iteration_schedule) == n:
+            raise ValueError(f"correspondence_schedule, voxel_schedule and iteration_schedule "
+                             f"need one entry per ICP round each (lengths {n}, "
+                             f"{len(self.voxel_schedule)}, {len(self.iteration_schedule)})")
+        return self
 
 
 class GraphConfig(StrictModel):

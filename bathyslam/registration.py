@@ -245,15 +245,16 @@ def loop_covariance(al: Alignment, cfg: VerificationConfig, noise_m: float
     return 0.5 * (C + C.T), int(weak.sum())
 
 
-def fine_register(target: Cloud, source: Cloud, T_init: np.ndarray, cfg: VerificationConfig,
-                  voxel_m: float, max_distance_m: float) -> np.ndarray:
-    """T_target_source refined by the configured back end from T_init."""
+def fine_register(target: Cloud, source: Cloud, T_init: np.ndarray, cfg: VerificationConfig, *,
+                  voxel_m: float, max_distance_m: float, iterations: int) -> np.ndarray:
+    """T_target_source refined by the configured back end from T_init, in one round of at
+    most `iterations` iterations."""
     if cfg.method == "small_gicp":
         import small_gicp
 
         res = small_gicp.align(target.native, source.native, target.tree, T_init,
                                registration_type="GICP", max_correspondence_distance=max_distance_m,
-                               num_threads=cfg.threads, max_iterations=cfg.max_iterations)
+                               num_threads=cfg.threads, max_iterations=iterations)
         return np.asarray(res.T_target_source)
     if cfg.method == "open3d_gicp":
         o3d = require("open3d", "verification.method open3d_gicp")
@@ -265,7 +266,7 @@ def fine_register(target: Cloud, source: Cloud, T_init: np.ndarray, cfg: Verific
         res = reg.registration_generalized_icp(
             cloud(source.points), cloud(target.points), max_distance_m, T_init,
             reg.TransformationEstimationForGeneralizedICP(),
-            reg.ICPConvergenceCriteria(1e-6, 1e-6, cfg.max_iterations))
+            reg.ICPConvergenceCriteria(1e-6, 1e-6, iterations))
         return np.asarray(res.transformation)
     from kiss_icp.mapping import VoxelHashMap
     from kiss_icp.registration import Registration
@@ -273,7 +274,7 @@ def fine_register(target: Cloud, source: Cloud, T_init: np.ndarray, cfg: Verific
     vmap = VoxelHashMap(voxel_size=voxel_m, max_distance=1e9, max_points_per_voxel=20)
     vmap.add_points(target.points)
     sigma = max_distance_m / 3.0
-    return Registration(max_num_iterations=cfg.max_iterations, convergence_criterion=1e-4,
+    return Registration(max_num_iterations=iterations, convergence_criterion=1e-4,
                         max_num_threads=cfg.threads).align_points_to_map(
         source.points, vmap, T_init, 3.0 * sigma, sigma / 3.0)
 
@@ -284,12 +285,12 @@ def verify(target_world: np.ndarray, source_world: np.ndarray, pose_i: np.ndarra
     """Register keyframe j's full crop onto keyframe i's (both in the DR world frame).
 
     `max_shift_m` bounds the correction to the DR relative pose (the DR gate); lengths
-    not given in metres scale with the crop half-size d.
+    not given in metres scale with the crop half-size d. ICP runs coarse to fine, a round
+    per entry of the schedules, each cloud down-sampled once per voxel size.
     """
     start = time.perf_counter()
     T_dr = np.linalg.solve(pose_i, pose_j)
     cell = cfg.coarse_cell_frac * half_size_m
-    voxel = cfg.voxel_frac * half_size_m
     none = np.full((6, 6), np.nan)
 
     def result(accepted, reason, T, cov=none, al=None, degenerate=0):
@@ -305,13 +306,19 @@ def verify(target_world: np.ndarray, source_world: np.ndarray, pose_i: np.ndarra
     if ncc < cfg.min_coarse_ncc:
         return result(False, f"coarse: height NCC {ncc:.2f} < {cfg.min_coarse_ncc}", T_dr)
     inv_i = np.linalg.inv(pose_i)
-    tgt = prepare(transform(inv_i, target_world), voxel, cfg.threads)
-    src = prepare(transform(np.linalg.inv(pose_j), source_world), voxel, cfg.threads)
+    body_t, body_s = transform(inv_i, target_world), transform(np.linalg.inv(pose_j), source_world)
     shifted = np.eye(4)
     shifted[:3, 3] = shift
     T = inv_i @ shifted @ pose_j
-    for factor in cfg.correspondence_schedule:
-        T = fine_register(tgt, src, T, cfg, voxel, factor * cell)
+    clouds: dict[float, tuple[Cloud, Cloud]] = {}
+    for factor, voxel_frac, iterations in zip(cfg.correspondence_schedule, cfg.voxel_schedule,
+                                              cfg.iteration_schedule):
+        voxel = voxel_frac * half_size_m
+        if voxel not in clouds:
+            clouds[voxel] = (prepare(body_t, voxel, cfg.threads), prepare(body_s, voxel, cfg.threads))
+        tgt, src = clouds[voxel]
+        T = fine_register(tgt, src, T, cfg, voxel_m=voxel, max_distance_m=factor * cell,
+                          iterations=iterations)
     final_distance = cfg.correspondence_schedule[-1] * cell
     al = analyse_alignment(tgt.points, tgt.normals, src.points, T, final_distance,
                            cfg.overlap_voxel_frac * half_size_m)
