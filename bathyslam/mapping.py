@@ -94,16 +94,23 @@ def consistency(world: np.ndarray, ping_line: np.ndarray, offsets: np.ndarray,
     """Map consistency of soundings (N, 3) whose pings carry survey-line ids (-1: none):
     per cell and line the mean depth; per cell seen by >= 2 lines their standard deviation."""
     line = np.repeat(ping_line, np.diff(offsets))
-    keep = line >= 0
-    pts, line = world[keep], line[keep]
-    if len(pts) == 0:
+    keep = np.flatnonzero(line >= 0)  # indices, not a copy of the kept soundings
+    if len(keep) == 0:
         return Consistency(np.zeros(2), 1, cell_m, np.zeros(0, np.int64), np.zeros(0))
-    origin = pts[:, :2].min(axis=0)
-    ny = int(np.floor((pts[:, 1].max() - origin[1]) / cell_m)) + 1
-    ij = np.floor((pts[:, :2] - origin) / cell_m).astype(np.int64)
+    line, x, y = line[keep], world[keep, 0], world[keep, 1]
+    origin = np.array([x.min(), y.min()])
+    ny = int(np.floor((y.max() - origin[1]) / cell_m)) + 1
     n_lines = int(line.max()) + 1
-    keys, inv = np.unique((ij[:, 0] * ny + ij[:, 1]) * n_lines + line, return_inverse=True)
-    mean = np.bincount(inv, weights=pts[:, 2]) / np.bincount(inv)
+    # column by column and in place: a survey has tens of millions of soundings
+    key = np.floor((x - origin[0]) / cell_m).astype(np.int64)
+    key *= ny
+    key += np.floor((y - origin[1]) / cell_m).astype(np.int64)
+    key *= n_lines
+    key += line
+    del x, y, line
+    keys, inv = np.unique(key, return_inverse=True)
+    del key
+    mean = np.bincount(inv, weights=world[keep, 2]) / np.bincount(inv)
     cells, cinv, count = np.unique(keys // n_lines, return_inverse=True, return_counts=True)
     m1 = np.bincount(cinv, weights=mean) / count
     m2 = np.bincount(cinv, weights=mean**2) / count

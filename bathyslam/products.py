@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -21,6 +21,7 @@ from bathyslam.run_folder import FolderLock, record_files, require_complete
 
 NODATA = -9999.0
 MAX_CELLS = 200_000_000  # 2.4 GB of float32 bands: a grid this large means an outlier
+CHUNK = 1 << 21  # soundings handled at a time where a whole survey's temporaries would not fit
 
 
 @dataclass(frozen=True)
@@ -37,24 +38,36 @@ class DepthGrid:
 
 
 def grid_depth(world: np.ndarray, cell_m: float, origin_m: tuple[float, float]) -> DepthGrid:
-    """Grid local-frame soundings on cells aligned to multiples of `cell_m` in the CRS."""
-    e, n = world[:, 0] + origin_m[0], world[:, 1] + origin_m[1]
-    west, south = np.floor(e.min() / cell_m) * cell_m, np.floor(n.min() / cell_m) * cell_m
-    cols = int((e.max() - west) // cell_m) + 1
-    rows = int((n.max() - south) // cell_m) + 1
+    """Grid local-frame soundings on cells aligned to multiples of `cell_m` in the CRS, in
+    chunks of soundings (two passes: the means, then the spread about them)."""
+    x, y = world[:, 0], world[:, 1]
+    west = np.floor((x.min() + origin_m[0]) / cell_m) * cell_m
+    south = np.floor((y.min() + origin_m[1]) / cell_m) * cell_m
+    cols = int((x.max() + origin_m[0] - west) // cell_m) + 1
+    rows = int((y.max() + origin_m[1] - south) // cell_m) + 1
     if rows * cols > MAX_CELLS:
         raise BathyslamError(f"depth grid of {rows:,} x {cols:,} cells at {cell_m:g} m: the "
                              "soundings span an implausible area (an outlier?); raise "
                              "mapping.grid_cell_m")
-    i = rows - 1 - ((n - south) // cell_m).astype(np.int64)  # north up
-    j = ((e - west) // cell_m).astype(np.int64)
-    flat = i * cols + j
-    depth = -world[:, 2]
-    count = np.bincount(flat, minlength=rows * cols)
-    total = np.bincount(flat, weights=depth, minlength=rows * cols)
+
+    def chunks() -> Iterator[tuple[np.ndarray, np.ndarray]]:  # (flat cell, depth) per chunk
+        for lo in range(0, len(world), CHUNK):
+            part = world[lo:lo + CHUNK]
+            i = rows - 1 - ((part[:, 1] + origin_m[1] - south) // cell_m).astype(np.int64)
+            j = ((part[:, 0] + origin_m[0] - west) // cell_m).astype(np.int64)
+            yield i * cols + j, -part[:, 2]
+
+    size = rows * cols
+    count, total = np.zeros(size), np.zeros(size)
+    for flat, depth in chunks():
+        count += np.bincount(flat, minlength=size)
+        total += np.bincount(flat, weights=depth, minlength=size)
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = total / count
-        var = np.bincount(flat, weights=(depth - mean[flat]) ** 2, minlength=rows * cols) / count
+        squares = np.zeros(size)
+        for flat, depth in chunks():
+            squares += np.bincount(flat, weights=(depth - mean[flat]) ** 2, minlength=size)
+        var = squares / count
     empty = count == 0
     mean[empty], var[empty] = NODATA, NODATA
     std = np.where(empty, NODATA, np.sqrt(np.maximum(var, 0)))
@@ -103,13 +116,17 @@ def write_laz(path: Path, world: np.ndarray, *, origin_m: tuple[float, float], c
     posix = len(time_s) and time_s.min() > 1e8
     if posix:  # GPS epoch 1980-01-06, 18 leap seconds since, minus 1e9 (adjusted standard)
         header.global_encoding.gps_time_type = laspy.header.GpsTimeType.STANDARD
-    las = laspy.LasData(header)
-    las.x, las.y, las.z = world[:, 0] + origin_m[0], world[:, 1] + origin_m[1], world[:, 2]
-    las.gps_time = time_s - 315_964_800.0 + 18.0 - 1e9 if posix else time_s
-    las.point_source_id = np.clip(line + 1, 0, 65535).astype(np.uint16)
-    las.ping = ping.astype(np.uint32)
-    with atomic_path(path) as tmp:
-        las.write(str(tmp))
+    with atomic_path(path) as tmp, laspy.open(str(tmp), mode="w", header=header) as writer:
+        for lo in range(0, len(world), CHUNK):  # in chunks: the whole survey at once took 1.8 GB
+            hi = min(lo + CHUNK, len(world))
+            points = laspy.ScaleAwarePointRecord.zeros(hi - lo, header=header)
+            points.x, points.y = world[lo:hi, 0] + origin_m[0], world[lo:hi, 1] + origin_m[1]
+            points.z = world[lo:hi, 2]
+            t = time_s[lo:hi]
+            points.gps_time = t - 315_964_800.0 + 18.0 - 1e9 if posix else t
+            points.point_source_id = np.clip(line[lo:hi] + 1, 0, 65535).astype(np.uint16)
+            points.ping = ping[lo:hi].astype(np.uint32)
+            writer.write_points(points)
     return path
 
 
