@@ -53,7 +53,8 @@ def grid_depth(world: np.ndarray, cell_m: float, origin_m: tuple[float, float]) 
     def chunks() -> Iterator[tuple[np.ndarray, np.ndarray]]:  # (flat cell, depth) per chunk
         for lo in range(0, len(world), CHUNK):
             part = world[lo:lo + CHUNK]
-            i = rows - 1 - ((part[:, 1] + origin_m[1] - south) // cell_m).astype(np.int64)
+            from_south = (part[:, 1] + origin_m[1] - south) // cell_m
+            i = rows - 1 - from_south.astype(np.int64)  # row 0 is the northern edge
             j = ((part[:, 0] + origin_m[0] - west) // cell_m).astype(np.int64)
             yield i * cols + j, -part[:, 2]
 

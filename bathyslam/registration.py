@@ -315,7 +315,7 @@ def verify(target_world: np.ndarray, source_world: np.ndarray, pose_i: np.ndarra
                                               cfg.iteration_schedule):
         voxel = voxel_frac * half_size_m
         if voxel not in clouds:
-            clouds[voxel] = (prepare(body_t, voxel, cfg.threads), prepare(body_s, voxel, cfg.threads))
+            clouds[voxel] = tuple(prepare(body, voxel, cfg.threads) for body in (body_t, body_s))
         tgt, src = clouds[voxel]
         T = fine_register(tgt, src, T, cfg, voxel_m=voxel, max_distance_m=factor * cell,
                           iterations=iterations)

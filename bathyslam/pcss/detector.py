@@ -227,9 +227,9 @@ def score_pairs(pairs: np.ndarray, features: Sequence[FeatureMaps], cfg: PcssCon
 class CandidateSearch:
     """Which earlier keyframes a keyframe is scored against (step 2 above), in whatever
     frame the caller places them: the SLAM core's current estimate, or DR. With `reach_m`,
-    only keyframes that close in that frame: the nearest pairing compares the two crops
-    where the frame puts them, so crops that share no ground there cannot score as a loop
-    for a reason of their own."""
+    only keyframes within that distance of the query in that frame: the nearest pairing
+    compares the two crops where the frame puts them, and crops that share no ground there
+    have nothing to compare."""
 
     def __init__(self, pings: np.ndarray, features: Sequence[FeatureMaps], cfg: PcssConfig,
                  half_size_m: float, window_pings: int = 0, *, reach_m: float = np.inf) -> None:
