@@ -540,10 +540,17 @@ def _short(value: Any) -> str:
     return _SHORT.repr(value)
 
 
+# keys an earlier release had, and what took their place
+REPLACED = {"verification.voxel_frac": "verification.voxel_schedule (a voxel / d per ICP round)",
+            "verification.max_iterations": "verification.iteration_schedule (one per ICP round)"}
+
+
 def _format_error(source: str, err: ValidationError) -> str:
     first = err.errors()[0]
     key = ".".join(str(p) for p in first["loc"]) or "(root)"
-    if first["type"] == "extra_forbidden":
+    if first["type"] == "extra_forbidden" and key in REPLACED:
+        problem = f"replaced by {REPLACED[key]}"
+    elif first["type"] == "extra_forbidden":
         nearest = suggest_key(key)
         problem = f"unknown key (did you mean {nearest}?)" if nearest else "unknown key"
     elif first["type"] == "missing":
