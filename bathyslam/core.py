@@ -101,8 +101,8 @@ class SlamCore:
                     crop_of: Callable[[int], np.ndarray], close_loops: bool = True,
                     cache_folder: Path | None = None, detector: LoopDetector | None = None,
                     journal: WindowJournal | None = None) -> "SlamCore":
-        """The stages as `config` sets them; `crop_of(k)` is keyframe k's full crop in the
-        DR frame, for verification (off when `close_loops` is False or in the config);
+        """The stages as `config` sets them; `crop_of(k)` is keyframe k's full crop in its
+        DR body frame, for verification (off when `close_loops` is False or in the config);
         `detector` replaces the PCSS one (anything with its interface); `journal` keeps
         each window's measurements, replayed instead of computed where it has them."""
         config = config.resolved()
@@ -262,8 +262,7 @@ class SlamCore:
                 seeds = [None] * len(chosen) + [self._seed(entries[k][:2], place[k], correction)
                                                  for k in seeded]
                 out = self.verifier.verify([entries[k][:2] for k in chosen + seeded], poses=est,
-                                           correction=correction, max_shift_m=shifts,
-                                           seeds=seeds, pool=pool)
+                                           max_shift_m=shifts, seeds=seeds, pool=pool)
                 verified = dict(zip(chosen + seeded, out))
         pairs = np.array([e[:2] for e in entries], dtype=np.int64).reshape(-1, 2)
         return WindowOutcome(pairs=pairs, similarities=list(sims), verified=verified, place=place)

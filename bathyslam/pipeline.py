@@ -26,6 +26,7 @@ from bathyslam.core import Odometry, SlamCore, SlamResult
 from bathyslam.errors import BathyslamError, Interrupted
 from bathyslam.evaluation.evaluator import LoopTruth, RunEvaluator
 from bathyslam.evaluation.loops import plot_pr
+from bathyslam.geometry import transform
 from bathyslam.graph import write_g2o
 from bathyslam.io import open_survey
 from bathyslam.journal import WindowJournal
@@ -197,10 +198,11 @@ class Run:
         baselines). Stages detection, verification and graph; graph.g2o."""
         cfg = self.config
 
-        def crop_of(k: int) -> np.ndarray:
+        def crop_of(k: int) -> np.ndarray:  # in the keyframe's DR body frame
             kf = prep.keyframes[k]
-            return full_crop(prep.world_dr, prep.survey.ping_offsets, kf.ping, kf.pose, cfg.submaps,
-                             breaks=prep.dr.jumps)
+            return transform(np.linalg.inv(kf.pose), full_crop(
+                prep.world_dr, prep.survey.ping_offsets, kf.ping, kf.pose, cfg.submaps,
+                breaks=prep.dr.jumps))
 
         journal = None if self.folder.state is None else WindowJournal(
             self.folder.state / ("loops" if close_loops else "proposals"))  # `run` or `loops`

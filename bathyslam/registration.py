@@ -13,9 +13,10 @@ from __future__ import annotations
 
 import time
 import uuid
+from collections import OrderedDict
 from dataclasses import dataclass
 from functools import partial
-from typing import Callable
+from typing import Callable, Hashable
 
 import numpy as np
 from scipy import fft as sp_fft
@@ -23,6 +24,7 @@ from scipy.spatial import cKDTree
 
 from bathyslam.config import VerificationConfig
 from bathyslam.extras import require
+from bathyslam.geometry import extent, height_grid, transform
 
 _NORMAL_NEIGHBOURS = 10
 
@@ -53,33 +55,6 @@ class Alignment:
     information: np.ndarray  # (6, 6) [rot, trans], centred at `centroid`, rotation unscaled
     centroid: np.ndarray  # (3,) source-frame point the information is expressed at
     radius_m: float  # RMS distance of the source points from the centroid
-
-
-def transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Apply a 4x4 rigid transform to (N, 3) points."""
-    return points @ T[:3, :3].T + T[:3, 3]
-
-
-def extent(points: np.ndarray) -> np.ndarray:
-    """(2, k): the least and greatest value of each column of (n, k) points, column by
-    column (numpy's axis-0 reduction over so few columns runs 10x slower)."""
-    cols = range(points.shape[1])
-    return np.array([[points[:, c].min() for c in cols], [points[:, c].max() for c in cols]])
-
-
-def height_grid(points: np.ndarray, origin: np.ndarray, cell_m: float,
-                shape: tuple[int, int], first: np.ndarray | tuple[int, int] = (0, 0)
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """Mean z per cell of the grid of `shape` whose cell (0, 0) is cell `first` of the lattice
-    starting at `origin` (x, y), and the covered-cell mask."""
-    ij = np.floor((points[:, :2] - origin) / cell_m).astype(np.int64) - np.asarray(first)
-    i, j = ij[:, 0], ij[:, 1]
-    ok = (i >= 0) & (i < shape[0]) & (j >= 0) & (j < shape[1])  # not np.all(axis=1): 10x slower
-    flat = i[ok] * shape[1] + j[ok]
-    n = np.bincount(flat, minlength=shape[0] * shape[1]).reshape(shape)
-    z = np.bincount(flat, weights=points[ok, 2], minlength=shape[0] * shape[1]).reshape(shape)
-    mask = n > 0
-    return np.where(mask, z / np.maximum(n, 1), 0.0), mask.astype(float)
 
 
 def overlapping(ref_shape: tuple[int, int], mov_shape: tuple[int, int],
@@ -183,6 +158,54 @@ def prepare(points: np.ndarray, voxel_m: float, threads: int) -> Cloud:
                  pc, tree)
 
 
+@dataclass(frozen=True)
+class PlacedCrop:
+    """A keyframe's full crop in its own body frame, the pose that places it in the frame
+    loops are searched in, and `key`, which names its down-sampled clouds in this process's
+    cache (None: not cached). In the body frame the clouds do not depend on the pose, so a
+    keyframe is down-sampled once for all its pairs, whatever the estimate."""
+
+    body: np.ndarray  # (n, 3)
+    pose: np.ndarray  # (4, 4) body -> search frame
+    key: Hashable | None = None
+
+    @classmethod
+    def from_world(cls, points: np.ndarray, pose: np.ndarray, key: Hashable | None = None
+                   ) -> "PlacedCrop":
+        return cls(transform(np.linalg.inv(pose), points), pose, key)
+
+    def world(self) -> np.ndarray:
+        return transform(self.pose, self.body)
+
+
+class Recent:
+    """The values made for the last `size` keys asked for (the least recent dropped first)."""
+
+    def __init__(self, size: int) -> None:
+        self.size, self._values = size, OrderedDict()
+
+    def get(self, key: Hashable, make: Callable[[], object]):
+        if key in self._values:
+            self._values.move_to_end(key)
+        else:
+            self._values[key] = make()
+            if len(self._values) > self.size:
+                self._values.popitem(last=False)
+        return self._values[key]
+
+
+# this process's clouds, about 3 MB each at 0.02 d; one window's pairs reuse most of them
+_CLOUDS = Recent(48)
+
+
+def _cloud(crop: PlacedCrop, voxel_m: float, threads: int) -> Cloud:
+    """`prepare` of a crop's body points, from the cache when its key has been seen."""
+    def make() -> Cloud:
+        return prepare(crop.body, voxel_m, threads)
+
+    return make() if crop.key is None else _CLOUDS.get((crop.key, voxel_m, threads), make)
+
+
 def _voxels(a: np.ndarray, b: np.ndarray, voxel_m: float) -> tuple[np.ndarray, np.ndarray]:
     """The voxels two clouds occupy, each as a sorted array of one integer key per voxel
     (a row-wise np.unique of the voxel indices gave the same sets at several times the cost)."""
@@ -279,16 +302,17 @@ def fine_register(target: Cloud, source: Cloud, T_init: np.ndarray, cfg: Verific
         source.points, vmap, T_init, 3.0 * sigma, sigma / 3.0)
 
 
-def verify(target_world: np.ndarray, source_world: np.ndarray, pose_i: np.ndarray,
-           pose_j: np.ndarray, max_shift_m: float, *, cfg: VerificationConfig,
-           half_size_m: float) -> Verification:
-    """Register keyframe j's full crop onto keyframe i's (both in the DR world frame).
+def verify(target: PlacedCrop, source: PlacedCrop, max_shift_m: float, *,
+           cfg: VerificationConfig, half_size_m: float) -> Verification:
+    """Register keyframe j's full crop (`source`) onto keyframe i's (`target`).
 
-    `max_shift_m` bounds the correction to the DR relative pose (the DR gate); lengths
-    not given in metres scale with the crop half-size d. ICP runs coarse to fine, a round
-    per entry of the schedules, each cloud down-sampled once per voxel size.
+    `max_shift_m` bounds the correction to the relative pose their poses give (the gate);
+    lengths not given in metres scale with the crop half-size d. The coarse offset is
+    searched on the crops placed by their poses; ICP runs coarse to fine in the body frames,
+    a round per entry of the schedules, each cloud down-sampled once per voxel size.
     """
     start = time.perf_counter()
+    pose_i, pose_j = target.pose, source.pose
     T_dr = np.linalg.solve(pose_i, pose_j)
     cell = cfg.coarse_cell_frac * half_size_m
     none = np.full((6, 6), np.nan)
@@ -299,24 +323,19 @@ def verify(target_world: np.ndarray, source_world: np.ndarray, pose_i: np.ndarra
                             al.fitness if al else 0.0, al.rmse_m if al else np.inf, corr,
                             degenerate, time.perf_counter() - start)
 
-    coarse = coarse_offset(target_world, source_world, cell, max_shift_m, cfg.min_overlap)
+    coarse = coarse_offset(target.world(), source.world(), cell, max_shift_m, cfg.min_overlap)
     if coarse is None:
         return result(False, "coarse: crops do not overlap", T_dr)
     shift, ncc = coarse
     if ncc < cfg.min_coarse_ncc:
         return result(False, f"coarse: height NCC {ncc:.2f} < {cfg.min_coarse_ncc}", T_dr)
-    inv_i = np.linalg.inv(pose_i)
-    body_t, body_s = transform(inv_i, target_world), transform(np.linalg.inv(pose_j), source_world)
     shifted = np.eye(4)
     shifted[:3, 3] = shift
-    T = inv_i @ shifted @ pose_j
-    clouds: dict[float, tuple[Cloud, Cloud]] = {}
+    T = np.linalg.solve(pose_i, shifted @ pose_j)
     for factor, voxel_frac, iterations in zip(cfg.correspondence_schedule, cfg.voxel_schedule,
                                               cfg.iteration_schedule):
         voxel = voxel_frac * half_size_m
-        if voxel not in clouds:
-            clouds[voxel] = tuple(prepare(body, voxel, cfg.threads) for body in (body_t, body_s))
-        tgt, src = clouds[voxel]
+        tgt, src = (_cloud(crop, voxel, cfg.threads) for crop in (target, source))
         T = fine_register(tgt, src, T, cfg, voxel_m=voxel, max_distance_m=factor * cell,
                           iterations=iterations)
     final_distance = cfg.correspondence_schedule[-1] * cell
@@ -335,22 +354,21 @@ def verify(target_world: np.ndarray, source_world: np.ndarray, pose_i: np.ndarra
     return result(True, "accepted", T, cov, al, degenerate)
 
 
-def _verify_item(item: tuple, cfg: VerificationConfig, half_size_m: float) -> Verification:
-    """`verify` on one (target crop, source crop, moves of the target, moves of the source,
-    pose_i, pose_j, max shift) tuple: the DR crops are moved here, by each 4x4 in turn."""
-    target, source, move_t, move_s, *rest = item
-    for T in move_t:
-        target = transform(T, target)
-    for T in move_s:
-        source = transform(T, source)
-    return verify(target, source, *rest, cfg=cfg, half_size_m=half_size_m)
+def _verify_item(item: tuple[tuple, tuple, float], cfg: VerificationConfig,
+                 half_size_m: float) -> Verification:
+    """`verify` on one ((body, pose, key) of the target, the same of the source, max shift)."""
+    target, source, shift = item
+    return verify(PlacedCrop(*target), PlacedCrop(*source), shift, cfg=cfg,
+                  half_size_m=half_size_m)
 
 
 class LoopVerifier:
     """Registers proposed loops (at most `max_per_query` per query keyframe, those using
-    least of their gate first) in the frame the caller places the keyframes in; crops come from `crop_of(k)`
-    (the keyframe's full crop in the DR frame), made once per keyframe per call (on a
-    cluster once per keyframe, kept there) and moved into that frame by the task."""
+    least of their gate first) in the frame the caller places the keyframes in. Crops come
+    from `crop_of(k)`, the keyframe's full crop in its own (DR) body frame: made once per
+    keyframe while among the last 64 used (the windows' searches return to the same old
+    keyframes; on a cluster once per keyframe, kept there), and down-sampled once per worker
+    while among the last 48 clouds it made."""
 
     def __init__(self, cfg: VerificationConfig, *, half_size_m: float,
                  crop_of: Callable[[int], np.ndarray]) -> None:
@@ -358,7 +376,9 @@ class LoopVerifier:
             raise ValueError("verification.max_per_query is auto: pass "
                              "BathySlamConfig.resolved().verification")
         self.cfg, self.half_size_m, self.crop_of = cfg, half_size_m, crop_of
-        self._key = uuid.uuid4().hex  # names this verifier's crops among an executor's shared data
+        self._key = uuid.uuid4().hex  # names this verifier's crops among an executor's shared
+        #   data and their clouds in the workers' caches
+        self._crops = Recent(64)  # full crops (a ProcessExecutor sends them with each pair)
 
     @classmethod
     def from_config(cls, cfg: VerificationConfig, *, half_size_m: float,
@@ -378,18 +398,17 @@ class LoopVerifier:
         return sorted(chosen)
 
     def verify(self, pairs: list[tuple[int, int]], *, poses: np.ndarray,
-               correction: np.ndarray | None = None, max_shift_m: list[float],
-               seeds: list[np.ndarray | None] | None = None, pool) -> list[Verification]:
-        """Register each (i, j) pair: keyframe j's crop onto keyframe i's, starting from the
-        relative pose of `poses` (keyframes, 4, 4), or, where `seeds` has a world transform,
-        from j moved by it (a place match); `correction` (keyframes, 4, 4) moves each DR crop
-        into that frame. Runs on `pool` (any `compute.executor`)."""
-        crops = {k: pool.shared((self._key, k), partial(self.crop_of, k))
+               max_shift_m: list[float], seeds: list[np.ndarray | None] | None = None,
+               pool) -> list[Verification]:
+        """Register each (i, j) pair: keyframe j's crop onto keyframe i's, each placed by
+        `poses` (keyframes, 4, 4: body -> the search frame), or, where `seeds` has a world
+        transform, j's moved on by it (a place match). Runs on `pool` (any
+        `compute.executor`)."""
+        crops = {k: pool.shared((self._key, k),
+                                partial(self._crops.get, k, partial(self.crop_of, k)))
                  for k in {k for pair in pairs for k in pair}}
-        moves = {k: () if correction is None else (correction[k],) for k in crops}
         seeds = seeds or [None] * len(pairs)
-        items = [(crops[i], crops[j], moves[i], moves[j], poses[i], poses[j], shift)
-                 if S is None else
-                 (crops[i], crops[j], moves[i], moves[j] + (S,), poses[i], S @ poses[j], shift)
-                 for (i, j), shift, S in zip(pairs, max_shift_m, seeds)]
+        items = [((crops[i], poses[i], (self._key, i)),  # plain tuples: a cluster resolves
+                  (crops[j], poses[j] if S is None else S @ poses[j], (self._key, j)),  # the
+                  shift) for (i, j), shift, S in zip(pairs, max_shift_m, seeds)]  # crops in them
         return pool.map(partial(_verify_item, cfg=self.cfg, half_size_m=self.half_size_m), items)

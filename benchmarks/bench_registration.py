@@ -19,7 +19,7 @@ import numpy as np
 
 from bathyslam.config import load_config
 from bathyslam.navigation import dead_reckon
-from bathyslam.registration import verify
+from bathyslam.registration import PlacedCrop, verify
 from bathyslam.sim.simulate import simulate
 from bathyslam.submaps import build_keyframes, full_crop
 
@@ -75,7 +75,9 @@ def main() -> None:
                     gate = cfg.pcss.gate_sigmas * dr.relative_horizontal_sigma(
                         np.array([ki.ping]), kj.ping)[0]
                     t0 = time.perf_counter()
-                    v = verify(crops[i], crops[j], ki.pose, kj.pose, float(gate), cfg=vc, half_size_m=d)
+                    v = verify(PlacedCrop.from_world(crops[i], ki.pose),
+                               PlacedCrop.from_world(crops[j], kj.pose), float(gate), cfg=vc,
+                               half_size_m=d)
                     if group == "pos":  # a full registration; negatives mostly stop early
                         times.append(time.perf_counter() - t0)
                     if not v.accepted:

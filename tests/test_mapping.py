@@ -9,7 +9,8 @@ import pytest
 from bathyslam.config import MappingConfig
 from bathyslam.geometry import euler_to_matrix, make_poses, se3_exp, travelled
 from bathyslam.io.ply import write_ply
-from bathyslam.mapping import consistency, correct_poses, map_grids, plot_maps, survey_lines
+from bathyslam.mapping import (consistency, correct_poses, depth_grid, map_grids, plot_maps,
+                               survey_lines)
 
 
 def track(n=300):
@@ -89,6 +90,24 @@ def test_consistency_matches_brute_force():
     mean, cells = brute_consistency(world, np.repeat(ping_line, 10), 2.0)
     assert c["consistency_mean_m"] == pytest.approx(mean, rel=1e-12)
     assert c["cells_multi_line"] == cells
+
+
+@pytest.mark.parametrize("inside", [True, False])
+def test_depth_grid_matches_brute_force(inside):
+    """Mean depth per cell against a loop over soundings, with every sounding on the grid (the
+    fast path) and with some off it."""
+    rng = np.random.default_rng(7)
+    pts = rng.uniform(0, 20, (300, 3))
+    origin, shape = (np.zeros(2), (5, 4)) if inside else (np.array([3.0, -2.0]), (3, 6))
+    grid = depth_grid(pts, origin, shape, 5.0)
+    sums, counts = {}, {}
+    for x, y, z in pts:
+        c = (int(np.floor((x - origin[0]) / 5.0)), int(np.floor((y - origin[1]) / 5.0)))
+        if 0 <= c[0] < shape[0] and 0 <= c[1] < shape[1]:
+            sums[c], counts[c] = sums.get(c, 0.0) + z, counts.get(c, 0) + 1
+    assert np.isnan(grid).sum() == shape[0] * shape[1] - len(sums)
+    for c, total in sums.items():
+        assert grid[c] == pytest.approx(total / counts[c], rel=1e-12)
 
 
 def test_consistency_sees_a_vertical_offset_between_lines(tmp_path):

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from bathyslam.config import VerificationConfig
-from bathyslam.geometry import euler_to_matrix, make_poses
-from bathyslam.registration import (LoopVerifier, _voxels, coarse_offset, masked_ncc, overlapping,
-                                    transform, verify)
+from bathyslam.geometry import euler_to_matrix, make_poses, transform
+from bathyslam.registration import (LoopVerifier, PlacedCrop, _voxels, coarse_offset, masked_ncc,
+                                    overlapping, verify)
 
 D = 100.0  # crop half-size
 
@@ -87,7 +87,8 @@ def test_coarse_offset_recovers_a_shift():
 def test_verify_corrects_the_dr_error_with_each_back_end(method):
     target, source, pose_i, dr_j, T_true = scenario(terrain(5))
     cfg = VerificationConfig(method=method)
-    v = verify(target, source, pose_i, dr_j, 30.0, cfg=cfg, half_size_m=D)
+    v = verify(PlacedCrop.from_world(target, pose_i), PlacedCrop.from_world(source, dr_j), 30.0,
+               cfg=cfg, half_size_m=D)
     assert v.accepted, v.reason
     err = np.linalg.solve(T_true, v.T)
     assert np.linalg.norm(err[:3, 3]) < 0.3
@@ -100,7 +101,8 @@ def test_verify_corrects_the_dr_error_with_each_back_end(method):
 def test_flat_seabed_inflates_the_unobservable_directions():
     target, source, pose_i, dr_j, _ = scenario(terrain(5, flat=True), dr_error=(1.0, -1.0, 0.2))
     cfg = VerificationConfig(min_coarse_ncc=-1.0)
-    v = verify(target, source, pose_i, dr_j, 30.0, cfg=cfg, half_size_m=D)
+    v = verify(PlacedCrop.from_world(target, pose_i), PlacedCrop.from_world(source, dr_j), 30.0,
+               cfg=cfg, half_size_m=D)
     assert v.accepted and v.degenerate >= 2
     # the weak directions are x, y (and yaw) in the world: horizontal sigma is huge, depth is not
     C = v.covariance[3:, 3:]
@@ -112,7 +114,8 @@ def test_flat_seabed_inflates_the_unobservable_directions():
 def test_unrelated_crops_are_rejected():
     target, _, pose_i, dr_j, _ = scenario(terrain(5))
     other = crop_points(terrain(9), dr_j[:2, 3], 3)
-    v = verify(target, other, pose_i, dr_j, 30.0, cfg=VerificationConfig(), half_size_m=D)
+    v = verify(PlacedCrop.from_world(target, pose_i), PlacedCrop.from_world(other, dr_j), 30.0,
+               cfg=VerificationConfig(), half_size_m=D)
     assert not v.accepted and v.reason.split(":")[0] in ("coarse", "icp")
     assert np.all(np.isnan(v.covariance))
 

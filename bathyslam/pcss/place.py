@@ -22,7 +22,7 @@ import numpy as np
 from scipy import fft, ndimage
 
 from bathyslam.config import PcssConfig, PlaceConfig
-from bathyslam.registration import height_grid
+from bathyslam.geometry import height_grid
 
 _R_MAX = 1.0 - 1e-6  # NCC clipped below 1 so that its Fisher z stays finite (in float32)
 
