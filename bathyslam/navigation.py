@@ -20,7 +20,8 @@ jump's size as a sigma (the filter's covariance says nothing about a correction'
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
@@ -44,7 +45,6 @@ class DeadReckoning:
     """DR result per ping, plus the error-model terms `relative_covariance` needs."""
 
     poses: np.ndarray  # (P, 4, 4) T_world_vehicle
-    covariances: np.ndarray  # (P, 6, 6) [rot, trans], body frame of each ping
     distance_m: np.ndarray  # (P,) travelled distance since the first ping
     random_position_cov: np.ndarray  # (P, 3, 3) world: the filter's (or model's) own part
     deviation_levers: np.ndarray  # (P, 2, 4) d[yaw, p] / d(cos, sin deviation coefficient)
@@ -53,6 +53,23 @@ class DeadReckoning:
     jumps: np.ndarray  # (J,) steps k (ping k to k + 1) where the position jumps, increasing
     jump_sizes_m: np.ndarray  # (J,) how far each departs from the local motion
     jump_variance: np.ndarray  # (P,) sum of the squared jump sizes before each ping
+
+    @cached_property
+    def covariances(self) -> np.ndarray:
+        """(P, 6, 6) [rot, trans] covariance of each ping, body frame: the error model from
+        the start plus the constant errors that cancel in relative poses (compass offset,
+        depth sensor bias). Made when first asked for (a run needs only relative ones: 6 s
+        for 78,000 pings)."""
+        sb2 = np.radians(self.config.heading_bias_sigma_deg) ** 2
+        out = np.empty((len(self.poses), 6, 6))
+        p0 = self.poses[0, :3, 3]
+        for k in range(len(self.poses)):
+            cov = self._world_covariance(None, k)
+            g = np.concatenate([[1.0], _cross_z(self.poses[k, :3, 3] - p0)])  # d[yaw, p]/d bias
+            cov[2:, 2:] += sb2 * np.outer(g, g)
+            cov[5, 5] += self.config.depth_bias_sigma_m**2
+            out[k] = _to_body(cov, self.poses[k, :3, :3])
+        return out
 
     def relative(self, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
         """Relative pose T_i^-1 T_j and its 6x6 covariance (frame j, [rot, trans])."""
@@ -270,21 +287,6 @@ def _filter_positions(survey: Survey, attitude: Slerp, cfg: NavigationConfig):
     return pos, cov
 
 
-def _absolute_covariances(dr: DeadReckoning) -> np.ndarray:
-    """Per-ping covariance: the error model from the start plus the constant errors that
-    cancel in relative poses (compass offset, depth sensor bias)."""
-    sb2 = np.radians(dr.config.heading_bias_sigma_deg) ** 2
-    out = np.empty((len(dr.poses), 6, 6))
-    p0 = dr.poses[0, :3, 3]
-    for k in range(len(dr.poses)):
-        cov = dr._world_covariance(None, k)
-        g = np.concatenate([[1.0], _cross_z(dr.poses[k, :3, 3] - p0)])  # d[yaw, p]/d bias
-        cov[2:, 2:] += sb2 * np.outer(g, g)
-        cov[5, 5] += dr.config.depth_bias_sigma_m**2
-        out[k] = _to_body(cov, dr.poses[k, :3, :3])
-    return out
-
-
 def _cross_z(v: np.ndarray) -> np.ndarray:
     """z x v for vectors (..., 3): the position change per radian of yaw."""
     return np.stack([-v[..., 1], v[..., 0], np.zeros_like(v[..., 0])], axis=-1)
@@ -348,11 +350,9 @@ def dead_reckon(survey: Survey, cfg: NavigationConfig) -> DeadReckoning:
     jumps, sizes = position_jumps(poses, survey.ping_time_s, cfg.jump_m)
     variance = np.zeros(survey.n_pings)
     np.add.at(variance, jumps + 1, sizes**2)
-    dr = DeadReckoning(poses=poses, covariances=np.empty(0), distance_m=distance,
-                       random_position_cov=random_cov, deviation_levers=deviation_levers(poses),
-                       config=cfg, mode=mode, jumps=jumps, jump_sizes_m=sizes,
-                       jump_variance=np.cumsum(variance))
-    return replace(dr, covariances=_absolute_covariances(dr))
+    return DeadReckoning(poses=poses, distance_m=distance, random_position_cov=random_cov,
+                         deviation_levers=deviation_levers(poses), config=cfg, mode=mode,
+                         jumps=jumps, jump_sizes_m=sizes, jump_variance=np.cumsum(variance))
 
 
 def integrate_dvl_gyro(survey: Survey) -> np.ndarray:

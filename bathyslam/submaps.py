@@ -62,14 +62,16 @@ def overlap_reach_m(cfg: SubmapConfig) -> float:
 
 
 def lexicographic_order(points: np.ndarray) -> np.ndarray:
-    """np.lexsort((z, y, x)) of (N, 3) rows, 5x faster: a stable sort by x, then lexsort only
-    for the rows whose x is tied (exact duplicates among them)."""
-    order = np.argsort(points[:, 0], kind="stable")
+    """np.lexsort((z, y, x)) of (N, 3) rows, 5x faster: a sort by x, then lexsort only for
+    the rows whose x is tied (exact duplicates among them). That sort need not be stable
+    (quicksort: 2.8x faster than a stable one): rows differing in x are ordered by x alone,
+    and the tied ones are lexsorted from their index order, as np.lexsort would."""
+    order = np.argsort(points[:, 0])
     x = points[order, 0]
     tied = np.flatnonzero(x[1:] == x[:-1])
     if len(tied):  # positions of tied rows: blocks of one x each, kept in place
         at = np.unique(np.r_[tied, tied + 1])
-        rows = order[at]
+        rows = np.sort(order[at])
         order[at] = rows[np.lexsort((points[rows, 2], points[rows, 1], points[rows, 0]))]
     return order
 
@@ -97,12 +99,40 @@ def ping_window(ping: int, n: int, n_pings: int, breaks: np.ndarray = ()) -> tup
     return lo, hi
 
 
+def ping_boxes(world: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """(P, 4): each ping's horizontal bounding box, x min, y min, x max, y max (an empty
+    ping's is inf, inf, -inf, -inf: it meets nothing)."""
+    counts = np.diff(offsets)
+    boxes = np.tile([np.inf, np.inf, -np.inf, -np.inf], (len(counts), 1))
+    some = counts > 0
+    if some.any():
+        starts = offsets[:-1][some]
+        for c in (0, 1):
+            boxes[some, c] = np.minimum.reduceat(world[:, c], starts)
+            boxes[some, c + 2] = np.maximum.reduceat(world[:, c], starts)
+    return boxes
+
+
 def full_crop(world: np.ndarray, offsets: np.ndarray, ping: int, pose: np.ndarray,
-              cfg: SubmapConfig, *, breaks: np.ndarray = ()) -> np.ndarray:
+              cfg: SubmapConfig, *, breaks: np.ndarray = (),
+              boxes: np.ndarray | None = None) -> np.ndarray:
     """The keyframe's whole crop (before sampling): the +-n pings around `ping` (not past a
-    break, see `ping_window`), cropped."""
+    break, see `ping_window`), cropped. With the pings' `boxes` (`ping_boxes`) only the
+    pings whose box meets the crop's are looked at: a straight line crosses a crop in a
+    fifth of its +-250 pings."""
     lo, hi = ping_window(ping, cfg.half_window_pings, len(offsets) - 1, breaks)
-    return crop(world[offsets[lo]:offsets[hi]], pose, cfg)
+    if boxes is None:
+        return crop(world[offsets[lo]:offsets[hi]], pose, cfg)
+    reach = cfg.crop_half_size_m  # the crop's box: a square or a cylinder in the world frame,
+    if cfg.crop != "cylinder" and cfg.crop_frame == "vehicle":  # a turned square otherwise
+        c, s = pose[0, 0], pose[1, 0]
+        reach *= (abs(c) + abs(s)) / np.hypot(c, s)
+    (x, y), b = pose[:2, 3], boxes[lo:hi]
+    meet = lo + np.flatnonzero((b[:, 0] <= x + reach) & (b[:, 2] >= x - reach)
+                               & (b[:, 1] <= y + reach) & (b[:, 3] >= y - reach))
+    runs = np.split(meet, np.flatnonzero(np.diff(meet) > 1) + 1) if len(meet) else []
+    parts = [world[offsets[r[0]]:offsets[r[-1] + 1]] for r in runs]
+    return crop(parts[0] if len(parts) == 1 else np.concatenate(parts or [world[:0]]), pose, cfg)
 
 
 def build_keyframes(survey: Survey, poses: np.ndarray, distance_m: np.ndarray,
@@ -112,9 +142,11 @@ def build_keyframes(survey: Survey, poses: np.ndarray, distance_m: np.ndarray,
     `world` is the soundings georeferenced with `poses`, when the caller has them; no
     submap spans a step in `breaks` (the navigation's jumps)."""
     world = survey.world_soundings(poses) if world is None else world
+    boxes = ping_boxes(world, survey.ping_offsets)
     keyframes, skipped = [], 0
     for ping in keyframe_pings(distance_m, cfg.keyframe_spacing_m):
-        cropped = full_crop(world, survey.ping_offsets, int(ping), poses[ping], cfg, breaks=breaks)
+        cropped = full_crop(world, survey.ping_offsets, int(ping), poses[ping], cfg, breaks=breaks,
+                            boxes=boxes)
         if len(cropped) < cfg.min_points:
             skipped += 1
             continue

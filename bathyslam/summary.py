@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from bathyslam.geometry import track_length
+from bathyslam.geometry import extent, track_length
 from bathyslam.survey import Survey
 
 
@@ -43,8 +43,7 @@ def survey_summary(survey: Survey) -> dict[str, Any]:
         out["poses_from"] = "ground truth" if survey.true_poses is not None else "provided navigation"
         out["track_length_m"] = track_length(poses[:, :3, 3])
         if survey.n_soundings:
-            world = survey.world_soundings(poses)
-            lo, hi = world.min(axis=0), world.max(axis=0)
+            lo, hi = extent(survey.world_soundings(poses))
             out["extent_m"] = {"x": [float(lo[0]), float(hi[0])], "y": [float(lo[1]), float(hi[1])]}
             out["depth_range_m"] = [float(-hi[2]), float(-lo[2])]
     sensors = {}

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from bathyslam.config import SubmapConfig
 from bathyslam.evaluation.loops import average_precision, balanced_pairs, evaluate, pair_labels
-from bathyslam.submaps import (build_keyframes, crop, full_crop, keyframe_pings,
+from bathyslam.submaps import (build_keyframes, crop, full_crop, keyframe_pings, ping_boxes,
                                lexicographic_order, ping_window, unique_rows)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -92,6 +92,27 @@ def test_submaps_stop_at_the_navigation_jumps(tiny_deep):
     assert near.n_cropped == len(full_crop(world, s.ping_offsets, near.ping, near.pose, cfg,
                                            breaks=np.array([180, 230])))
     assert near.n_cropped < len(full_crop(world, s.ping_offsets, near.ping, near.pose, cfg))
+
+
+@pytest.mark.parametrize("shape, frame", [("square", "world"), ("square", "vehicle"),
+                                          ("cylinder", "world")])
+def test_crops_from_the_pings_boxes_are_the_whole_windows_crops(tiny_deep, shape, frame):
+    """Looking only at the pings whose box meets the crop gives the crop of the whole window,
+    with empty pings and pings that leave and re-enter the crop among them."""
+    s = tiny_deep.survey
+    poses, offsets = s.true_poses, s.ping_offsets.copy()
+    world = s.world_soundings(poses)
+    counts = np.diff(offsets)
+    counts[100:110] = 0  # ten empty pings: their soundings dropped
+    keep = np.repeat(np.diff(offsets) == counts, np.diff(offsets))
+    world, offsets = world[keep], np.r_[0, np.cumsum(counts)]
+    cfg = SubmapConfig(keyframe_spacing_m=50, crop_half_size_m=60, half_window_pings=150, crop=shape,
+                       crop_frame=frame)
+    boxes = ping_boxes(world, offsets)
+    assert np.isinf(boxes[100:110]).all()
+    for k in range(0, len(counts), 37):
+        plain = full_crop(world, offsets, k, poses[k], cfg)
+        assert np.array_equal(full_crop(world, offsets, k, poses[k], cfg, boxes=boxes), plain)
 
 
 def test_average_precision_matches_brute_force():
