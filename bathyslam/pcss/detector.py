@@ -330,7 +330,11 @@ class LoopDetector:
                       progress: Progress | None = None) -> list[FeatureMaps]:
         """Feature maps of every keyframe, on `pool`; starts a new candidate search."""
         pool = pool or SerialExecutor()
-        self.features = pool.map(self.cache, [kf.points for kf in keyframes], progress=progress)
+        maps = pool.map(self.cache, [kf.points for kf in keyframes], progress=progress)
+        # the keyframes' own points, not the copies the workers sent back (614 MB at 3,123
+        # keyframes of 8,192 points)
+        self.features = [FeatureMaps(points=kf.points, maps=f.maps)
+                         for kf, f in zip(keyframes, maps)]
         self._key = uuid.uuid4().hex  # names these maps among the executor's shared data
         self._search = CandidateSearch(np.array([kf.ping for kf in keyframes]), self.features,
                                        self.cfg, self.half_size_m, self.window_pings,
