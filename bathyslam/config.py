@@ -375,6 +375,9 @@ class GraphConfig(StrictModel):
         "lm", description="final batch solve after iSAM2: Levenberg-Marquardt, GNC or none")
     reject_weight: float = Field(0.1, ge=0, lt=1, description="drop loops whose robust weight at "
                                  "the solution is below this, then solve again (0 = keep all)")
+    lone_loops: Literal["drop", "keep"] = Field(
+        "drop", description="a loop that no other kept loop confirms (none joins keyframes "
+        "within d along the track of both its ends): drop it before the last solve, or keep it")
     relinearize_threshold: float = Field(0.01, gt=0, description="iSAM2 relinearisation threshold")
     window_keyframes: int = Field(8, ge=1, le=4096, description="keyframes searched, scored and "
                                   "verified together in one estimate (in parallel), before "

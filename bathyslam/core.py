@@ -117,8 +117,10 @@ class SlamCore:
                     if close_loops and config.verification.enabled else None)
         place = (PlaceSearch.from_config(config.pcss, half_size_m=d) if config.pcss.place_search
                  else None)
+        support = max(1, round(d / config.submaps.keyframe_spacing_m))  # crops share half
         return cls(detector=detector, verifier=verifier,
-                   graph=PoseGraph.from_config(config.graph), odometry=odometry,
+                   graph=PoseGraph.from_config(config.graph, support_keyframes=support),
+                   odometry=odometry,
                    window=config.graph.window_keyframes, journal=journal, place=place)
 
     @contextmanager
@@ -153,11 +155,13 @@ class SlamCore:
                 progress(stop, n)
         with self._timed("graph"):
             result = self.graph.solve()
-        limit = self.graph.cfg.reject_weight
-        for k, weight, kept in zip(factors, result.loop_weights, result.kept):
+        limit, reach = self.graph.cfg.reject_weight, self.graph.support_keyframes
+        for k, weight, kept, lone in zip(factors, result.loop_weights, result.kept, result.lone):
             records[k] = replace(records[k], weight=float(weight)) if kept else replace(
                 records[k], weight=float(weight), verdict="dropped",
-                reason=f"graph: robust weight {weight:.3f} < {limit} (disagrees with the rest)")
+                reason=(f"graph: lone (no kept loop joins keyframes within {reach} of both its "
+                        "ends)") if lone else
+                f"graph: robust weight {weight:.3f} < {limit} (disagrees with the rest)")
         return SlamResult(loops=tuple(records), graph=result, odometry=self.odometry.edges,
                           loop_factors=tuple(self.graph.loops), features=features,
                           seconds={k: round(v, 3) for k, v in self.seconds.items()},

@@ -11,6 +11,7 @@ Covariances are in gtsam's Pose3 tangent order [rot, trans].
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -44,7 +45,8 @@ class GraphResult:
     initial_error: float  # graph error at the DR poses
     final_error: float
     loop_weights: np.ndarray  # (L,) robust weight of each loop at the solution (1 = trusted)
-    kept: np.ndarray  # (L,) False for loops dropped for a weight below `reject_weight`
+    kept: np.ndarray  # (L,) False for loops dropped for a weight below `reject_weight`, or lone
+    lone: np.ndarray  # (L,) dropped because no other kept loop confirms them (`lone_loops`)
 
 
 def clean_pose(T: np.ndarray):
@@ -115,10 +117,10 @@ class PoseGraph:
     hands only the new ones to iSAM2 (VisualISAM2Example style), `estimate` reads the
     current solution, `solve` polishes it and disowns loops."""
 
-    def __init__(self, cfg: GraphConfig) -> None:
+    def __init__(self, cfg: GraphConfig, *, support_keyframes: int = 0) -> None:
         import gtsam
 
-        self.cfg = cfg
+        self.cfg, self.support_keyframes = cfg, support_keyframes
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(cfg.relinearize_threshold)
         params.relinearizeSkip = 1
@@ -132,8 +134,10 @@ class PoseGraph:
         self._new_loops = False
 
     @classmethod
-    def from_config(cls, cfg: GraphConfig) -> "PoseGraph":
-        return cls(cfg)
+    def from_config(cls, cfg: GraphConfig, *, support_keyframes: int) -> "PoseGraph":
+        """`support_keyframes`: how far (in keyframes) a loop's ends may be from another
+        loop's for it to confirm this one, with `lone_loops: drop` (0: never dropped)."""
+        return cls(cfg, support_keyframes=support_keyframes if cfg.lone_loops == "drop" else 0)
 
     def __len__(self) -> int:
         return len(self.initial)
@@ -208,8 +212,8 @@ class PoseGraph:
         self.update()
         cfg, n, loops = self.cfg, len(self.initial), self.loops
         if n == 0:  # no keyframes (a survey too short or too sparse): nothing to solve
-            none = np.zeros((0, 4, 4))
-            return GraphResult(none, none, 0.0, 0.0, np.zeros(0), np.zeros(0, dtype=bool))
+            none, no = np.zeros((0, 4, 4)), np.zeros(0, dtype=bool)
+            return GraphResult(none, none, 0.0, 0.0, np.zeros(0), no, no)
         online = self._isam.calculateEstimate()
         full = self._graph(loops)
         estimate = online
@@ -220,6 +224,8 @@ class PoseGraph:
             estimate = _gnc(self.initial, self.odometry, loops, online, cfg)
         weights = np.array([_weight(_factor(e, cfg), estimate, cfg) for e in loops])
         kept = weights >= cfg.reject_weight
+        lone = lone_loops(loops, kept, self.support_keyframes)
+        kept &= ~lone
         if not kept.all():  # drop the loops the solution disowns and solve once more without them
             full = self._graph([e for e, k in zip(loops, kept) if k])
             estimate = gtsam.LevenbergMarquardtOptimizer(full, estimate,
@@ -229,7 +235,7 @@ class PoseGraph:
         return GraphResult(poses=_poses(estimate, n), online_poses=_poses(online, n),
                            initial_error=float(full.error(_values(self.initial))),
                            final_error=float(full.error(estimate)), loop_weights=weights,
-                           kept=kept)
+                           kept=kept, lone=lone)
 
     def _graph(self, loops: list[Edge]):
         """Prior, odometry and `loops` as one factor graph (for the batch solves)."""
@@ -242,6 +248,26 @@ class PoseGraph:
         for e in loops:
             graph.add(_factor(e, self.cfg))
         return graph
+
+
+def lone_loops(loops: list[Edge], kept: np.ndarray, reach: int) -> np.ndarray:
+    """Which of the `kept` loops no other kept loop confirms: none joins keyframes within
+    `reach` of both its ends (0: none is lone). A revisit is a revisit for the neighbours of
+    its keyframes too (their crops share most of the ground), so a true loop comes with
+    others; a lone one is a registration nothing else agrees with. Repeated until no loop
+    is left leaning on a lone one."""
+    lone = np.zeros(len(loops), dtype=bool)
+    if reach <= 0:
+        return lone
+    steps = range(-reach, reach + 1)
+    while True:
+        live = np.flatnonzero(kept & ~lone)
+        count = Counter((loops[n].i, loops[n].j) for n in live)
+        alone = [n for n in live if sum(count[loops[n].i + a, loops[n].j + b]
+                                        for a in steps for b in steps) == 1]  # only itself
+        if not alone:
+            return lone
+        lone[alone] = True
 
 
 def _values(poses):
@@ -262,11 +288,11 @@ def _graph_error(err: RuntimeError) -> BathyslamError:
 
 
 def optimise(initial: np.ndarray, odometry: list[Edge], loops: list[Edge],
-             cfg: GraphConfig) -> GraphResult:
+             cfg: GraphConfig, *, support_keyframes: int = 0) -> GraphResult:
     """The whole graph at once: keyframes in survey order, each loop entering with its later
     keyframe, one iSAM2 update per keyframe, then `PoseGraph.solve`; loop weights in the
     order of `loops`."""
-    graph = PoseGraph(cfg)
+    graph = PoseGraph.from_config(cfg, support_keyframes=support_keyframes)
     order = sorted(range(len(loops)), key=lambda n: loops[n].j)
     at = 0
     for k in range(len(initial)):
@@ -277,7 +303,8 @@ def optimise(initial: np.ndarray, odometry: list[Edge], loops: list[Edge],
         graph.update()
     result = graph.solve()
     back = np.argsort(order)
-    return replace(result, loop_weights=result.loop_weights[back], kept=result.kept[back])
+    return replace(result, loop_weights=result.loop_weights[back], kept=result.kept[back],
+                   lone=result.lone[back])
 
 
 def _gnc(initial, odometry, loops, start, cfg: GraphConfig):

@@ -239,6 +239,7 @@ class Run:
         g = result.graph
         self.log.record("graph", s["graph"], keyframes=n_kf, odometry_factors=len(result.odometry),
                         loop_factors=len(g.loop_weights), loops_dropped=int(np.sum(~g.kept)),
+                        loops_lone=int(np.sum(g.lone)),
                         loops_kept=int(np.sum(g.kept)), initial_error=g.initial_error,
                         final_error=g.final_error,
                         loops_down_weighted=int(np.sum(g.loop_weights[g.kept] < 0.5)))

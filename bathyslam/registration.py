@@ -194,8 +194,9 @@ class Recent:
         return self._values[key]
 
 
-# this process's clouds, about 3 MB each at 0.02 d; one window's pairs reuse most of them
-_CLOUDS = Recent(48)
+# this process's last 16 clouds (8 keyframes at two voxel sizes): a window's pairs come back to
+# the same few keyframes; 48 measured 7 % faster at 10 % but held 0.5 GiB more (16: 0.17)
+_CLOUDS = Recent(16)
 
 
 def _cloud(crop: PlacedCrop, voxel_m: float, threads: int) -> Cloud:
@@ -368,7 +369,7 @@ class LoopVerifier:
     from `crop_of(k)`, the keyframe's full crop in its own (DR) body frame: made once per
     keyframe while among the last 64 used (the windows' searches return to the same old
     keyframes; on a cluster once per keyframe, kept there), and down-sampled once per worker
-    while among the last 48 clouds it made."""
+    while among the last 16 clouds it made."""
 
     def __init__(self, cfg: VerificationConfig, *, half_size_m: float,
                  crop_of: Callable[[int], np.ndarray]) -> None:

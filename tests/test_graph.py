@@ -8,7 +8,7 @@ import pytest
 
 from bathyslam.config import GraphConfig
 from bathyslam.geometry import euler_to_matrix, make_poses, se3_exp, se3_log
-from bathyslam.graph import Edge, optimise, write_g2o
+from bathyslam.graph import Edge, lone_loops, optimise, write_g2o
 from bathyslam.evaluation.trajectory import ate
 
 SIG = np.array([0.002, 0.002, 0.01, 0.05, 0.05, 0.02])  # odometry sigmas [rot, trans]
@@ -68,6 +68,40 @@ def test_a_false_loop_is_down_weighted(batch):
     assert res.loop_weights[-1] < 0.05
     plain = optimise(dr, odometry, loops + [bad], GraphConfig(robust_kernel="none", batch=batch))
     assert ate(plain.poses, truth)["ate_rmse_m"] > 2 * ate(res.poses, truth)["ate_rmse_m"]
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_lone_loops_match_brute_force(seed):
+    """Against a loop over every pair, repeated until nothing changes."""
+    rng = np.random.default_rng(seed)
+    eye = np.eye(4)
+    loops = [Edge(int(i), int(i) + int(g), eye, np.eye(6))
+             for i, g in zip(rng.integers(0, 40, 60), rng.integers(10, 30, 60))]
+    kept = rng.random(60) < 0.8
+    lone = np.zeros(60, dtype=bool)
+    while True:
+        live = [n for n in range(60) if kept[n] and not lone[n]]
+        alone = [n for n in live if not any(
+            m != n and abs(loops[m].i - loops[n].i) <= 2 and abs(loops[m].j - loops[n].j) <= 2
+            for m in live)]
+        if not alone:
+            break
+        lone[alone] = True
+    assert np.array_equal(lone_loops(loops, kept, 2), lone) and lone.any() and (kept & ~lone).any()
+    assert not lone_loops(loops, kept, 0).any()
+
+
+def test_a_loop_no_neighbouring_loop_confirms_is_dropped():
+    """The square's loops come every third keyframe: lone within 2 keyframes, confirmed
+    within 3; a dropped loop leaves the kept ones' solution to the others."""
+    truth, dr, odometry, loops = square_laps()
+    near = optimise(dr, odometry, loops, GraphConfig(), support_keyframes=3)
+    assert not near.lone.any() and near.kept.all()
+    far = optimise(dr, odometry, loops, GraphConfig(), support_keyframes=2)
+    assert far.lone.all() and not far.kept.any()
+    assert ate(far.poses, truth)["ate_rmse_m"] > 2 * ate(near.poses, truth)["ate_rmse_m"]
+    keep = optimise(dr, odometry, loops, GraphConfig(lone_loops="keep"), support_keyframes=2)
+    assert not keep.lone.any() and keep.kept.all()
 
 
 def test_huber_kernel_also_runs():

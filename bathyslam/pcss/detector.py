@@ -59,6 +59,12 @@ def descriptor(maps: np.ndarray) -> np.ndarray:
     return np.quantile(m, DESCRIPTOR_QUANTILES, axis=0).T.ravel()
 
 
+def _maps_only(cache: "FeatureCache", points: np.ndarray) -> np.ndarray:
+    """A keyframe's (n, 6) maps: the points stay where they are (sent back, they were a
+    second copy of every keyframe's, 614 MB at 3,123 keyframes of 8,192 points)."""
+    return cache(points).maps
+
+
 class FeatureCache:
     """Feature maps per keyframe, computed once; persisted under `folder` when given."""
 
@@ -330,11 +336,9 @@ class LoopDetector:
                       progress: Progress | None = None) -> list[FeatureMaps]:
         """Feature maps of every keyframe, on `pool`; starts a new candidate search."""
         pool = pool or SerialExecutor()
-        maps = pool.map(self.cache, [kf.points for kf in keyframes], progress=progress)
-        # the keyframes' own points, not the copies the workers sent back (614 MB at 3,123
-        # keyframes of 8,192 points)
-        self.features = [FeatureMaps(points=kf.points, maps=f.maps)
-                         for kf, f in zip(keyframes, maps)]
+        maps = pool.map(partial(_maps_only, self.cache), [kf.points for kf in keyframes],
+                        progress=progress)
+        self.features = [FeatureMaps(points=kf.points, maps=m) for kf, m in zip(keyframes, maps)]
         self._key = uuid.uuid4().hex  # names these maps among the executor's shared data
         self._search = CandidateSearch(np.array([kf.ping for kf in keyframes]), self.features,
                                        self.cfg, self.half_size_m, self.window_pings,
