@@ -182,6 +182,8 @@ class Recent:
     """The values made for the last `size` keys asked for (the least recent dropped first)."""
 
     def __init__(self, size: int) -> None:
+        if size < 1:
+            raise ValueError(f"Recent needs room for one value at least, got {size}")
         self.size, self._values = size, OrderedDict()
 
     def get(self, key: Hashable, make: Callable[[], object]):
