@@ -162,17 +162,19 @@ def prepare(points: np.ndarray, voxel_m: float, threads: int) -> Cloud:
 class PlacedCrop:
     """A keyframe's full crop in its own body frame, the pose that places it in the frame
     loops are searched in, and `key`, which names its down-sampled clouds in this process's
-    cache (None: not cached). In the body frame the clouds do not depend on the pose, so a
-    keyframe is down-sampled once for all its pairs, whatever the estimate."""
+    cache. In the body frame the clouds do not depend on the pose, so a keyframe is
+    down-sampled once for all its pairs, whatever the estimate."""
 
     body: np.ndarray  # (n, 3)
     pose: np.ndarray  # (4, 4) body -> search frame
-    key: Hashable | None = None
+    key: Hashable
 
     @classmethod
     def from_world(cls, points: np.ndarray, pose: np.ndarray, key: Hashable | None = None
                    ) -> "PlacedCrop":
-        return cls(transform(np.linalg.inv(pose), points), pose, key)
+        """The crop of world `points` placed at `pose`; without a key, a key of its own."""
+        return cls(transform(np.linalg.inv(pose), points), pose,
+                   object() if key is None else key)
 
     def world(self) -> np.ndarray:
         return transform(self.pose, self.body)
@@ -203,10 +205,8 @@ _CLOUDS = Recent(16)
 
 def _cloud(crop: PlacedCrop, voxel_m: float, threads: int) -> Cloud:
     """`prepare` of a crop's body points, from the cache when its key has been seen."""
-    def make() -> Cloud:
-        return prepare(crop.body, voxel_m, threads)
-
-    return make() if crop.key is None else _CLOUDS.get((crop.key, voxel_m, threads), make)
+    return _CLOUDS.get((crop.key, voxel_m, threads),
+                       partial(prepare, crop.body, voxel_m, threads))
 
 
 def _voxels(a: np.ndarray, b: np.ndarray, voxel_m: float) -> tuple[np.ndarray, np.ndarray]:
