@@ -26,7 +26,10 @@ Progress = Callable[[int, int], None]
 
 
 class Executor(Protocol):
-    """What every backend offers: `fn` over `items`, results in input order."""
+    """What every backend offers: `fn` over `items`, results in input order, on `workers`
+    processes (or threads) at once."""
+
+    workers: int
 
     def map(self, fn: Callable, items: Sequence, progress: Progress | None = None) -> list: ...
 
@@ -71,6 +74,8 @@ class _Local:
 class SerialExecutor(_Local):
     """Runs everything in this process."""
 
+    workers = 1
+
     def map(self, fn: Callable, items: Sequence, progress: Progress | None = None) -> list:
         return _collect(map(partial(_one_thread, fn), items), len(items), progress)
 
@@ -96,6 +101,11 @@ class DaskExecutor:
     def __init__(self, client) -> None:
         self.client = client
         self._shared: dict[Hashable, Any] = {}
+
+    @property
+    def workers(self) -> int:
+        """Threads over the cluster's workers now (it may grow or shrink)."""
+        return max(1, sum(self.client.nthreads().values()))
 
     def shared(self, key: Hashable, make: Callable[[], Any]) -> Any:
         if key not in self._shared:
