@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 from bathyslam.compute import SerialExecutor, executor
 from bathyslam.config import ComputeConfig, PcssConfig, SubmapConfig
 from bathyslam.pcss import feature_maps, similarity
-from bathyslam.pcss.features import FeatureMaps, compute_maps
+from bathyslam.pcss.features import FeatureMaps, compute_maps, smallest_eigenpair, symmetric
 from bathyslam.pcss.detector import (CandidateSearch, LoopDetector, descriptor, detect,
                                      score_pairs)
 from bathyslam.pcss.similarity import (all_pairs_mean, nearest_similarity, point_similarity,
@@ -78,6 +78,29 @@ def test_feature_maps_are_translation_invariant_and_surface_variation_rotation_i
         assert np.allclose(a, compute_maps(pts + shift, 20, curvature).maps, rtol=1e-6, atol=1e-8)
     a = compute_maps(pts, 20).maps
     assert np.allclose(a, compute_maps(pts @ R.T + shift, 20).maps, rtol=1e-6, atol=1e-8)
+
+
+def test_smallest_eigenpair_matches_eigh_also_where_eigenvalues_meet():
+    rng = np.random.default_rng(7)
+    R = Rotation.random(7, random_state=7).as_matrix()
+    spectra = [(1e-4, 0.3, 1.0), (1e-7, 1e-5, 1.0), (0.0, 0.0, 2.0), (0.0, 1.0, 1.0),
+               (0.5, 0.5, 0.5), (0.0, 0.0, 0.0), (1e-9, 1e-9, 1.0)]
+    #   plane, nearly a line, exact line, disc, ball, point, line
+    mats = [r @ np.diag(w) @ r.T for r, w in zip(R, spectra)]
+    mats += [m @ m.T for m in rng.normal(0, 3, (200, 3, 3))]
+    mats = np.array(mats)
+    mats = (mats + mats.transpose(0, 2, 1)) / 2  # exactly symmetric
+    rows, cols = np.triu_indices(3)
+    low, vec = smallest_eigenpair(mats[:, rows, cols])
+    assert np.array_equal(symmetric(mats[:, rows, cols]), mats)
+    w, v = np.linalg.eigh(mats)
+    scale = np.maximum(w[:, 2], 1e-300)
+    assert np.all(np.abs(low - w[:, 0]) <= 1e-12 * scale + 1e-300)
+    assert np.allclose(np.linalg.norm(vec, axis=1), 1.0)
+    residual = np.linalg.norm(np.einsum("nij,nj->ni", mats, vec) - low[:, None] * vec, axis=1)
+    assert np.all(residual <= 1e-8 * scale + 1e-300)  # an eigenvector, wherever the two meet
+    apart = w[:, 1] - w[:, 0] > 1e-3 * scale  # where the smallest is alone: eigh's own, up to sign
+    assert np.allclose(np.abs(np.einsum("ni,ni->n", vec[apart], v[apart, :, 0])), 1.0)
 
 
 def test_bad_clouds_are_rejected():

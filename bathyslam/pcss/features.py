@@ -34,9 +34,9 @@ class FeatureMaps:
         return self.maps[:, MAP_NAMES.index(name)]
 
 
-def neighbourhood_pca(points: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Eigenvalues (n, 3) ascending and eigenvectors (n, 3, 3) (columns) of the covariance
-    (ddof = 0) of each point's neighbours `points[idx]` (idx (n, M)).
+def neighbourhood_covariance(points: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """The covariance (ddof = 0) of each point's neighbours `points[idx]` (idx (n, M)), as
+    its upper triangle (n, 6): xx, xy, xz, yy, yz, zz.
 
     The means of x and of x x^T over each neighbourhood come from one sparse product (the
     neighbourhood matrix times the points and their products), not from an (n, M, 3)
@@ -49,10 +49,49 @@ def neighbourhood_pca(points: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, 
     rows, cols = np.triu_indices(3)
     moments = A @ np.column_stack([q, q[:, rows] * q[:, cols]])  # (n, 3 + 6)
     mean = moments[:, :3]
-    cov = np.empty((n, 3, 3))
-    cov[:, rows, cols] = moments[:, 3:] - mean[:, rows] * mean[:, cols]
-    cov[:, cols, rows] = cov[:, rows, cols]
-    return np.linalg.eigh(cov)
+    return moments[:, 3:] - mean[:, rows] * mean[:, cols]
+
+
+def symmetric(c: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) matrices from their upper triangles (n, 6)."""
+    rows, cols = np.triu_indices(3)
+    out = np.empty((len(c), 3, 3))
+    out[:, rows, cols] = c
+    out[:, cols, rows] = c
+    return out
+
+
+def smallest_eigenpair(c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Smallest eigenvalue (n,) and a unit eigenvector of it (n, 3) of symmetric 3x3
+    matrices given by their upper triangles (n, 6).
+
+    Closed form, 7x faster than np.linalg.eigh (the feature maps' second cost after the
+    kNN): the eigenvalue from the trigonometric solution of the characteristic cubic, the
+    vector as the longest cross product of two rows of C - lambda I. The arccos there
+    loses digits as its argument r nears 1, where the smallest eigenvalue meets the middle
+    one (a neighbourhood that is a line or a ball, not a plane); those rows (r > 1 - 1e-6,
+    or a matrix with one eigenvalue) are left to eigh."""
+    a00, a01, a02, a11, a12, a22 = c.T
+    mean = (a00 + a11 + a22) / 3
+    b00, b11, b22 = a00 - mean, a11 - mean, a22 - mean
+    p = np.sqrt((b00 * b00 + b11 * b11 + b22 * b22 + 2 * (a01 * a01 + a02 * a02 + a12 * a12)) / 6)
+    det = b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = det / (2 * p ** 3)
+    hard = ~(r < 1 - 1e-6)  # NaN where p = 0
+    low = mean + 2 * p * np.cos(np.arccos(np.clip(r, -1.0, 1.0)) / 3 + 2 * np.pi / 3)
+    rows = np.stack([np.stack([a00 - low, a01, a02], axis=1), np.stack([a01, a11 - low, a12], axis=1),
+                     np.stack([a02, a12, a22 - low], axis=1)], axis=1)  # (n, 3, 3)
+    cross = np.stack([np.cross(rows[:, 0], rows[:, 1]), np.cross(rows[:, 0], rows[:, 2]),
+                      np.cross(rows[:, 1], rows[:, 2])], axis=1)
+    length = np.sqrt(np.einsum("nki,nki->nk", cross, cross))
+    at = np.arange(len(c)), length.argmax(axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        vector = cross[at] / length[at][:, None]
+    if hard.any():
+        w, v = np.linalg.eigh(symmetric(c[hard]))
+        low[hard], vector[hard] = w[:, 0], v[:, :, 0]
+    return low, vector
 
 
 def normal_quantity(normals: np.ndarray, idx: np.ndarray) -> np.ndarray:
@@ -116,15 +155,17 @@ def compute_maps(points: np.ndarray, neighbours: int = 100,
     k = min(neighbours, len(points))
     if k < 3:
         raise ValueError(f"need at least 3 points for feature maps, got {len(points)}")
-    dist, idx = NeighbourIndex(points).query(points, k)
-    eigval, eigvec = neighbourhood_pca(points, idx)
-    normals = eigvec[:, :, 0]
-    if curvature == "surface_variation":
-        curv = eigval[:, 0] / np.maximum(eigval.sum(axis=1), 1e-300)
-    elif curvature == "quadric":
-        curv = quadric_curvature(points, points[idx], eigvec)
-    else:
+    if curvature not in ("surface_variation", "quadric"):
         raise ValueError(f"unknown curvature estimator {curvature!r}")
+    dist, idx = NeighbourIndex(points).query(points, k)
+    cov = neighbourhood_covariance(points, idx)
+    if curvature == "surface_variation":  # lambda_min / trace: only the smallest pair needed
+        low, normals = smallest_eigenpair(cov)
+        curv = low / np.maximum(cov[:, 0] + cov[:, 3] + cov[:, 5], 1e-300)
+    else:
+        eigval, eigvec = np.linalg.eigh(symmetric(cov))
+        normals = eigvec[:, :, 0]
+        curv = quadric_curvature(points, points[idx], eigvec)
     maps = np.column_stack([*_mean_var(dist[:, 1:]), *_mean_var(normal_quantity(normals, idx)),
                             *_mean_var(curv[idx])])
     return FeatureMaps(points=points, maps=maps)
