@@ -333,6 +333,9 @@ class VerificationConfig(StrictModel):
         "using least of their gate first (0 = all; auto = the keyframes of passes passes)")
     passes: int = Field(2, ge=1, le=1000, description="auto max_per_query: passes over the "
                         "query's crop whose loops are registered")
+    per_pass: int = Field(0, ge=0, le=1000, description="loops registered per query and "
+                          "revisiting pass at most (0 = no limit; a pass: matches fewer than "
+                          "the keyframes of a pass apart along the track)")
     method: Literal["small_gicp", "open3d_gicp", "kiss_icp"] = Field(
         "small_gicp", description="fine registration back end (small_gicp measured best)")
     coarse_cell_frac: float = Field(0.02, gt=0, description="height-grid cell of the coarse search / d")

@@ -29,7 +29,7 @@ from typing import Callable, Iterator, Sequence
 import numpy as np
 
 from bathyslam.compute import Executor, SerialExecutor
-from bathyslam.config import BathySlamConfig
+from bathyslam.config import BathySlamConfig, keyframes_per_pass
 from bathyslam.graph import Edge, GraphResult, PoseGraph, odometry_edges
 from bathyslam.journal import WindowJournal, WindowOutcome
 from bathyslam.loops import LoopRecord
@@ -113,7 +113,8 @@ class SlamCore:
         detector = detector or LoopDetector.from_config(
             config.pcss, half_size_m=d, window_pings=config.submaps.half_window_pings,
             cache_folder=cache_folder, reach_m=reach)
-        verifier = (LoopVerifier.from_config(config.verification, half_size_m=d, crop_of=crop_of)
+        verifier = (LoopVerifier.from_config(config.verification, half_size_m=d, crop_of=crop_of,
+                                             pass_keyframes=keyframes_per_pass(config.submaps))
                     if close_loops and config.verification.enabled else None)
         place = (PlaceSearch.from_config(config.pcss, half_size_m=d) if config.pcss.place_search
                  else None)
@@ -254,7 +255,8 @@ class SlamCore:
         loops = list(np.flatnonzero(is_loop))
         xy = est[:, :2, 3]
         used = [np.linalg.norm(xy[found[k][0]] - xy[found[k][1]]) / found[k][2] for k in loops]
-        chosen = (self.verifier.select([found[k][1] for k in loops], used)
+        chosen = (self.verifier.select([found[k][1] for k in loops], [found[k][0] for k in loops],
+                                       used)
                   if self.verifier is not None else [])
         chosen = [int(loops[c]) for c in chosen]
         seeded = sorted(place) if self.verifier is not None else []

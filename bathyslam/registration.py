@@ -374,30 +374,41 @@ class LoopVerifier:
     while among the last 16 clouds it made."""
 
     def __init__(self, cfg: VerificationConfig, *, half_size_m: float,
-                 crop_of: Callable[[int], np.ndarray]) -> None:
+                 crop_of: Callable[[int], np.ndarray], pass_keyframes: int = 1) -> None:
         if cfg.max_per_query == "auto":
             raise ValueError("verification.max_per_query is auto: pass "
                              "BathySlamConfig.resolved().verification")
         self.cfg, self.half_size_m, self.crop_of = cfg, half_size_m, crop_of
+        self.pass_keyframes = pass_keyframes
         self._key = uuid.uuid4().hex  # names this verifier's crops among an executor's shared
         #   data and their clouds in the workers' caches
         self._crops = Recent(64)  # full crops (a ProcessExecutor sends them with each pair)
 
     @classmethod
     def from_config(cls, cfg: VerificationConfig, *, half_size_m: float,
-                    crop_of: Callable[[int], np.ndarray]) -> "LoopVerifier":
-        return cls(cfg, half_size_m=half_size_m, crop_of=crop_of)
+                    crop_of: Callable[[int], np.ndarray], pass_keyframes: int = 1
+                    ) -> "LoopVerifier":
+        return cls(cfg, half_size_m=half_size_m, crop_of=crop_of, pass_keyframes=pass_keyframes)
 
-    def select(self, queries: list[int], used: list[float]) -> list[int]:
-        """Indices of the proposals to register: per query, the `max_per_query` (all with 0)
-        that use least of their gate (`used`: distance / gate), in input order."""
-        if not self.cfg.max_per_query:
-            return list(range(len(queries)))
+    def select(self, queries: list[int], matches: list[int], used: list[float]) -> list[int]:
+        """Indices of the proposals to register, in input order: per query, those that use
+        least of their gate (`used`: distance / gate) first, at most `max_per_query` (0: all)
+        and at most `per_pass` (0: all) whose matches lie within `pass_keyframes` - 1
+        keyframes of each other (one pass over the query's crop)."""
+        cap, per_pass, r = self.cfg.max_per_query, self.cfg.per_pass, self.pass_keyframes
         by_query: dict[int, list[int]] = {}
         for n, q in enumerate(queries):
             by_query.setdefault(q, []).append(n)
-        chosen = [n for ns in by_query.values()
-                  for n in sorted(ns, key=lambda n: used[n])[:self.cfg.max_per_query]]
+        chosen = []
+        for ns in by_query.values():
+            picked: list[int] = []
+            for n in sorted(ns, key=lambda n: used[n]):
+                if cap and len(picked) == cap:
+                    break
+                if per_pass and sum(abs(matches[m] - matches[n]) < r for m in picked) >= per_pass:
+                    continue
+                picked.append(n)
+            chosen += picked
         return sorted(chosen)
 
     def verify(self, pairs: list[tuple[int, int]], *, poses: np.ndarray,

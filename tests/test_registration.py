@@ -138,13 +138,36 @@ def test_select_keeps_per_query_the_proposals_using_least_of_their_gate(cap):
     used = rng.random(40).tolist()
     verifier = LoopVerifier(VerificationConfig(max_per_query=cap), half_size_m=10.0,
                             crop_of=lambda k: np.zeros((0, 3)))
-    chosen = verifier.select(queries, used)
+    chosen = verifier.select(queries, [100 * q for q in queries], used)
     brute = []  # slow version: for each proposal, count its query's proposals ranked before it
     for n, q in enumerate(queries):
         before = sum(1 for m, p in enumerate(queries) if p == q and (used[m], m) < (used[n], n))
         if cap == 0 or before < cap:
             brute.append(n)
     assert chosen == brute
+
+
+@pytest.mark.parametrize("per_pass,cap", [(1, 0), (2, 0), (1, 2), (2, 3)])
+def test_select_keeps_per_pass_the_proposals_using_least_of_their_gate(per_pass, cap):
+    rng = np.random.default_rng(10 * per_pass + cap)
+    queries = rng.integers(0, 4, 60).tolist()
+    matches = rng.integers(0, 40, 60).tolist()
+    used = rng.random(60).tolist()
+    r = 6  # keyframes of a pass
+    verifier = LoopVerifier(VerificationConfig(max_per_query=cap, per_pass=per_pass),
+                            half_size_m=10.0, crop_of=lambda k: np.zeros((0, 3)), pass_keyframes=r)
+    chosen = set(verifier.select(queries, matches, used))
+
+    def before(m, n):  # m ranks before n in n's query
+        return queries[m] == queries[n] and (used[m], m) < (used[n], n)
+
+    for n in range(60):
+        same_pass = [m for m in chosen if before(m, n) and abs(matches[m] - matches[n]) < r]
+        ahead = sum(1 for m in chosen if before(m, n))
+        if n in chosen:  # chosen: its pass had room, and so had its query
+            assert len(same_pass) < per_pass and (cap == 0 or ahead < cap)
+        else:  # left out: its pass or its query was full
+            assert len(same_pass) >= per_pass or (cap and ahead >= cap)
 
 
 def test_verifier_refuses_an_unresolved_auto_cap():
