@@ -347,6 +347,9 @@ class VerificationConfig(StrictModel):
         "last round's clouds are also the checks')")
     iteration_schedule: list[Annotated[int, Field(ge=1)]] = Field(
         [30, 15], min_length=1, description="ICP iterations per round at most")
+    convergence_frac: float = Field(5e-5, gt=0, description="small_gicp: a round ends when an "
+                                    "iteration moves the source less than this / d (5 mm at "
+                                    "d = 100 m; the library's 1 mm is a lidar's scale)")
     threads: int = Field(1, ge=1, le=MAX_WORKERS, description="threads of the ICP back end")
     min_overlap: float = Field(0.3, gt=0, le=1, description="voxel intersection / smaller cloud")
     overlap_voxel_frac: float = Field(0.05, gt=0, description="voxel of the overlap measure / d")

@@ -272,15 +272,18 @@ def loop_covariance(al: Alignment, cfg: VerificationConfig, noise_m: float
 
 
 def fine_register(target: Cloud, source: Cloud, T_init: np.ndarray, cfg: VerificationConfig, *,
-                  voxel_m: float, max_distance_m: float, iterations: int) -> np.ndarray:
+                  voxel_m: float, max_distance_m: float, iterations: int,
+                  step_m: float = 1e-3) -> np.ndarray:
     """T_target_source refined by the configured back end from T_init, in one round of at
-    most `iterations` iterations."""
+    most `iterations` iterations; small_gicp stops once an iteration moves the source by
+    less than `step_m` (and 0.1 degrees)."""
     if cfg.method == "small_gicp":
         import small_gicp
 
         res = small_gicp.align(target.native, source.native, target.tree, T_init,
                                registration_type="GICP", max_correspondence_distance=max_distance_m,
-                               num_threads=cfg.threads, max_iterations=iterations)
+                               num_threads=cfg.threads, max_iterations=iterations,
+                               translation_epsilon=step_m)
         return np.asarray(res.T_target_source)
     if cfg.method == "open3d_gicp":
         o3d = require("open3d", "verification.method open3d_gicp")
@@ -340,7 +343,7 @@ def verify(target: PlacedCrop, source: PlacedCrop, max_shift_m: float, *,
         voxel = voxel_frac * half_size_m
         tgt, src = (_cloud(crop, voxel, cfg.threads) for crop in (target, source))
         T = fine_register(tgt, src, T, cfg, voxel_m=voxel, max_distance_m=factor * cell,
-                          iterations=iterations)
+                          iterations=iterations, step_m=cfg.convergence_frac * half_size_m)
     final_distance = cfg.correspondence_schedule[-1] * cell
     al = analyse_alignment(tgt.points, tgt.normals, src.points, T, final_distance,
                            cfg.overlap_voxel_frac * half_size_m)

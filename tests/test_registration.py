@@ -98,6 +98,27 @@ def test_verify_corrects_the_dr_error_with_each_back_end(method):
     assert np.all(sig > 0) and np.all(sig[3:] < 1.0)
 
 
+def test_icp_rounds_stop_at_the_convergence_step(monkeypatch):
+    """Each small_gicp round ends once an iteration moves the source less than
+    convergence_frac d (here 1 cm), and the result stays within 1 mm of a 1 mm step's."""
+    import small_gicp
+
+    target, source, pose_i, dr_j, T_true = scenario(terrain(5), dr_error=(8.0, -5.0, 2.0))
+    crops = PlacedCrop.from_world(target, pose_i), PlacedCrop.from_world(source, dr_j)
+    steps, align = [], small_gicp.align
+
+    def recording(*args, **kwargs):
+        steps.append(kwargs["translation_epsilon"])
+        return align(*args, **kwargs)
+
+    monkeypatch.setattr(small_gicp, "align", recording)
+    T = {frac: verify(*crops, 30.0, cfg=VerificationConfig(convergence_frac=frac),
+                      half_size_m=D).T for frac in (1e-5, 1e-4)}
+    assert steps == pytest.approx([1e-3, 1e-3, 1e-2, 1e-2])  # two rounds each
+    assert np.linalg.norm(np.linalg.solve(T[1e-5], T[1e-4])[:3, 3]) < 1e-3
+    assert np.linalg.norm(np.linalg.solve(T_true, T[1e-4])[:3, 3]) < 0.05
+
+
 def test_flat_seabed_inflates_the_unobservable_directions():
     target, source, pose_i, dr_j, _ = scenario(terrain(5, flat=True), dr_error=(1.0, -1.0, 0.2))
     cfg = VerificationConfig(min_coarse_ncc=-1.0)
