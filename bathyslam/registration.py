@@ -371,11 +371,10 @@ def _verify_item(item: tuple[tuple, tuple, float], cfg: VerificationConfig,
 class LoopVerifier:
     """Registers proposed loops (at most `max_per_query` per query keyframe and `per_pass`
     per revisiting pass, those using least of their gate first) in the frame the caller
-    places the keyframes in. Crops come
-    from `crop_of(k)`, the keyframe's full crop in its own (DR) body frame: made once per
-    keyframe while among the last 64 used (the windows' searches return to the same old
-    keyframes; on a cluster once per keyframe, kept there), and down-sampled once per worker
-    while among the last 16 clouds it made."""
+    places the keyframes in. Crops come from `crop_of(k)`, the keyframe's full crop in its
+    own (DR) body frame: made once per keyframe while among the last 64 used (the windows'
+    searches return to the same old keyframes; on a cluster once per keyframe, kept there),
+    and down-sampled once per worker while among the last 16 clouds it made."""
 
     def __init__(self, cfg: VerificationConfig, *, half_size_m: float,
                  crop_of: Callable[[int], np.ndarray], pass_keyframes: int = 1) -> None:
