@@ -388,6 +388,12 @@ class GraphConfig(StrictModel):
     window_keyframes: int = Field(8, ge=1, le=4096, description="keyframes searched, scored and "
                                   "verified together in one estimate (in parallel), before "
                                   "their loops update it")
+    depth_factor: bool = Field(True, description="a depth factor on every keyframe at its DR z "
+                               "(the pressure sensor measures it absolutely; sigma: the "
+                               "depth sensor's noise and offset, or provided_sigma_z_m)")
+    tilt_factor: bool = Field(False, description="a roll and pitch factor on every keyframe at "
+                              "its DR tilt (sigma: navigation.roll_pitch_sigma_deg); off: with "
+                              "the depth held, loops and odometry tilt the keyframes better")
     prior_sigma_deg: float = Field(0.01, gt=0, description="prior on the first keyframe: rotation")
     prior_sigma_m: float = Field(0.01, gt=0, description="prior on the first keyframe: position")
     odometry_sigma_floor_deg: float = Field(0.01, ge=0, description="least odometry rotation sigma")

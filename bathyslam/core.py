@@ -30,7 +30,7 @@ import numpy as np
 
 from bathyslam.compute import Executor, SerialExecutor
 from bathyslam.config import BathySlamConfig, keyframes_per_pass
-from bathyslam.graph import Edge, GraphResult, PoseGraph, odometry_edges
+from bathyslam.graph import NO_ABSOLUTE, Absolute, Edge, GraphResult, PoseGraph, odometry_edges
 from bathyslam.journal import WindowJournal, WindowOutcome
 from bathyslam.loops import LoopRecord
 from bathyslam.navigation import DeadReckoning
@@ -48,19 +48,23 @@ Progress = Callable[[int, int], None]
 class Odometry:
     """What dead reckoning says about the keyframes: DR poses, the odometry edges between
     consecutive ones, and `sigma_m(a, b)`, the DR horizontal sigma of keyframe b's position
-    relative to keyframe a's, element by element (b not earlier than a)."""
+    relative to keyframe a's, element by element (b not earlier than a), and the sigmas of
+    what it measures absolutely (tilt, depth)."""
 
     poses: np.ndarray  # (K, 4, 4)
     edges: tuple[Edge, ...]
     sigma_m: PairSigma
+    absolute: Absolute = NO_ABSOLUTE
 
     @classmethod
     def from_dead_reckoning(cls, dr: DeadReckoning, pings: np.ndarray,
                             config: BathySlamConfig) -> "Odometry":
         poses = dr.poses[pings]
         edges = odometry_edges(poses, pings, dr.relative_covariance, config.graph)
+        tilt_rad, depth_m = dr.absolute_sigmas
         return cls(poses=poses, edges=tuple(edges),
-                   sigma_m=lambda a, b: dr.relative_horizontal_sigma(pings[a], pings[b]))
+                   sigma_m=lambda a, b: dr.relative_horizontal_sigma(pings[a], pings[b]),
+                   absolute=Absolute(tilt_rad=tilt_rad, depth_m=depth_m))
 
 
 @dataclass(frozen=True)
@@ -71,6 +75,7 @@ class SlamResult:
     loops: tuple[LoopRecord, ...]
     graph: GraphResult
     odometry: tuple[Edge, ...]
+    absolute: Absolute  # the keyframes' tilt and depth factors as the graph had them
     loop_factors: tuple[Edge, ...]  # in the order of the records that are factors
     features: list[FeatureMaps]
     seconds: dict[str, float]  # features, search (candidates and Gamma), verification, graph
@@ -120,7 +125,8 @@ class SlamCore:
                  else None)
         support = max(1, round(d / config.submaps.keyframe_spacing_m))  # crops share half
         return cls(detector=detector, verifier=verifier,
-                   graph=PoseGraph.from_config(config.graph, support_keyframes=support),
+                   graph=PoseGraph.from_config(config.graph, support_keyframes=support,
+                                               absolute=odometry.absolute),
                    odometry=odometry,
                    window=config.graph.window_keyframes, journal=journal, place=place)
 
@@ -164,6 +170,7 @@ class SlamCore:
                         "ends)") if lone else
                 f"graph: robust weight {weight:.3f} < {limit} (disagrees with the rest)")
         return SlamResult(loops=tuple(records), graph=result, odometry=self.odometry.edges,
+                          absolute=self.graph.absolute,
                           loop_factors=tuple(self.graph.loops), features=features,
                           seconds={k: round(v, 3) for k, v in self.seconds.items()},
                           windows=windows, estimates=tuple(estimates))

@@ -1,7 +1,10 @@
 """The pose graph (DESIGN.md, Pose graph): keyframe poses in gtsam, solved by iSAM2.
 
 A prior on the first keyframe, BetweenFactorPose3 odometry with the DR relative covariance,
-and BetweenFactorPose3 loop factors under a robust kernel (Cauchy by default). `PoseGraph`
+a depth factor on every keyframe (the pressure sensor measures depth absolutely: with
+relative factors only, loops walked the Antarctica-sized survey's keyframes 24 m off in
+depth, and 1 deg in tilt, by its end), optionally a tilt factor (gravity), and
+BetweenFactorPose3 loop factors under a robust kernel (Cauchy by default). `PoseGraph`
 grows in survey order and iSAM2 gets only the new factors at each update, as an online
 system's would (the SLAM core searches the next keyframes in that estimate); an optional
 batch solve (Levenberg-Marquardt, or GNC) polishes the result. Loops whose robust weight at the solution falls below `reject_weight` (they
@@ -24,6 +27,7 @@ from bathyslam.outputs import atomic_path
 
 LOOP_ITERATIONS = 20  # most extra iSAM2 iterations after an update that added loops
 SETTLED_M = 0.01  # ... stopping once no keyframe moves more than this
+FREE_M = 1e6  # sigma of the horizontal axes of the depth factor: no constraint
 
 
 @dataclass(frozen=True)
@@ -34,6 +38,37 @@ class Edge:
     j: int
     T: np.ndarray  # (4, 4)
     covariance: np.ndarray  # (6, 6) [rot, trans]
+
+
+@dataclass(frozen=True)
+class Absolute:
+    """How well dead reckoning knows what it measures absolutely at every keyframe: the
+    tilt (roll and pitch, from gravity; rad) and the depth (m). None: no factor for it."""
+
+    tilt_rad: float | None
+    depth_m: float | None
+
+    def factors(self, k: int, dr_pose: np.ndarray) -> list:
+        """Keyframe k's factors at its DR pose: the body-frame direction of up (yaw-free)
+        and the world z."""
+        import gtsam
+        from gtsam.symbol_shorthand import X
+
+        out = []
+        if self.tilt_rad is not None:
+            up = np.array([0.0, 0.0, 1.0])
+            out.append(gtsam.AttitudeFactorPose3(
+                X(k), gtsam.Unit3(up), gtsam.noiseModel.Isotropic.Sigma(2, self.tilt_rad),
+                gtsam.Unit3(np.asarray(dr_pose[:3, :3], dtype=float).T @ up)))
+        if self.depth_m is not None:
+            sigmas = np.array([FREE_M, FREE_M, self.depth_m])  # x, y unconstrained
+            out.append(gtsam.PoseTranslationPrior3D(
+                X(k), np.asarray(dr_pose[:3, 3], dtype=float),
+                gtsam.noiseModel.Diagonal.Sigmas(sigmas)))
+        return out
+
+
+NO_ABSOLUTE = Absolute(tilt_rad=None, depth_m=None)
 
 
 @dataclass(frozen=True)
@@ -117,10 +152,11 @@ class PoseGraph:
     hands only the new ones to iSAM2 (VisualISAM2Example style), `estimate` reads the
     current solution, `solve` polishes it and disowns loops."""
 
-    def __init__(self, cfg: GraphConfig, *, support_keyframes: int = 0) -> None:
+    def __init__(self, cfg: GraphConfig, *, support_keyframes: int = 0,
+                 absolute: Absolute = NO_ABSOLUTE) -> None:
         import gtsam
 
-        self.cfg, self.support_keyframes = cfg, support_keyframes
+        self.cfg, self.support_keyframes, self.absolute = cfg, support_keyframes, absolute
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(cfg.relinearize_threshold)
         params.relinearizeSkip = 1
@@ -134,17 +170,23 @@ class PoseGraph:
         self._new_loops = False
 
     @classmethod
-    def from_config(cls, cfg: GraphConfig, *, support_keyframes: int) -> "PoseGraph":
+    def from_config(cls, cfg: GraphConfig, *, support_keyframes: int,
+                    absolute: Absolute = NO_ABSOLUTE) -> "PoseGraph":
         """`support_keyframes`: how far (in keyframes) a loop's ends may be from another
-        loop's for it to confirm this one, with `lone_loops: drop` (0: never dropped)."""
-        return cls(cfg, support_keyframes=support_keyframes if cfg.lone_loops == "drop" else 0)
+        loop's for it to confirm this one, with `lone_loops: drop` (0: never dropped);
+        `absolute`: the DR's tilt and depth sigmas, each kept only if `cfg` asks for it."""
+        absolute = Absolute(tilt_rad=absolute.tilt_rad if cfg.tilt_factor else None,
+                            depth_m=absolute.depth_m if cfg.depth_factor else None)
+        return cls(cfg, support_keyframes=support_keyframes if cfg.lone_loops == "drop" else 0,
+                   absolute=absolute)
 
     def __len__(self) -> int:
         return len(self.initial)
 
     def add_keyframe(self, dr_pose: np.ndarray, odometry: Edge | None = None) -> int:
-        """Keyframe k (the next id) at its DR pose: a prior for the first, else the odometry
-        edge from k - 1, with the guess k - 1's current estimate composed with it."""
+        """Keyframe k (the next id) at its DR pose: its tilt and depth factors, a prior for
+        the first, else the odometry edge from k - 1, with the guess k - 1's current
+        estimate composed with it."""
         from gtsam.symbol_shorthand import X
 
         k = len(self.initial)
@@ -159,6 +201,8 @@ class PoseGraph:
             last = (self._values.atPose3(X(k - 1)) if self._values.exists(X(k - 1))
                     else clean_pose(self._estimate[k - 1]))
             guess = last.compose(clean_pose(odometry.T))
+        for factor in self.absolute.factors(k, dr_pose):
+            self._new.add(factor)
         self._values.insert(X(k), guess)
         self.initial.append(np.asarray(dr_pose, dtype=float))
         return k
@@ -221,7 +265,7 @@ class PoseGraph:
             estimate = gtsam.LevenbergMarquardtOptimizer(full, online,
                                                          gtsam.LevenbergMarquardtParams()).optimize()
         elif cfg.batch == "gnc":
-            estimate = _gnc(self.initial, self.odometry, loops, online, cfg)
+            estimate = self._gnc(online)
         weights = np.array([_weight(_factor(e, cfg), estimate, cfg) for e in loops])
         kept = weights >= cfg.reject_weight
         lone = lone_loops(loops, kept, self.support_keyframes)
@@ -237,17 +281,30 @@ class PoseGraph:
                            final_error=float(full.error(estimate)), loop_weights=weights,
                            kept=kept, lone=lone)
 
-    def _graph(self, loops: list[Edge]):
-        """Prior, odometry and `loops` as one factor graph (for the batch solves)."""
+    def _graph(self, loops: list[Edge], *, robust: bool = True):
+        """Prior, absolute factors, odometry and `loops` (under the kernel if `robust`) as
+        one factor graph, for the batch solves; the loops come last."""
         import gtsam
 
         graph = gtsam.NonlinearFactorGraph()
         graph.add(_prior(self.initial[0], self.cfg))
+        for k, pose in enumerate(self.initial):
+            for factor in self.absolute.factors(k, pose):
+                graph.add(factor)
         for e in self.odometry:
             graph.add(_factor(e, None))
         for e in loops:
-            graph.add(_factor(e, self.cfg))
+            graph.add(_factor(e, self.cfg if robust else None))
         return graph
+
+    def _gnc(self, start):
+        """Graduated non-convexity over Gaussian loops; all other factors are known inliers."""
+        import gtsam
+
+        graph = self._graph(self.loops, robust=False)
+        params = gtsam.GncLMParams()
+        params.setKnownInliers(list(range(graph.size() - len(self.loops))))
+        return gtsam.GncLMOptimizer(graph, start, params).optimize()
 
 
 def lone_loops(loops: list[Edge], kept: np.ndarray, reach: int) -> np.ndarray:
@@ -288,11 +345,12 @@ def _graph_error(err: RuntimeError) -> BathyslamError:
 
 
 def optimise(initial: np.ndarray, odometry: list[Edge], loops: list[Edge],
-             cfg: GraphConfig, *, support_keyframes: int = 0) -> GraphResult:
+             cfg: GraphConfig, *, support_keyframes: int = 0,
+             absolute: Absolute = NO_ABSOLUTE) -> GraphResult:
     """The whole graph at once: keyframes in survey order, each loop entering with its later
     keyframe, one iSAM2 update per keyframe, then `PoseGraph.solve`; loop weights in the
     order of `loops`."""
-    graph = PoseGraph.from_config(cfg, support_keyframes=support_keyframes)
+    graph = PoseGraph.from_config(cfg, support_keyframes=support_keyframes, absolute=absolute)
     order = sorted(range(len(loops)), key=lambda n: loops[n].j)
     at = 0
     for k in range(len(initial)):
@@ -307,21 +365,6 @@ def optimise(initial: np.ndarray, odometry: list[Edge], loops: list[Edge],
                    lone=result.lone[back])
 
 
-def _gnc(initial, odometry, loops, start, cfg: GraphConfig):
-    """Graduated non-convexity over Gaussian loops; prior and odometry are known inliers."""
-    import gtsam
-
-    graph = gtsam.NonlinearFactorGraph()
-    graph.add(_prior(initial[0], cfg))
-    for e in odometry:
-        graph.add(_factor(e, None))
-    for e in loops:
-        graph.add(_factor(e, None))
-    params = gtsam.GncLMParams()
-    params.setKnownInliers(list(range(1 + len(odometry))))
-    return gtsam.GncLMOptimizer(graph, start, params).optimize()
-
-
 def _weight(factor, values, cfg: GraphConfig) -> float:
     """Robust weight of a loop factor at `values` (1 for a plain Gaussian)."""
     if cfg.robust_kernel == "none":
@@ -333,7 +376,7 @@ def _weight(factor, values, cfg: GraphConfig) -> float:
 
 def write_g2o(path: Path, odometry: list[Edge], loops: list[Edge], poses: np.ndarray) -> Path:
     """graph.g2o with the base Gaussians (gtsam.writeG2o rejects robust models; it also
-    drops the prior and writes keys as bare indices)."""
+    drops the prior and writes keys as bare indices; g2o has no depth or tilt factor)."""
     import gtsam
 
     graph = gtsam.NonlinearFactorGraph()

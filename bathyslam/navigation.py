@@ -71,6 +71,15 @@ class DeadReckoning:
             out[k] = _to_body(cov, self.poses[k, :3, :3])
         return out
 
+    @property
+    def absolute_sigmas(self) -> tuple[float, float]:
+        """Sigma of what every pose measures absolutely: tilt (rad; gravity, through the
+        attitude filter or the vehicle's own) and depth (m; the pressure sensor)."""
+        cfg = self.config
+        depth = (cfg.provided_sigma_z_m if self.mode == "provided"
+                 else float(np.hypot(cfg.depth_sigma_m, cfg.depth_bias_sigma_m)))
+        return float(np.radians(cfg.roll_pitch_sigma_deg)), depth
+
     def relative(self, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
         """Relative pose T_i^-1 T_j and its 6x6 covariance (frame j, [rot, trans])."""
         T_ij = np.linalg.solve(self.poses[i], self.poses[j])

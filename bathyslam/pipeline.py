@@ -236,8 +236,11 @@ class Run:
         if core.verifier is None:
             return result  # loops proposed, not closed: the graph is the DR chain
         _warn_past_gate([r for r in loops if r.past_gate and r.is_factor], cfg)
-        g = result.graph
+        g, absolute = result.graph, result.absolute
         self.log.record("graph", s["graph"], keyframes=n_kf, odometry_factors=len(result.odometry),
+                        tilt_factor_sigma_deg=(None if absolute.tilt_rad is None
+                                               else float(np.degrees(absolute.tilt_rad))),
+                        depth_factor_sigma_m=absolute.depth_m,
                         loop_factors=len(g.loop_weights), loops_dropped=int(np.sum(~g.kept)),
                         loops_lone=int(np.sum(g.lone)),
                         loops_kept=int(np.sum(g.kept)), initial_error=g.initial_error,

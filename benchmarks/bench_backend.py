@@ -50,7 +50,8 @@ def main() -> None:
         cov = np.median([e.covariance for e in loops], axis=0)
         bad = false_loops(truth[pings, :2, 3], round(0.2 * len(loops)), r.d, cov,
                           np.random.default_rng(0))
-        injected = optimise(prep.dr.poses[pings], list(result.odometry), [*loops, *bad], cfg.graph)
+        injected = optimise(prep.dr.poses[pings], list(result.odometry), [*loops, *bad], cfg.graph,
+                            absolute=result.absolute)
         poses = correct_poses(prep.dr.poses, prep.dr.distance_m, pings, injected.poses)
         a_bad = ate(poses, truth)["ate_rmse_m"]
         rows.append(f"| {name} | {rep.loops_proposed} / {rep.verified} / {rep.loops_kept} | "

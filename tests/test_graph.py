@@ -8,7 +8,7 @@ import pytest
 
 from bathyslam.config import GraphConfig
 from bathyslam.geometry import euler_to_matrix, make_poses, se3_exp, se3_log
-from bathyslam.graph import Edge, lone_loops, optimise, write_g2o
+from bathyslam.graph import Absolute, Edge, lone_loops, optimise, write_g2o
 from bathyslam.evaluation.trajectory import ate
 
 SIG = np.array([0.002, 0.002, 0.01, 0.05, 0.05, 0.02])  # odometry sigmas [rot, trans]
@@ -53,6 +53,51 @@ def test_loops_correct_the_drift():
     assert np.median(res.loop_weights) > 0.5
     # iSAM2's online estimate already holds the loops; LM only polishes it
     assert ate(res.online_poses, truth)["ate_rmse_m"] < 1.5 * a_opt
+
+
+def _tilt_deg(poses: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """Angle between the estimated and the true body-frame up."""
+    up = np.einsum("kji,j->ki", poses[:, :3, :3], [0.0, 0.0, 1.0])
+    up_true = np.einsum("kji,j->ki", truth[:, :3, :3], [0.0, 0.0, 1.0])
+    return np.degrees(np.arccos(np.clip((up * up_true).sum(axis=1), -1.0, 1.0)))
+
+
+@pytest.mark.parametrize("batch", ["lm", "gnc"])
+def test_tilt_and_depth_factors_hold_what_is_measured_absolutely(batch):
+    """Loops that all claim a little climb and pitch (a registration bias) walk the depth
+    and tilt of a graph of relative factors off, lap after lap; the keyframes' depth (by
+    default) and tilt factors at the DR's measured values hold them, and leave the heading
+    free (the DR's heading drift is still corrected)."""
+    truth = square_laps()[0]
+    rng = np.random.default_rng(3)
+    n = len(truth)
+    # DR: the track turns about the start (heading drift); tilt and depth are measured
+    drift = np.stack([make_poses(euler_to_matrix(0.0, 0.0, 0.0015 * k), np.zeros(3)) for k in range(n)])
+    dr = drift @ truth @ np.stack([make_poses(euler_to_matrix(*rng.normal(0, 0.002, 2), 0.0),
+                                              np.r_[0.0, 0.0, rng.normal(0, 0.02)]) for _ in range(n)])
+    cov = np.diag(SIG**2)
+    odometry = [Edge(k - 1, k, np.linalg.solve(dr[k - 1], dr[k]), cov) for k in range(1, n)]
+    loop_cov = np.diag(np.r_[[0.002] * 3, [0.05] * 3] ** 2)
+    bias = se3_exp(np.r_[0.0, 0.003, 0.0, 0.0, 0.0, 0.15])  # within the loops' sigma x 3
+    loops = [Edge(k - 40, k, np.linalg.solve(truth[k - 40], truth[k]) @ bias, loop_cov)
+             for k in range(40, n, 3)]
+    relative = optimise(dr, odometry, loops, GraphConfig(batch=batch)).poses
+    held = optimise(dr, odometry, loops, GraphConfig(batch=batch, tilt_factor=True),
+                    absolute=Absolute(tilt_rad=0.002, depth_m=0.05)).poses
+    assert np.abs(relative[:, 2, 3] - truth[:, 2, 3]).max() > 0.5
+    assert np.abs(held[:, 2, 3] - truth[:, 2, 3]).max() < 0.15
+    measured = _tilt_deg(dr, truth).mean()  # the DR's own tilt error, 0.15 deg
+    assert _tilt_deg(relative, truth).mean() > 2.5 * measured
+    assert _tilt_deg(held, truth).mean() < 1.2 * measured
+    assert ate(held, truth)["ate_rmse_m"] < 0.3 * ate(dr, truth)["ate_rmse_m"]
+    # the default: depth held, tilt left to the loops and the odometry
+    depth_only = optimise(dr, odometry, loops, GraphConfig(batch=batch),
+                          absolute=Absolute(tilt_rad=0.002, depth_m=0.05)).poses
+    assert np.abs(depth_only[:, 2, 3] - truth[:, 2, 3]).max() < 0.15
+    # switched off in the config, the factors are not there
+    off = optimise(dr, odometry, loops, GraphConfig(batch=batch, tilt_factor=False, depth_factor=False),
+                   absolute=Absolute(tilt_rad=0.002, depth_m=0.05)).poses
+    assert np.abs(off - relative).max() < 1e-6
 
 
 @pytest.mark.parametrize("batch", ["lm", "gnc", "none"])

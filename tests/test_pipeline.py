@@ -209,8 +209,9 @@ def test_twenty_percent_false_loops_leave_the_ate_within_ten_percent(small_run):
     bad = false_loops(truth[pings, :2, 3], max(1, round(0.2 * len(loops))), d, cov,
                       np.random.default_rng(0))
     cfg = small_run.run.config.graph
-    clean = optimise(prep.dr.poses[pings], list(res.odometry), loops, cfg)
-    injected = optimise(prep.dr.poses[pings], list(res.odometry), [*loops, *bad], cfg)
+    clean = optimise(prep.dr.poses[pings], list(res.odometry), loops, cfg, absolute=res.absolute)
+    injected = optimise(prep.dr.poses[pings], list(res.odometry), [*loops, *bad], cfg,
+                        absolute=res.absolute)
     assert np.all(injected.loop_weights[len(loops):] < 0.1)  # every false loop disowned
     assert ate(injected.poses, truth[pings])["ate_rmse_m"] <= 1.1 * ate(clean.poses, truth[pings])["ate_rmse_m"]
 
