@@ -30,7 +30,7 @@ import numpy as np
 
 from bathyslam.compute import Executor, SerialExecutor
 from bathyslam.config import BathySlamConfig, keyframes_per_pass
-from bathyslam.graph import NO_ABSOLUTE, Absolute, Edge, GraphResult, PoseGraph, odometry_edges
+from bathyslam.graph import Absolute, Edge, GraphResult, PoseGraph, odometry_edges
 from bathyslam.journal import WindowJournal, WindowOutcome
 from bathyslam.loops import LoopRecord
 from bathyslam.navigation import DeadReckoning
@@ -54,7 +54,7 @@ class Odometry:
     poses: np.ndarray  # (K, 4, 4)
     edges: tuple[Edge, ...]
     sigma_m: PairSigma
-    absolute: Absolute = NO_ABSOLUTE
+    absolute: Absolute
 
     @classmethod
     def from_dead_reckoning(cls, dr: DeadReckoning, pings: np.ndarray,

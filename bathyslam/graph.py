@@ -184,8 +184,8 @@ class PoseGraph:
         return len(self.initial)
 
     def add_keyframe(self, dr_pose: np.ndarray, odometry: Edge | None = None) -> int:
-        """Keyframe k (the next id) at its DR pose: its tilt and depth factors, a prior for
-        the first, else the odometry edge from k - 1, with the guess k - 1's current
+        """Keyframe k (the next id) at its DR pose: its depth (and tilt) factors, a prior
+        for the first, else the odometry edge from k - 1, with the guess k - 1's current
         estimate composed with it."""
         from gtsam.symbol_shorthand import X
 
