@@ -390,7 +390,8 @@ class GraphConfig(StrictModel):
                                   "their loops update it")
     depth_factor: bool = Field(True, description="a depth factor on every keyframe at its DR z "
                                "(the pressure sensor measures it absolutely; sigma: the "
-                               "depth sensor's noise and offset, or provided_sigma_z_m)")
+                               "depth sensor's noise and offset, or provided_sigma_z_m; none "
+                               "for a filter without a depth sensor)")
     tilt_factor: bool = Field(False, description="a roll and pitch factor on every keyframe at "
                               "its DR tilt (sigma: navigation.roll_pitch_sigma_deg); off: with "
                               "the depth held, loops and odometry tilt the keyframes better")

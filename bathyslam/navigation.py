@@ -53,6 +53,7 @@ class DeadReckoning:
     jumps: np.ndarray  # (J,) steps k (ping k to k + 1) where the position jumps, increasing
     jump_sizes_m: np.ndarray  # (J,) how far each departs from the local motion
     jump_variance: np.ndarray  # (P,) sum of the squared jump sizes before each ping
+    depth_measured: bool  # the poses' z comes from a depth sensor (provided poses: assumed)
 
     @cached_property
     def covariances(self) -> np.ndarray:
@@ -72,12 +73,14 @@ class DeadReckoning:
         return out
 
     @property
-    def absolute_sigmas(self) -> tuple[float, float]:
+    def absolute_sigmas(self) -> tuple[float, float | None]:
         """Sigma of what every pose measures absolutely: tilt (rad; gravity, through the
-        attitude filter or the vehicle's own) and depth (m; the pressure sensor)."""
+        attitude filter or the vehicle's own) and depth (m; the pressure sensor; None for a
+        filter without one, whose z is integrated DVL velocity)."""
         cfg = self.config
-        depth = (cfg.provided_sigma_z_m if self.mode == "provided"
-                 else float(np.hypot(cfg.depth_sigma_m, cfg.depth_bias_sigma_m)))
+        depth = (None if not self.depth_measured else cfg.provided_sigma_z_m
+                 if self.mode == "provided" else float(np.hypot(cfg.depth_sigma_m,
+                                                                cfg.depth_bias_sigma_m)))
         return float(np.radians(cfg.roll_pitch_sigma_deg)), depth
 
     def relative(self, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
@@ -361,7 +364,8 @@ def dead_reckon(survey: Survey, cfg: NavigationConfig) -> DeadReckoning:
     np.add.at(variance, jumps + 1, sizes**2)
     return DeadReckoning(poses=poses, distance_m=distance, random_position_cov=random_cov,
                          deviation_levers=deviation_levers(poses), config=cfg, mode=mode,
-                         jumps=jumps, jump_sizes_m=sizes, jump_variance=np.cumsum(variance))
+                         jumps=jumps, jump_sizes_m=sizes, jump_variance=np.cumsum(variance),
+                         depth_measured=mode == "provided" or survey.depth is not None)
 
 
 def integrate_dvl_gyro(survey: Survey) -> np.ndarray:

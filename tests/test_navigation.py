@@ -109,6 +109,16 @@ def test_filter_beats_plain_integration():
     assert ekf["max_error_m"] < plain["max_error_m"]
 
 
+def test_depth_is_absolute_only_where_a_sensor_measures_it():
+    cfg, s = _survey()
+    nav = cfg.navigation
+    assert dead_reckon(s, nav).absolute_sigmas[1] == pytest.approx(
+        np.hypot(nav.depth_sigma_m, nav.depth_bias_sigma_m))
+    assert dead_reckon(Survey(**{**vars(s), "depth": None}), nav).absolute_sigmas[1] is None
+    provided = Survey(**{**vars(s), "imu": None, "dvl": None, "provided_poses": s.true_poses})
+    assert dead_reckon(provided, nav).absolute_sigmas[1] == nav.provided_sigma_z_m
+
+
 def test_provided_mode_uses_the_poses_and_a_distance_model():
     _, s = _survey()
     provided = Survey(**{**vars(s), "imu": None, "dvl": None, "provided_poses": s.true_poses})
