@@ -97,6 +97,16 @@ def test_loops_fix_the_trajectory_and_the_map(small_run):
     assert mp["after"]["consistency_mean_m"] <= 0.5 * mp["before"]["consistency_mean_m"]
 
 
+def test_the_graph_holds_each_keyframe_at_the_depth_its_sensor_measured(small_run):
+    """The core hands the graph the DR's depth sigma; the solution keeps the measured depth
+    (a graph of relative factors let loops walk it off)."""
+    prep, res = small_run.prep, small_run.result
+    assert res.absolute.depth_m == prep.dr.absolute_sigmas[1]  # provided poses: 0.5 m
+    assert res.absolute.tilt_rad is None  # graph.tilt_factor is off by default
+    off = res.graph.poses[:, 2, 3] - prep.dr.poses[prep.pings, 2, 3]
+    assert np.abs(off).max() < 0.3  # measured 0.11 m; 1.31 m without the depth factor
+
+
 def test_the_core_scores_only_crops_that_can_share_ground_in_its_estimate(small_run):
     """Without the place search, no pair is scored whose crops the estimate puts too far
     apart to overlap (2 sqrt(2) d for square crops), though the gates reach further."""
