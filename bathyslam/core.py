@@ -75,7 +75,7 @@ class SlamResult:
     loops: tuple[LoopRecord, ...]
     graph: GraphResult
     odometry: tuple[Edge, ...]
-    absolute: Absolute  # the keyframes' tilt and depth factors as the graph had them
+    absolute: Absolute  # the sigmas of the keyframes' tilt and depth factors (None: off)
     loop_factors: tuple[Edge, ...]  # in the order of the records that are factors
     features: list[FeatureMaps]
     seconds: dict[str, float]  # features, search (candidates and Gamma), verification, graph

@@ -78,10 +78,12 @@ class DeadReckoning:
         attitude filter or the vehicle's own) and depth (m; the pressure sensor; None for a
         filter without one, whose z is integrated DVL velocity)."""
         cfg = self.config
-        depth = (None if not self.depth_measured else cfg.provided_sigma_z_m
-                 if self.mode == "provided" else float(np.hypot(cfg.depth_sigma_m,
-                                                                cfg.depth_bias_sigma_m)))
-        return float(np.radians(cfg.roll_pitch_sigma_deg)), depth
+        tilt = float(np.radians(cfg.roll_pitch_sigma_deg))
+        if not self.depth_measured:
+            return tilt, None
+        if self.mode == "provided":
+            return tilt, cfg.provided_sigma_z_m
+        return tilt, float(np.hypot(cfg.depth_sigma_m, cfg.depth_bias_sigma_m))
 
     def relative(self, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
         """Relative pose T_i^-1 T_j and its 6x6 covariance (frame j, [rot, trans])."""

@@ -273,7 +273,7 @@ def loop_covariance(al: Alignment, cfg: VerificationConfig, noise_m: float
 
 def fine_register(target: Cloud, source: Cloud, T_init: np.ndarray, cfg: VerificationConfig, *,
                   voxel_m: float, max_distance_m: float, iterations: int,
-                  step_m: float = 1e-3) -> np.ndarray:
+                  step_m: float) -> np.ndarray:
     """T_target_source refined by the configured back end from T_init, in one round of at
     most `iterations` iterations; small_gicp stops once an iteration moves the source by
     less than `step_m` (and 0.1 degrees)."""

@@ -77,7 +77,7 @@ def test_open3d_back_end_without_its_system_library_is_one_line(monkeypatch):
     monkeypatch.setattr(extras.importlib, "import_module", broken)
     with pytest.raises(BathyslamError) as err:
         fine_register(None, None, np.eye(4), VerificationConfig(method="open3d_gicp"), voxel_m=1.0,
-                      max_distance_m=1.0, iterations=1)
+                      max_distance_m=1.0, iterations=1, step_m=1e-3)
     assert str(err.value) == ("verification.method open3d_gicp needs open3d, which cannot load the "
                               "system library libusb-1.0 (Debian/Ubuntu: apt-get install "
                               "libusb-1.0-0)")
