@@ -11,6 +11,7 @@ home-made job queue.
 from __future__ import annotations
 
 import os
+from collections import OrderedDict
 from contextlib import contextmanager
 from dataclasses import fields, is_dataclass
 from functools import cache, partial
@@ -48,6 +49,24 @@ def _collect(results: Iterable, total: int, progress: Progress | None) -> list:
         if progress:
             progress(len(out), total)
     return out
+
+
+class Recent:
+    """The values made for the last `size` keys asked for (the least recent dropped first)."""
+
+    def __init__(self, size: int) -> None:
+        if size < 1:
+            raise ValueError(f"Recent needs room for one value at least, got {size}")
+        self.size, self._values = size, OrderedDict()
+
+    def get(self, key: Hashable, make: Callable[[], object]):
+        if key in self._values:
+            self._values.move_to_end(key)
+        else:
+            self._values[key] = make()
+            if len(self._values) > self.size:
+                self._values.popitem(last=False)
+        return self._values[key]
 
 
 @cache

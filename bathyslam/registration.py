@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import time
 import uuid
-from collections import OrderedDict
 from dataclasses import dataclass
 from functools import partial
 from typing import Callable, Hashable
@@ -22,6 +21,7 @@ import numpy as np
 from scipy import fft as sp_fft
 from scipy.spatial import cKDTree
 
+from bathyslam.compute import Recent
 from bathyslam.config import VerificationConfig
 from bathyslam.extras import require
 from bathyslam.geometry import extent, height_grid, transform
@@ -178,24 +178,6 @@ class PlacedCrop:
 
     def world(self) -> np.ndarray:
         return transform(self.pose, self.body)
-
-
-class Recent:
-    """The values made for the last `size` keys asked for (the least recent dropped first)."""
-
-    def __init__(self, size: int) -> None:
-        if size < 1:
-            raise ValueError(f"Recent needs room for one value at least, got {size}")
-        self.size, self._values = size, OrderedDict()
-
-    def get(self, key: Hashable, make: Callable[[], object]):
-        if key in self._values:
-            self._values.move_to_end(key)
-        else:
-            self._values[key] = make()
-            if len(self._values) > self.size:
-                self._values.popitem(last=False)
-        return self._values[key]
 
 
 # this process's last 16 clouds (8 keyframes at two voxel sizes): a window's pairs come back to

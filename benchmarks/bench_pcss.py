@@ -20,6 +20,7 @@ from bathyslam.config import load_config
 from bathyslam.navigation import dead_reckon
 from bathyslam.pcss.detector import DescriptorIndex, PairScorer, descriptor
 from bathyslam.pcss.features import compute_maps
+from bathyslam.pcss.similarity import nearest_index
 from bathyslam.sim.simulate import simulate
 from bathyslam.submaps import build_keyframes
 
@@ -45,12 +46,18 @@ def main() -> None:
                     f"{1000 * t:.0f} ms | < 120 ms |")
         print(rows[-1], flush=True)
     feats = [compute_maps(k.points, 100) for k in real]
-    for pairing, target in (("nearest", "< 2 ms"), ("all_pairs", "< 2 ms")):
-        db = PairScorer(feats, cfg.pcss.model_copy(update={"pairing": pairing}))
+    for search in ("grid", "exact"):
+        t = median_time(lambda: [nearest_index(f.points, search) for f in feats[:20]], args.repeat) / 20
+        rows.append(f"| nearest-pairing index per keyframe, {search} search | {1000 * t:.2f} ms | - |")
+        print(rows[-1], flush=True)
+    for pairing, search in (("nearest", "grid"), ("nearest", "exact"), ("all_pairs", None)):
+        db = PairScorer(feats, cfg.pcss.model_copy(update={"pairing": pairing,
+                                                           "nearest_search": search or "grid"}))
         [db.score(i, i + 1) for i in range(20)]  # per-keyframe data built once, as in a run
         t = median_time(lambda: [db.score(i, i + 1) for i in range(20)], args.repeat) / 20
-        rows.append(f"| Gamma per pair, {pairing} (per-keyframe data cached) | "
-                    f"{1000 * t:.2f} ms | {target} |")
+        what = f"{pairing}, {search} search" if search else pairing
+        rows.append(f"| Gamma per pair, {what} (per-keyframe data cached) | "
+                    f"{1000 * t:.2f} ms | < 2 ms |")
         print(rows[-1], flush=True)
     # database search for one query: candidate selection, optional descriptor retrieval,
     # then exact Gamma of every remaining candidate. Stored keyframes cycle the real ones, so

@@ -82,6 +82,20 @@ def prepare(family: str, name: str, path: str, spacing: float, per_class: int) -
     return Case(family, name, cfg.submaps.crop_half_size_m, kfs, pairs, labels)
 
 
+def prepare_all(wanted: set[str], per_class: int) -> tuple[list[Case], list[str]]:
+    """The cases of SURVEYS named in `wanted` (all if empty), and those skipped, with why."""
+    cases, skipped = [], []
+    for family, name, path, spacing in SURVEYS:
+        if wanted and name not in wanted:
+            continue
+        if name == "bag" and not BAG.exists():
+            skipped.append(f"{name} ({BAG} not found)")
+            continue
+        print(f"preparing {name} ...", flush=True)
+        cases.append(prepare(family, name, path, spacing, per_class))
+    return cases, skipped
+
+
 def place_scores(case: Case, cfg: PlaceConfig, *, centred: bool) -> tuple[np.ndarray, float, float]:
     """Place-mode scores of the case's pairs; seconds per keyframe (preparation) and per pair.
     `centred` moves each crop so its keyframe is at x = y = 0; otherwise (the paper protocol)
@@ -123,15 +137,7 @@ def main() -> None:
     grid = QUICK_GRID if args.quick else GRID
     settings = [PlaceConfig(**dict(zip(grid, values))) for values in itertools.product(*grid.values())]
     wanted = set(filter(None, args.surveys.split(",")))
-    cases, skipped = [], []
-    for family, name, path, spacing in SURVEYS:
-        if wanted and name not in wanted:
-            continue
-        if name == "bag" and not BAG.exists():
-            skipped.append(f"{name} ({BAG} not found)")
-            continue
-        print(f"preparing {name} ...", flush=True)
-        cases.append(prepare(family, name, path, spacing, 100 if args.quick else 400))
+    cases, skipped = prepare_all(wanted, 100 if args.quick else 400)
     pcss_cfg = load_config(ROOT / "configs/synthetic.yaml").pcss
     ap = {}  # (setting index, survey) -> AP position-free
     timing = {}

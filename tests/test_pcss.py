@@ -18,8 +18,8 @@ from bathyslam.pcss import feature_maps, similarity
 from bathyslam.pcss.features import FeatureMaps, compute_maps, smallest_eigenpair, symmetric
 from bathyslam.pcss.detector import (CandidateSearch, LoopDetector, descriptor, detect,
                                      score_pairs)
-from bathyslam.pcss.similarity import (all_pairs_mean, nearest_similarity, point_similarity,
-                                       sort_map)
+from bathyslam.pcss.similarity import (PlanGrid, all_pairs_mean, nearest_index,
+                                       nearest_similarity, point_similarity, sort_map)
 from bathyslam.submaps import Keyframe, overlap_reach_m
 
 
@@ -133,6 +133,50 @@ def test_nearest_similarity_matches_brute_force():
         return out / len(src.points)
     assert np.allclose(S, np.minimum(one_way(fa, fb), one_way(fb, fa)), atol=1e-12)
     del rng
+
+
+@settings(max_examples=60, deadline=None)
+@given(n=st.integers(3, 120), seed=st.integers(0, 10_000), stretch=st.floats(0.05, 20.0))
+def test_plan_grid_reads_what_its_definition_says(n, seed, stretch):
+    """Brute force: a query reads the filled cell nearest its own (clipped) cell, and there
+    the point nearest that cell's centre; within the grid, at most 2 sqrt(2) cells further
+    in plan than the exact nearest point."""
+    rng = np.random.default_rng(seed)
+    cloud = rng.normal(0, 10, (n, 3)) * [1.0, stretch, 0.2]
+    grid = PlanGrid(cloud)
+    queries = np.vstack([rng.uniform(-40, 40, (50, 3)) * [1.0, stretch, 0.2], cloud])
+    got = grid.nearest(queries)
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.from_euler("zyx", rng.uniform(-0.3, 0.3, 3)).as_matrix()
+    pose[:3, 3] = rng.normal(0, 5, 3)
+    back = np.linalg.inv(pose)  # random queries moved by a pose first (the cloud's own
+    moved = queries[:50] @ back[:3, :3].T + back[:3, 3]  # extremes lie on cell edges)
+    assert np.array_equal(grid.nearest(moved, pose), got[:50])
+    cell = np.floor((cloud[:, :2] - grid.origin) / grid.cell).astype(int)
+    qi, qj = grid.cells(queries)
+    for q, i, j, k in zip(queries, qi, qj, got):
+        to_filled = np.hypot(cell[:, 0] - i, cell[:, 1] - j)
+        assert to_filled[k] == pytest.approx(to_filled.min())  # ties: any nearest filled cell
+        same = np.flatnonzero((cell == cell[k]).all(axis=1))
+        centre = grid.origin + (cell[k] + 0.5) * grid.cell
+        assert np.linalg.norm(cloud[same, :2] - centre, axis=1).min() == pytest.approx(
+            np.linalg.norm(cloud[k, :2] - centre))
+        inside = (grid.origin <= q[:2]).all() and (q[:2] < grid.origin + np.array(grid.shape) * grid.cell).all()
+        if inside:
+            exact = np.linalg.norm(cloud[:, :2] - q[:2], axis=1).min()
+            assert np.linalg.norm(cloud[k, :2] - q[:2]) <= exact + 2 * np.sqrt(2) * grid.cell + 1e-9
+
+
+def test_grid_search_scores_seabed_crops_as_the_exact_nearest_does():
+    """On overlapping terrain crops the grid's S is the exact search's to 0.01 a map."""
+    a, b = terrain_cloud(3000, 4), terrain_cloud(3000, 5) + [8.0, -5.0, 0.0]
+    fa, fb = compute_maps(a, 30), compute_maps(b, 30)
+    exact = nearest_similarity(fa, fb)
+    grid = nearest_similarity(fa, fb, nearest_index(a, "grid"), nearest_index(b, "grid"))
+    assert np.abs(grid - exact).max() < 0.01
+    assert not np.array_equal(grid, exact)  # a different search, not the same one twice
+    assert similarity(a, b, PcssConfig(neighbours=30, nearest_search="exact")).S == pytest.approx(exact)
+    assert similarity(a, b, PcssConfig(neighbours=30)).S == pytest.approx(grid)
 
 
 def test_similarity_api_same_place_scores_higher():
@@ -257,7 +301,13 @@ def test_parallel_scoring_is_identical_to_serial_and_transforms_like_moving_the_
     T[:, :3, :3] = Rotation.from_euler("z", np.linspace(-20, 20, 30)[:, None], degrees=True).as_matrix()
     T[:, :3, 3] = np.random.default_rng(1).normal(0, 4, (30, 3))
     moved = [FeatureMaps(points=f.points @ t[:3, :3].T + t[:3, 3], maps=f.maps) for f, t in zip(feats, T)]
-    expect = [nearest_similarity(moved[i], moved[j]) for i, j in pairs]
+    exact = cfg.model_copy(update={"nearest_search": "exact"})
+    assert np.allclose(score_pairs(pairs, feats, exact, SerialExecutor(), transform=T, per_block=2),
+                       [nearest_similarity(moved[i], moved[j]) for i, j in pairs], rtol=0, atol=1e-12)
+    # the grid stays in its keyframe's frame: the other crop is moved into it
+    expect = [nearest_similarity(feats[i], feats[j], nearest_index(feats[i].points),
+                                 nearest_index(feats[j].points), b_to_a=np.linalg.inv(T[i]) @ T[j])
+              for i, j in pairs]
     assert np.array_equal(score_pairs(pairs, feats, cfg, SerialExecutor(), transform=T, per_block=2),
                           np.array(expect))
 

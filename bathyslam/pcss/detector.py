@@ -20,18 +20,17 @@ import zipfile
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
-from typing import Callable, Mapping, Sequence
+from typing import Callable, Hashable, Mapping, Sequence
 
 import numpy as np
-from pykdtree.kdtree import KDTree
 from scipy.spatial import cKDTree
 
-from bathyslam.compute import SerialExecutor
+from bathyslam.compute import Recent, SerialExecutor
 from bathyslam.config import PcssConfig
 from bathyslam.outputs import atomic_path
 from bathyslam.pcss.features import FeatureMaps, feature_maps
-from bathyslam.pcss.similarity import (Similarity, all_pairs_similarity, nearest_similarity,
-                                       sort_map)
+from bathyslam.pcss.similarity import (Similarity, all_pairs_similarity, nearest_index,
+                                       nearest_similarity, sort_map)
 from bathyslam.submaps import Keyframe
 
 log = logging.getLogger(__name__)
@@ -151,52 +150,64 @@ class DescriptorIndex:
         return np.array(found)[np.argsort(dist, kind="stable")[:k]]
 
 
+# this process's last nearest-pairing indices, by the name of their keyframe's features: a
+# keyframe is scored in many blocks (its window's and later revisits'), a grid costs ~3 ms to
+# build and 140 kB to keep
+_INDICES = Recent(256)
+
+
 class PairScorer:
     """Gamma of keyframe pairs from their feature maps; what a keyframe needs for scoring
-    (a KD-tree for `nearest`, sorted maps for `all_pairs`) is built on first use, once.
-    `transform` (keyframe id -> 4x4) moves a keyframe's points before the `nearest` pairing
-    (the maps are invariant to rigid motion, so they stay)."""
+    (a nearest-pairing index in its own frame, sorted maps for `all_pairs`) is built on first
+    use, once: in this process, across scorers, where `key` names the features (a name
+    unique to them, as `score_pairs`'s `shared_as`). `transform` (keyframe id -> 4x4) moves
+    a keyframe's points before the `nearest` pairing (the maps are invariant to rigid
+    motion, so they stay)."""
 
     def __init__(self, features: Mapping[int, FeatureMaps] | Sequence[FeatureMaps],
-                 cfg: PcssConfig, transform: Mapping[int, np.ndarray] | None = None) -> None:
-        self.features, self.cfg, self.transform = features, cfg, transform
-        self._prepared: dict[int, tuple] = {}
+                 cfg: PcssConfig, transform: Mapping[int, np.ndarray] | None = None, *,
+                 key: Hashable | None = None) -> None:
+        self.features, self.cfg, self.transform, self.key = features, cfg, transform, key
+        self._prepared: dict[int, object] = {}
 
-    def _prepare(self, k: int) -> tuple:
+    def _prepare(self, k: int):
         if k not in self._prepared:
             fm = self.features[k]
             if self.cfg.pairing == "all_pairs":
-                self._prepared[k] = ([sort_map(c, self.cfg.epsilon) for c in fm.maps.T],)
+                self._prepared[k] = [sort_map(c, self.cfg.epsilon) for c in fm.maps.T]
             else:
-                if self.transform is not None:
-                    T = self.transform[k]
-                    fm = FeatureMaps(points=fm.points @ T[:3, :3].T + T[:3, 3], maps=fm.maps)
-                points = np.ascontiguousarray(fm.points, dtype=np.float64)
-                self._prepared[k] = (FeatureMaps(points=points, maps=fm.maps), KDTree(points))
+                make = partial(nearest_index, fm.points, self.cfg.nearest_search)
+                self._prepared[k] = make() if self.key is None else _INDICES.get(
+                    (self.key, k, self.cfg.nearest_search), make)
         return self._prepared[k]
 
     def score(self, i: int, j: int) -> Similarity:
         """Gamma and per-map S of keyframes i and j with the configured pairing."""
         a, b = self._prepare(i), self._prepare(j)
         if self.cfg.pairing == "all_pairs":
-            S = all_pairs_similarity(a[0], b[0], self.cfg.epsilon)
+            S = all_pairs_similarity(a, b, self.cfg.epsilon)
         else:
-            S = nearest_similarity(a[0], b[0], a[1], b[1], self.cfg.epsilon)
+            b_to_a = None if self.transform is None else \
+                np.linalg.inv(self.transform[i]) @ self.transform[j]
+            S = nearest_similarity(self.features[i], self.features[j], a, b, self.cfg.epsilon,
+                                   b_to_a=b_to_a)
         return Similarity(gamma=float(S.sum()), S=S)
 
 
 @dataclass(frozen=True)
 class ScoreBlock:
-    """A unit of parallel work: some pairs and the feature maps (and transforms) they use."""
+    """A unit of parallel work: some pairs and the feature maps (and transforms) they use;
+    `key` names the features for the workers' index caches."""
 
     pairs: np.ndarray  # (n, 2) keyframe ids
     features: dict[int, FeatureMaps]
     transform: dict[int, np.ndarray] | None = None
+    key: Hashable | None = None
 
 
 def score_block(block: ScoreBlock, cfg: PcssConfig) -> np.ndarray:
     """The six S (n, 6) of each pair of a block."""
-    scorer = PairScorer(block.features, cfg, block.transform)
+    scorer = PairScorer(block.features, cfg, block.transform, key=block.key)
     return np.array([scorer.score(int(i), int(j)).S for i, j in block.pairs]).reshape(-1, 6)
 
 
@@ -221,7 +232,8 @@ def score_pairs(pairs: np.ndarray, features: Sequence[FeatureMaps], cfg: PcssCon
         part = pairs[start:start + per_block]
         ids = [int(k) for k in np.unique(part)]
         blocks.append(ScoreBlock(part, {k: maps(k) for k in ids},
-                                 None if transform is None else {k: transform[k] for k in ids}))
+                                 None if transform is None else {k: transform[k] for k in ids},
+                                 key=shared_as))
     if not blocks:
         return np.zeros((0, 6))
     done = [0]

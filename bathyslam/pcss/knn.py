@@ -3,8 +3,8 @@
 small_gicp's KD-tree (nanoflann) returns the same neighbours as scipy's cKDTree and measured
 1.6x faster for the M = 100 query of a keyframe (8192 points, one thread). Only for queries
 on or near the indexed cloud: for a query cloud 1 km away it measured 20-60x slower than
-cKDTree, so the pairing of two keyframes (`similarity.nearest_similarity`) uses another
-exact tree, pykdtree's.
+cKDTree, so the exact pairing of two keyframes (`similarity.ExactNearest`) uses another
+tree, pykdtree's.
 """
 
 from __future__ import annotations

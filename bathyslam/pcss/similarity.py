@@ -3,8 +3,11 @@
 Point similarity s(a, b) = 1 - |a - b| / (max(|a|, |b|) + eps). Two pairings:
 - `nearest` (the authors' code): every point of B is paired with its nearest point of A in
   a common frame (the DR world frame), S_BA = mean s over B, likewise S_AB, S = min of both.
-  The exact nearest neighbours come from pykdtree: the same pairs as scipy's cKDTree (200 of
-  200 real pairs gave bit-identical S), its trees build 4.6x and its queries 1.7x faster;
+  Two searches for the nearest point (`PcssConfig.nearest_search`): `exact`, the 3-D
+  nearest from pykdtree (the same pairs as scipy's cKDTree, 200 of 200 real pairs gave
+  bit-identical S; its trees build 4.6x and its queries 1.7x faster), and `grid`, the
+  nearest in plan read from a grid per cloud (`PlanGrid`). The crops are 2.5-D, so the two
+  mostly agree, and a lookup needs no search: 5x faster a pair;
 - `all_pairs` (the paper's Eq. (10)): S = mean of s over all |A| x |B| pairs, independent of
   any pose. Exact in O(n log n): for a, b of the same sign s = (m + eps) / (M + eps), for
   opposite signs s = (eps - m) / (M + eps), with m, M the smaller and larger of |a|, |b|;
@@ -16,11 +19,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cache
+from typing import Protocol
 
 import numpy as np
 from pykdtree.kdtree import KDTree
+from scipy import ndimage
 from threadpoolctl import ThreadpoolController
 
+from bathyslam.geometry import transform
 from bathyslam.pcss.features import MAP_NAMES, FeatureMaps
 
 EPS = 2.220446049250313e-16
@@ -50,22 +56,98 @@ def _openmp() -> ThreadpoolController:
     return ThreadpoolController().select(user_api="openmp")
 
 
-def nearest_ids(tree: KDTree, points: np.ndarray) -> np.ndarray:
-    """Index of each point's nearest point in `tree` (exact), on one thread."""
-    with _openmp().limit(limits=1):
-        return tree.query(points, k=1)[1]
+class NearestIndex(Protocol):
+    """A cloud's index for the `nearest` pairing: `nearest(points, pose)` gives, for each of
+    (m, 3) points moved by `pose` (4x4, None: as they are), the index of its partner in the
+    cloud."""
+
+    def nearest(self, points: np.ndarray, pose: np.ndarray | None = None) -> np.ndarray: ...
 
 
-def nearest_similarity(fa: FeatureMaps, fb: FeatureMaps, tree_a: KDTree | None = None,
-                       tree_b: KDTree | None = None, eps: float = EPS) -> np.ndarray:
-    """Per-map S with nearest-neighbour pairing in the clouds' common frame, (6,); the trees
-    are pykdtree's over each cloud's points (C-contiguous float64)."""
-    pa, pb = (np.ascontiguousarray(f.points, dtype=np.float64) for f in (fa, fb))
-    id_ba = nearest_ids(KDTree(pa) if tree_a is None else tree_a, pb)
-    id_ab = nearest_ids(KDTree(pb) if tree_b is None else tree_b, pa)
-    s_ba = point_similarity(fb.maps, fa.maps[id_ba], eps).mean(axis=0)
-    s_ab = point_similarity(fa.maps, fb.maps[id_ab], eps).mean(axis=0)
-    return np.minimum(s_ab, s_ba)
+class ExactNearest:
+    """The exact 3-D nearest point: pykdtree's KD-tree, queried on one thread."""
+
+    def __init__(self, points: np.ndarray) -> None:
+        self._tree = KDTree(np.ascontiguousarray(points, dtype=np.float64))
+
+    def nearest(self, points: np.ndarray, pose: np.ndarray | None = None) -> np.ndarray:
+        moved = points if pose is None else transform(pose, points)
+        with _openmp().limit(limits=1):
+            return self._tree.query(np.ascontiguousarray(moved, dtype=np.float64), k=1)[1]
+
+
+class PlanGrid:
+    """The nearest point in plan, read from a grid: square cells of `cell_frac` times the
+    cloud's mean point spacing over its xy box (plus `margin` cells), each holding the point
+    nearest its centre; an empty cell holds its nearest filled cell's point, a query
+    outside the grid reads the border cell below it. Within the grid the point read is at
+    most 2 sqrt(2) cells further in plan than the exact nearest (tested); on a seabed crop
+    most are the exact nearest."""
+
+    def __init__(self, points: np.ndarray, cell_frac: float = 0.5, margin: int = 2) -> None:
+        xy = np.asarray(points, dtype=np.float64)[:, :2]
+        lo, hi = xy.min(axis=0), xy.max(axis=0)
+        spacing = np.sqrt(np.prod(np.maximum(hi - lo, 1e-9)) / len(xy))
+        self.cell = cell_frac * max(spacing, 1e-6)
+        self.origin = lo - margin * self.cell
+        self.shape = tuple(int(v) for v in np.floor((hi - self.origin) / self.cell) + margin + 1)
+        ij = np.floor((xy - self.origin) / self.cell).astype(np.int64)
+        cell = ij[:, 0] * self.shape[1] + ij[:, 1]
+        off = xy - (self.origin + (ij + 0.5) * self.cell)
+        # by cell, then by distance to the cell's centre (< 0.5 of a cell squared)
+        order = np.argsort(cell + (off[:, 0] ** 2 + off[:, 1] ** 2) / self.cell ** 2, kind="stable")
+        first = np.r_[True, cell[order[1:]] != cell[order[:-1]]]
+        ids = np.full(self.shape, -1, dtype=np.int32)  # 4 cells a point: int64 doubles a cache
+        ids.flat[cell[order[first]]] = order[first]
+        ii, jj = ndimage.distance_transform_edt(ids < 0, return_distances=False, return_indices=True)
+        self.ids = ids[ii, jj].ravel()
+
+    def cells(self, points: np.ndarray, pose: np.ndarray | None = None
+              ) -> tuple[np.ndarray, np.ndarray]:
+        """Row and column of each point's cell (moved by `pose` first), clipped to the grid;
+        of a moved point only x and y are computed."""
+        x, y = points[:, 0], points[:, 1]
+        if pose is not None:
+            z = points[:, 2]
+            x, y = (pose[r, 0] * x + pose[r, 1] * y + pose[r, 2] * z + pose[r, 3] for r in (0, 1))
+        i = np.floor((x - self.origin[0]) / self.cell).astype(np.int64)
+        j = np.floor((y - self.origin[1]) / self.cell).astype(np.int64)
+        return np.clip(i, 0, self.shape[0] - 1), np.clip(j, 0, self.shape[1] - 1)
+
+    def nearest(self, points: np.ndarray, pose: np.ndarray | None = None) -> np.ndarray:
+        i, j = self.cells(points, pose)
+        return self.ids[i * self.shape[1] + j]
+
+
+def nearest_index(points: np.ndarray, search: str = "grid") -> NearestIndex:
+    """The `nearest` pairing's index of a cloud for `PcssConfig.nearest_search`."""
+    if search == "grid":
+        return PlanGrid(points)
+    if search == "exact":
+        return ExactNearest(points)
+    raise ValueError(f"unknown nearest search {search!r}")
+
+
+def nearest_similarity(fa: FeatureMaps, fb: FeatureMaps, index_a: NearestIndex | None = None,
+                       index_b: NearestIndex | None = None, eps: float = EPS, *,
+                       b_to_a: np.ndarray | None = None) -> np.ndarray:
+    """Per-map S with nearest-neighbour pairing, (6,): the clouds in a common frame, or
+    with `b_to_a` (4x4), B's points moved by it into A's frame (each index stays in its
+    cloud's frame, so it serves whatever frame the pair is compared in). Without indices,
+    exact 3-D nearest neighbours."""
+    a_to_b = None if b_to_a is None else np.linalg.inv(b_to_a)
+    id_ba = (index_a or ExactNearest(fa.points)).nearest(fb.points, b_to_a)
+    id_ab = (index_b or ExactNearest(fb.points)).nearest(fa.points, a_to_b)
+    return np.minimum(_mean_similarity(fa.maps, fb.maps, id_ab, eps),
+                      _mean_similarity(fb.maps, fa.maps, id_ba, eps))
+
+
+def _mean_similarity(maps: np.ndarray, other: np.ndarray, partner: np.ndarray,
+                     eps: float) -> np.ndarray:
+    """Mean s of each map's points with their partners' (6,). np.take and einsum: 3x and 3.5x
+    faster than fancy indexing and .mean(axis=0) on (8192, 6) maps."""
+    s = point_similarity(maps, np.take(other, partner, axis=0), eps)
+    return np.einsum("ij->j", s) / len(s)
 
 
 @dataclass(frozen=True)
@@ -143,7 +225,8 @@ def similarity(cloud_a: np.ndarray, cloud_b: np.ndarray, config=None) -> Similar
     cfg = config or PcssConfig()
     fa, fb = feature_maps(cloud_a, cfg), feature_maps(cloud_b, cfg)
     if cfg.pairing == "nearest":
-        S = nearest_similarity(fa, fb, eps=cfg.epsilon)
+        S = nearest_similarity(fa, fb, nearest_index(fa.points, cfg.nearest_search),
+                               nearest_index(fb.points, cfg.nearest_search), cfg.epsilon)
     else:
         S = all_pairs_similarity([sort_map(c, cfg.epsilon) for c in fa.maps.T],
                                  [sort_map(c, cfg.epsilon) for c in fb.maps.T], cfg.epsilon)
