@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import time
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,7 +36,7 @@ from bathyslam.loops import LoopRecord, counts, rejection_reasons
 from bathyslam.mapping import (Consistency, MapGrids, consistency, correct_poses, map_grids,
                                plot_maps, survey_lines, write_map_ply)
 from bathyslam.navigation import DeadReckoning, dead_reckon
-from bathyslam.products import write_products
+from bathyslam.products import products_entry, write_products
 from bathyslam.report import RunReport
 from bathyslam.run_folder import PlainFolder, RunFolder
 from bathyslam.submaps import Keyframe, build_keyframes, full_crop, ping_boxes
@@ -251,28 +252,37 @@ class Run:
         return result
 
     def mapping(self, prep: Prepared, result: SlamResult) -> Mapped:
-        """Every ping's pose, the soundings again, consistency, PNG, PLY, GeoTIFF, LAZ."""
+        """Every ping's pose, the soundings again, consistency, PNG, PLY, GeoTIFF, LAZ. The DR
+        map's share is made on a second thread meanwhile: it needs no corrected pose, and
+        numpy, GDAL and file writes release the GIL."""
         cfg, data, dr = self.config.mapping, prep.survey, prep.dr
-        with self.log.stage("mapping") as entry:
-            poses = correct_poses(dr.poses, dr.distance_m, prep.pings, result.graph.poses)
-            write_tum(self.folder.path("trajectory_optimized.tum"), data.ping_time_s, poses)
-            world = data.world_soundings(poses)
+        with self.log.stage("mapping") as entry, ThreadPoolExecutor(1) as side:
             cell = cfg.cell_frac * self.d
             lines = survey_lines(dr.poses, dr.distance_m, cfg, self.d) \
                 if data.ping_file is None else data.ping_file  # line files: one line each
-            before = consistency(prep.world_dr, lines, data.ping_offsets, cell)
-            after = consistency(world, lines, data.ping_offsets, cell)
+            dr_map = side.submit(self._map, "before", data, prep.world_dr, lines, cell)
+            poses = correct_poses(dr.poses, dr.distance_m, prep.pings, result.graph.poses)
+            write_tum(self.folder.path("trajectory_optimized.tum"), data.ping_time_s, poses)
+            world = data.world_soundings(poses)
+            after, files = self._map("after", data, world, lines, cell, laz=cfg.write_laz)
+            before, dr_files = dr_map.result()
             grids = map_grids(prep.world_dr, world, before, after)
             plot_maps(grids, before, after, self.folder.path("map_before_after.png"),
                       title=f"{self.config.name}: map before and after loop closure")
-            if cfg.write_ply:
-                write_map_ply(self.folder.path("map_before.ply"), data, prep.world_dr, lines)
-                write_map_ply(self.folder.path("map_after.ply"), data, world, lines)
-            products = write_products(self.folder.path, data, prep.world_dr, world, lines,
-                                      grid_cell_m=cfg.grid_cell_m or cell, laz=cfg.write_laz)
-            entry.update(survey_lines=int(lines.max()) + 1, cell_m=cell, products=products,
+            entry.update(survey_lines=int(lines.max()) + 1, cell_m=cell,
+                         products=products_entry(data, cfg.grid_cell_m or cell, dr_files + files),
                          before=before.metrics(), after=after.metrics())
         return Mapped(poses=poses, world=world, before=before, after=after, grids=grids)
+
+    def _map(self, name: str, data: Survey, world: np.ndarray, lines: np.ndarray, cell: float,
+             *, laz: bool = False) -> tuple[Consistency, list[str]]:
+        """One map's consistency, map_<name>.ply (with `write_ply`), GeoTIFF and LAZ."""
+        cfg = self.config.mapping
+        if cfg.write_ply:
+            write_map_ply(self.folder.path(f"map_{name}.ply"), data, world, lines)
+        files = write_products(self.folder.path, data, name, world, lines,
+                               grid_cell_m=cfg.grid_cell_m or cell, laz=laz)
+        return consistency(world, lines, data.ping_offsets, cell), files
 
     def evaluation(self, prep: Prepared, result: SlamResult, pool: Executor,
                    mapped: Mapped | None = None) -> LoopTruth | None:

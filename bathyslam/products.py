@@ -131,22 +131,25 @@ def write_laz(path: Path, world: np.ndarray, *, origin_m: tuple[float, float], c
     return path
 
 
-def write_products(path_of: Callable[[str], Path], survey, before: np.ndarray, after: np.ndarray,
-                   lines: np.ndarray, *, grid_cell_m: float, laz: bool = True) -> dict:
-    """map_before.tif, map_after.tif and (with `laz`) soundings_after.laz of a run, each at
-    `path_of(name)`; returns
-    what was written, in which CRS and at what cell size."""
+def write_products(path_of: Callable[[str], Path], survey, name: str, world: np.ndarray,
+                   lines: np.ndarray, *, grid_cell_m: float, laz: bool = False) -> list[str]:
+    """map_<name>.tif and (with `laz`) soundings_<name>.laz of one map of a run, each at
+    `path_of(file)`; returns the files written."""
     crs, origin = survey.meta.get("crs"), tuple(survey.meta.get("origin_m", (0.0, 0.0)))
-    out = {"crs": crs, "origin_m": list(origin), "grid_cell_m": grid_cell_m, "files": []}
-    for name, world in (("map_before.tif", before), ("map_after.tif", after)):
-        write_geotiff(path_of(name), grid_depth(world, grid_cell_m, origin), crs)
-        out["files"].append(name)
+    files = [f"map_{name}.tif"]
+    write_geotiff(path_of(files[0]), grid_depth(world, grid_cell_m, origin), crs)
     if laz:
         ping = survey.ping_index()
-        write_laz(path_of("soundings_after.laz"), after, origin_m=origin, crs=crs, ping=ping,
+        files.append(f"soundings_{name}.laz")
+        write_laz(path_of(files[1]), world, origin_m=origin, crs=crs, ping=ping,
                   line=lines[ping], time_s=survey.ping_time_s[ping])
-        out["files"].append("soundings_after.laz")
-    return out
+    return files
+
+
+def products_entry(survey, grid_cell_m: float, files: list[str]) -> dict:
+    """report.json's account of the products: which files, in which CRS, at what cell size."""
+    return {"crs": survey.meta.get("crs"), "origin_m": list(survey.meta.get("origin_m", (0.0, 0.0))),
+            "grid_cell_m": grid_cell_m, "files": files}
 
 
 def export_run(run_dir: Path, crs: str | None = None) -> dict:
