@@ -26,7 +26,7 @@ from pykdtree.kdtree import KDTree
 from scipy import ndimage
 from threadpoolctl import ThreadpoolController
 
-from bathyslam.geometry import transform
+from bathyslam.geometry import extent, transform
 from bathyslam.pcss.features import MAP_NAMES, FeatureMaps
 
 EPS = 2.220446049250313e-16
@@ -86,7 +86,7 @@ class PlanGrid:
 
     def __init__(self, points: np.ndarray, cell_frac: float = 0.5, margin: int = 2) -> None:
         xy = np.asarray(points, dtype=np.float64)[:, :2]
-        lo, hi = xy.min(axis=0), xy.max(axis=0)
+        lo, hi = extent(xy)
         spacing = np.sqrt(np.prod(np.maximum(hi - lo, 1e-9)) / len(xy))
         self.cell = cell_frac * max(spacing, 1e-6)
         self.origin = lo - margin * self.cell
@@ -100,7 +100,7 @@ class PlanGrid:
         ids = np.full(self.shape, -1, dtype=np.int32)  # 4 cells a point: int64 doubles a cache
         ids.flat[cell[order[first]]] = order[first]
         ii, jj = ndimage.distance_transform_edt(ids < 0, return_distances=False, return_indices=True)
-        self.ids = ids[ii, jj].ravel()
+        self.ids = ids.ravel()[ii.ravel() * self.shape[1] + jj.ravel()]
 
     def cells(self, points: np.ndarray, pose: np.ndarray | None = None
               ) -> tuple[np.ndarray, np.ndarray]:
