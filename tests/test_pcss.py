@@ -140,18 +140,25 @@ def test_nearest_similarity_matches_brute_force():
 def test_plan_grid_reads_what_its_definition_says(n, seed, stretch):
     """Brute force: a query reads the filled cell nearest its own (clipped) cell, and there
     the point nearest that cell's centre; within the grid, at most 2 sqrt(2) cells further
-    in plan than the exact nearest point."""
+    in plan than the exact nearest point. Where that partner is further off in depth than
+    in plan and than the spacing, the partner is the exact 3-D nearest instead."""
     rng = np.random.default_rng(seed)
     cloud = rng.normal(0, 10, (n, 3)) * [1.0, stretch, 0.2]
     grid = PlanGrid(cloud)
     queries = np.vstack([rng.uniform(-40, 40, (50, 3)) * [1.0, stretch, 0.2], cloud])
-    got = grid.nearest(queries)
+    queries[:10, 2] += 1e4  # far above the cloud: depth decides
+    got = grid.plan_nearest(queries)
+    gap = queries - cloud[got]
+    deep = gap[:, 2] ** 2 > np.maximum(gap[:, 0] ** 2 + gap[:, 1] ** 2, grid.spacing ** 2)
+    exact = np.linalg.norm(cloud[None] - queries[:, None], axis=2).argmin(axis=1)
+    assert deep[:10].all()
+    assert np.array_equal(grid.nearest(queries), np.where(deep, exact, got))
     pose = np.eye(4)
     pose[:3, :3] = Rotation.from_euler("zyx", rng.uniform(-0.3, 0.3, 3)).as_matrix()
     pose[:3, 3] = rng.normal(0, 5, 3)
     back = np.linalg.inv(pose)  # random queries moved by a pose first (the cloud's own
     moved = queries[:50] @ back[:3, :3].T + back[:3, 3]  # extremes lie on cell edges)
-    assert np.array_equal(grid.nearest(moved, pose), got[:50])
+    assert np.array_equal(grid.nearest(moved, pose), grid.nearest(queries[:50]))
     cell = np.floor((cloud[:, :2] - grid.origin) / grid.cell).astype(int)
     qi, qj = grid.cells(queries)
     for q, i, j, k in zip(queries, qi, qj, got):
@@ -175,6 +182,10 @@ def test_grid_search_scores_seabed_crops_as_the_exact_nearest_does():
     grid = nearest_similarity(fa, fb, nearest_index(a, "grid"), nearest_index(b, "grid"))
     assert np.abs(grid - exact).max() < 0.01
     assert not np.array_equal(grid, exact)  # a different search, not the same one twice
+    deeper = b + [0.0, 0.0, 40.0]  # the crops at different depths: depth decides each partner
+    fd = compute_maps(deeper, 30)
+    assert np.array_equal(nearest_similarity(fa, fd, nearest_index(a), nearest_index(deeper)),
+                          nearest_similarity(fa, fd))
     assert similarity(a, b, PcssConfig(neighbours=30, nearest_search="exact")).S == pytest.approx(exact)
     assert similarity(a, b, PcssConfig(neighbours=30)).S == pytest.approx(grid)
 

@@ -6,8 +6,8 @@ Point similarity s(a, b) = 1 - |a - b| / (max(|a|, |b|) + eps). Two pairings:
   Two searches for the nearest point (`PcssConfig.nearest_search`): `exact`, the 3-D
   nearest from pykdtree (the same pairs as scipy's cKDTree, 200 of 200 real pairs gave
   bit-identical S; its trees build 4.6x and its queries 1.7x faster), and `grid`, the
-  nearest in plan read from a grid per cloud (`PlanGrid`). The crops are 2.5-D, so the two
-  mostly agree, and a lookup needs no search: 5x faster a pair;
+  nearest in plan read from a grid per cloud (`PlanGrid`, exact where depth decides). The
+  crops are 2.5-D, so the two mostly agree, and a lookup needs no search: 5x faster a pair;
 - `all_pairs` (the paper's Eq. (10)): S = mean of s over all |A| x |B| pairs, independent of
   any pose. Exact in O(n log n): for a, b of the same sign s = (m + eps) / (M + eps), for
   opposite signs s = (eps - m) / (M + eps), with m, M the smaller and larger of |a|, |b|;
@@ -77,18 +77,22 @@ class ExactNearest:
 
 
 class PlanGrid:
-    """The nearest point in plan, read from a grid: square cells of `cell_frac` times the
-    cloud's mean point spacing over its xy box (plus `margin` cells), each holding the point
-    nearest its centre; an empty cell holds its nearest filled cell's point, a query
-    outside the grid reads the border cell below it. Within the grid the point read is at
-    most 2 sqrt(2) cells further in plan than the exact nearest (tested); on a seabed crop
-    most are the exact nearest."""
+    """The nearest point in plan, read from a grid, and the exact 3-D nearest where depth
+    decides. The grid has square cells of `cell_frac` times the cloud's mean point spacing
+    over its xy box (plus `margin` cells), each holding the point nearest its centre; an
+    empty cell holds its nearest filled cell's point, a query outside the grid reads the
+    border cell below it (`plan_nearest`: within the grid at most 2 sqrt(2) cells further in
+    plan than the exact nearest, tested). Where the partner read lies further off in depth
+    than in plan and than the point spacing (crops at different depths: there the 3-D
+    nearest is another point), `nearest` asks an exact KD-tree instead."""
 
     def __init__(self, points: np.ndarray, cell_frac: float = 0.5, margin: int = 2) -> None:
-        xy = np.asarray(points, dtype=np.float64)[:, :2]
+        self.points = np.ascontiguousarray(points, dtype=np.float64)
+        xy = self.points[:, :2]
         lo, hi = extent(xy)
-        spacing = np.sqrt(np.prod(np.maximum(hi - lo, 1e-9)) / len(xy))
-        self.cell = cell_frac * max(spacing, 1e-6)
+        self.spacing = max(np.sqrt(np.prod(np.maximum(hi - lo, 1e-9)) / len(xy)), 1e-6)
+        self.cell = cell_frac * self.spacing
+        self._exact: ExactNearest | None = None
         self.origin = lo - margin * self.cell
         self.shape = tuple(int(v) for v in np.floor((hi - self.origin) / self.cell) + margin + 1)
         ij = np.floor((xy - self.origin) / self.cell).astype(np.int64)
@@ -102,21 +106,27 @@ class PlanGrid:
         ii, jj = ndimage.distance_transform_edt(ids < 0, return_distances=False, return_indices=True)
         self.ids = ids.ravel()[ii.ravel() * self.shape[1] + jj.ravel()]
 
-    def cells(self, points: np.ndarray, pose: np.ndarray | None = None
-              ) -> tuple[np.ndarray, np.ndarray]:
-        """Row and column of each point's cell (moved by `pose` first), clipped to the grid;
-        of a moved point only x and y are computed."""
-        x, y = points[:, 0], points[:, 1]
-        if pose is not None:
-            z = points[:, 2]
-            x, y = (pose[r, 0] * x + pose[r, 1] * y + pose[r, 2] * z + pose[r, 3] for r in (0, 1))
-        i = np.floor((x - self.origin[0]) / self.cell).astype(np.int64)
-        j = np.floor((y - self.origin[1]) / self.cell).astype(np.int64)
+    def cells(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Row and column of each point's cell, clipped to the grid."""
+        i = np.floor((points[:, 0] - self.origin[0]) / self.cell).astype(np.int64)
+        j = np.floor((points[:, 1] - self.origin[1]) / self.cell).astype(np.int64)
         return np.clip(i, 0, self.shape[0] - 1), np.clip(j, 0, self.shape[1] - 1)
 
-    def nearest(self, points: np.ndarray, pose: np.ndarray | None = None) -> np.ndarray:
-        i, j = self.cells(points, pose)
+    def plan_nearest(self, points: np.ndarray) -> np.ndarray:
+        i, j = self.cells(points)
         return self.ids[i * self.shape[1] + j]
+
+    def nearest(self, points: np.ndarray, pose: np.ndarray | None = None) -> np.ndarray:
+        moved = points if pose is None else transform(pose, points)
+        ids = self.plan_nearest(moved)
+        gap = moved - np.take(self.points, ids, axis=0)
+        deep = gap[:, 2] ** 2 > np.maximum(gap[:, 0] ** 2 + gap[:, 1] ** 2, self.spacing ** 2)
+        if deep.any():
+            if self._exact is None:
+                self._exact = ExactNearest(self.points)
+            ids = ids.astype(np.int64)
+            ids[deep] = self._exact.nearest(moved[deep])
+        return ids
 
 
 def nearest_index(points: np.ndarray, search: str = "grid") -> NearestIndex:
