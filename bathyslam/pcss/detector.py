@@ -152,7 +152,7 @@ class DescriptorIndex:
 
 # this process's last nearest-pairing indices, by the name of their keyframe's features: a
 # keyframe is scored in many blocks (its window's and later revisits'), a grid costs ~3 ms to
-# build and 140 kB to keep
+# build and ~340 kB to keep (its cells and the points they name)
 _INDICES = Recent(256)
 
 

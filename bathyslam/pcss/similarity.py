@@ -92,7 +92,6 @@ class PlanGrid:
         lo, hi = extent(xy)
         self.spacing = max(np.sqrt(np.prod(np.maximum(hi - lo, 1e-9)) / len(xy)), 1e-6)
         self.cell = cell_frac * self.spacing
-        self._exact: ExactNearest | None = None
         self.origin = lo - margin * self.cell
         self.shape = tuple(int(v) for v in np.floor((hi - self.origin) / self.cell) + margin + 1)
         ij = np.floor((xy - self.origin) / self.cell).astype(np.int64)
@@ -105,6 +104,7 @@ class PlanGrid:
         ids.flat[cell[order[first]]] = order[first]
         ii, jj = ndimage.distance_transform_edt(ids < 0, return_distances=False, return_indices=True)
         self.ids = ids.ravel()[ii.ravel() * self.shape[1] + jj.ravel()]
+        self._exact: ExactNearest | None = None  # built the first time depth decides
 
     def cells(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Row and column of each point's cell, clipped to the grid."""
@@ -113,6 +113,7 @@ class PlanGrid:
         return np.clip(i, 0, self.shape[0] - 1), np.clip(j, 0, self.shape[1] - 1)
 
     def plan_nearest(self, points: np.ndarray) -> np.ndarray:
+        """The grid's partner of each point, by plan alone."""
         i, j = self.cells(points)
         return self.ids[i * self.shape[1] + j]
 
