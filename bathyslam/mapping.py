@@ -187,12 +187,26 @@ def plot_maps(grids: MapGrids, c_before: Consistency, c_after: Consistency, path
     return path
 
 
-def write_map_ply(path: Path, survey: Survey, world: np.ndarray, lines: np.ndarray) -> Path:
+@dataclass(frozen=True)
+class SoundingFields:
+    """What each sounding carries into the PLY and LAZ maps: its ping, survey line (-1: in a
+    turn) and ping time; made once for every map of a run (each is as long as the survey)."""
+
+    ping: np.ndarray  # (N,) uint32
+    line: np.ndarray  # (N,) int32
+    time_s: np.ndarray  # (N,) float64
+
+    @classmethod
+    def of(cls, survey: Survey, lines: np.ndarray) -> "SoundingFields":
+        ping = survey.ping_index()
+        return cls(ping.astype(np.uint32), lines[ping].astype(np.int32), survey.ping_time_s[ping])
+
+
+def write_map_ply(path: Path, survey: Survey, world: np.ndarray, fields: SoundingFields) -> Path:
     """The georeferenced soundings as binary PLY, each with its ping, survey line and time; the
     header names the CRS and the origin the local coordinates are relative to."""
-    ping = survey.ping_index()
     e, n = survey.meta.get("origin_m", (0.0, 0.0))
     comments = (f"crs {survey.meta.get('crs') or 'none (local frame)'}",
                 f"origin_m {e:.3f} {n:.3f} (add to x, y for the CRS coordinates)")
-    return write_ply(path, world, comments, ping=ping.astype(np.uint32), line=lines[ping].astype(np.int32),
-                     time=survey.ping_time_s[ping])
+    return write_ply(path, world, comments, ping=fields.ping, line=fields.line,
+                     time=fields.time_s)

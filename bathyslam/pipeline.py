@@ -33,8 +33,8 @@ from bathyslam.io import open_survey
 from bathyslam.journal import WindowJournal
 from bathyslam.loop_table import write_loops_csv
 from bathyslam.loops import LoopRecord, counts, rejection_reasons
-from bathyslam.mapping import (Consistency, MapGrids, consistency, correct_poses, map_grids,
-                               plot_maps, survey_lines, write_map_ply)
+from bathyslam.mapping import (Consistency, MapGrids, SoundingFields, consistency, correct_poses,
+                               map_grids, plot_maps, survey_lines, write_map_ply)
 from bathyslam.navigation import DeadReckoning, dead_reckon
 from bathyslam.products import products_entry, write_products
 from bathyslam.report import RunReport
@@ -253,36 +253,39 @@ class Run:
 
     def mapping(self, prep: Prepared, result: SlamResult) -> Mapped:
         """Every ping's pose, the soundings again, consistency, PNG, PLY, GeoTIFF, LAZ. The DR
-        map's share is made on a second thread meanwhile: it needs no corrected pose, and
-        numpy, GDAL and file writes release the GIL."""
+        map's files are written on a second thread meanwhile: they need no corrected pose,
+        and numpy, GDAL and file writes release the GIL (the consistency of both maps, the
+        stage's largest temporaries, stays on this thread, one map after the other)."""
         cfg, data, dr = self.config.mapping, prep.survey, prep.dr
         with self.log.stage("mapping") as entry, ThreadPoolExecutor(1) as side:
             cell = cfg.cell_frac * self.d
             lines = survey_lines(dr.poses, dr.distance_m, cfg, self.d) \
                 if data.ping_file is None else data.ping_file  # line files: one line each
-            dr_map = side.submit(self._map, "before", data, prep.world_dr, lines, cell)
+            fields = SoundingFields.of(data, lines)  # once for both maps: 0.3 GiB at 100 %
+            dr_files = side.submit(self._write_map, "before", data, prep.world_dr, fields, cell)
             poses = correct_poses(dr.poses, dr.distance_m, prep.pings, result.graph.poses)
             write_tum(self.folder.path("trajectory_optimized.tum"), data.ping_time_s, poses)
             world = data.world_soundings(poses)
-            after, files = self._map("after", data, world, lines, cell, laz=cfg.write_laz)
-            before, dr_files = dr_map.result()
+            files = self._write_map("after", data, world, fields, cell, laz=cfg.write_laz)
+            before = consistency(prep.world_dr, lines, data.ping_offsets, cell)
+            after = consistency(world, lines, data.ping_offsets, cell)
             grids = map_grids(prep.world_dr, world, before, after)
             plot_maps(grids, before, after, self.folder.path("map_before_after.png"),
                       title=f"{self.config.name}: map before and after loop closure")
             entry.update(survey_lines=int(lines.max()) + 1, cell_m=cell,
-                         products=products_entry(data, cfg.grid_cell_m or cell, dr_files + files),
+                         products=products_entry(data, cfg.grid_cell_m or cell,
+                                                 dr_files.result() + files),
                          before=before.metrics(), after=after.metrics())
         return Mapped(poses=poses, world=world, before=before, after=after, grids=grids)
 
-    def _map(self, name: str, data: Survey, world: np.ndarray, lines: np.ndarray, cell: float,
-             *, laz: bool = False) -> tuple[Consistency, list[str]]:
-        """One map's consistency, map_<name>.ply (with `write_ply`), GeoTIFF and LAZ."""
+    def _write_map(self, name: str, data: Survey, world: np.ndarray, fields: SoundingFields,
+                   cell: float, *, laz: bool = False) -> list[str]:
+        """One map's map_<name>.ply (with `write_ply`), GeoTIFF and (with `laz`) LAZ."""
         cfg = self.config.mapping
         if cfg.write_ply:
-            write_map_ply(self.folder.path(f"map_{name}.ply"), data, world, lines)
-        files = write_products(self.folder.path, data, name, world, lines,
-                               grid_cell_m=cfg.grid_cell_m or cell, laz=laz)
-        return consistency(world, lines, data.ping_offsets, cell), files
+            write_map_ply(self.folder.path(f"map_{name}.ply"), data, world, fields)
+        return write_products(self.folder.path, data, name, world, fields,
+                              grid_cell_m=cfg.grid_cell_m or cell, laz=laz)
 
     def evaluation(self, prep: Prepared, result: SlamResult, pool: Executor,
                    mapped: Mapped | None = None) -> LoopTruth | None:

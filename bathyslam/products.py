@@ -132,17 +132,17 @@ def write_laz(path: Path, world: np.ndarray, *, origin_m: tuple[float, float], c
 
 
 def write_products(path_of: Callable[[str], Path], survey, name: str, world: np.ndarray,
-                   lines: np.ndarray, *, grid_cell_m: float, laz: bool = False) -> list[str]:
+                   fields, *, grid_cell_m: float, laz: bool = False) -> list[str]:
     """map_<name>.tif and (with `laz`) soundings_<name>.laz of one map of a run, each at
-    `path_of(file)`; returns the files written."""
+    `path_of(file)`, the soundings' `mapping.SoundingFields` in the LAZ; returns the files
+    written."""
     crs, origin = survey.meta.get("crs"), tuple(survey.meta.get("origin_m", (0.0, 0.0)))
     files = [f"map_{name}.tif"]
     write_geotiff(path_of(files[0]), grid_depth(world, grid_cell_m, origin), crs)
     if laz:
-        ping = survey.ping_index()
         files.append(f"soundings_{name}.laz")
-        write_laz(path_of(files[1]), world, origin_m=origin, crs=crs, ping=ping,
-                  line=lines[ping], time_s=survey.ping_time_s[ping])
+        write_laz(path_of(files[1]), world, origin_m=origin, crs=crs, ping=fields.ping,
+                  line=fields.line, time_s=fields.time_s)
     return files
 
 
