@@ -11,13 +11,16 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import TYPE_CHECKING, Callable, Iterator
 
 import numpy as np
 
 from bathyslam.errors import BathyslamError
 from bathyslam.outputs import atomic_path
 from bathyslam.run_folder import FolderLock, record_files, require_complete
+
+if TYPE_CHECKING:
+    from bathyslam.mapping import SoundingFields
 
 NODATA = -9999.0
 MAX_CELLS = 200_000_000  # 2.4 GB of float32 bands: a grid this large means an outlier
@@ -132,10 +135,9 @@ def write_laz(path: Path, world: np.ndarray, *, origin_m: tuple[float, float], c
 
 
 def write_products(path_of: Callable[[str], Path], survey, name: str, world: np.ndarray,
-                   fields, *, grid_cell_m: float, laz: bool = False) -> list[str]:
+                   fields: SoundingFields, *, grid_cell_m: float, laz: bool = False) -> list[str]:
     """map_<name>.tif and (with `laz`) soundings_<name>.laz of one map of a run, each at
-    `path_of(file)`, the soundings' `mapping.SoundingFields` in the LAZ; returns the files
-    written."""
+    `path_of(file)`, the soundings' fields in the LAZ; returns the files written."""
     crs, origin = survey.meta.get("crs"), tuple(survey.meta.get("origin_m", (0.0, 0.0)))
     files = [f"map_{name}.tif"]
     write_geotiff(path_of(files[0]), grid_depth(world, grid_cell_m, origin), crs)
