@@ -16,14 +16,9 @@ from __future__ import annotations
 
 import argparse
 
-import numpy as np
+from bathyslam.config import load_config
 
-from bathyslam.compute import executor
-from bathyslam.config import ComputeConfig, load_config
-from bathyslam.evaluation.loops import average_precision, position_free_scores
-from bathyslam.pcss.detector import FeatureCache, PairScorer
-
-from bench_place_recognition import ROOT, prepare_all
+from bench_place_recognition import ROOT, pcss_features, pcss_scores, prepare_all
 from results_table import save_table
 
 SCORERS = (("nearest", "grid"), ("nearest", "exact"), ("all_pairs", None))
@@ -39,22 +34,15 @@ def main() -> None:
             "AP position-free |", "| --- | --- | --- | ---: | ---: | ---: |"]
     cases, skipped = prepare_all(wanted, 400)
     for case in cases:
-        name = case.name
-        positions = np.array([k.position for k in case.keyframes])
         for curvature in ("surface_variation", "quadric"):
             pcss = base.model_copy(update={"curvature": curvature})
-            with executor(ComputeConfig()) as pool:
-                feats = pool.map(FeatureCache(pcss), [k.points for k in case.keyframes])
+            feats = pcss_features(case, pcss)
             for pairing, search in SCORERS:
                 p = pcss.model_copy(update={"pairing": pairing, "nearest_search": search or "grid"})
-                scorer = PairScorer(feats, p)
-                paper = np.array([scorer.score(int(i), int(j)).gamma for i, j in case.pairs])
-                free = position_free_scores(feats, positions, case.pairs, p)
+                paper, free = pcss_scores(case, p, feats)
                 what = f"{pairing}, {search} search" if search else pairing
-                rows.append(f"| {name} | {what} | {curvature} | {int(case.labels.sum())} / "
-                            f"{int((case.labels == 0).sum())} | "
-                            f"{average_precision(paper, case.labels):.3f} | "
-                            f"{average_precision(free, case.labels):.3f} |")
+                rows.append(f"| {case.name} | {what} | {curvature} | {int(case.labels.sum())} / "
+                            f"{int((case.labels == 0).sum())} | {paper:.3f} | {free:.3f} |")
                 print(rows[-1], flush=True)
     if skipped:
         rows += ["", "Skipped: " + ", ".join(skipped) + "."]

@@ -118,10 +118,15 @@ def place_scores(case: Case, cfg: PlaceConfig, *, centred: bool) -> tuple[np.nda
     return np.array(scores), t_kf, statistics.median(times)
 
 
-def pcss_scores(case: Case, cfg) -> tuple[float, float]:
-    """AP of PCSS (the paper's configuration) in both protocols."""
+def pcss_features(case: Case, cfg) -> list:
+    """The feature maps of the case's keyframes with PcssConfig `cfg`, on all cores."""
     with executor(ComputeConfig()) as pool:
-        feats = pool.map(FeatureCache(cfg), [k.points for k in case.keyframes])
+        return pool.map(FeatureCache(cfg), [k.points for k in case.keyframes])
+
+
+def pcss_scores(case: Case, cfg, feats: list | None = None) -> tuple[float, float]:
+    """AP of PCSS with `cfg` in both protocols (`feats`: the case's maps, if made already)."""
+    feats = pcss_features(case, cfg) if feats is None else feats
     scorer = PairScorer(feats, cfg)
     paper = np.array([scorer.score(int(i), int(j)).gamma for i, j in case.pairs])
     free = position_free_scores(feats, np.array([k.position for k in case.keyframes]),
