@@ -3,7 +3,9 @@ or reject the loop, and give the loop factor's relative pose and 6x6 covariance.
 
 Coarse: a masked normalised cross-correlation of the two crops' height grids finds the
 horizontal offset dead reckoning got wrong (tens of metres at a crossing, beyond any ICP's
-basin). Fine: GICP (small_gicp, the measured default), open3d GICP or kiss-icp from there.
+basin); crops that share too few voxels there are rejected before ICP, which spends most of
+its time on them. Fine: GICP (small_gicp, the measured default), open3d GICP or kiss-icp from
+there.
 Checks and covariance come from one point-to-plane model of the final alignment, whatever
 the back end: overlap, residual RMS, the information matrix and its weak directions (a flat
 seabed leaves x, y and yaw unobservable), which are inflated instead of trusted.
@@ -202,6 +204,12 @@ def _voxels(a: np.ndarray, b: np.ndarray, voxel_m: float) -> tuple[np.ndarray, n
                            + (i[:, 2] - lo[2])) for i in (ia, ib))
 
 
+def voxel_overlap(a: np.ndarray, b: np.ndarray, voxel_m: float) -> float:
+    """Voxels two clouds share over the voxels of the one that fills fewer."""
+    va, vb = _voxels(a, b, voxel_m)
+    return len(np.intersect1d(va, vb, assume_unique=True)) / max(min(len(va), len(vb)), 1)
+
+
 def analyse_alignment(target: np.ndarray, target_normals: np.ndarray, source: np.ndarray,
                       T: np.ndarray, max_distance_m: float, overlap_voxel_m: float) -> Alignment:
     """Point-to-plane view of `source` aligned by T onto `target` (both down-sampled).
@@ -215,8 +223,7 @@ def analyse_alignment(target: np.ndarray, target_normals: np.ndarray, source: np
     ok = np.isfinite(dist)
     centroid = source.mean(axis=0)
     radius = float(np.sqrt(np.mean(np.sum((source - centroid) ** 2, axis=1))))
-    va, vb = _voxels(moved, target, overlap_voxel_m)
-    overlap = len(np.intersect1d(va, vb, assume_unique=True)) / max(min(len(va), len(vb)), 1)
+    overlap = voxel_overlap(moved, target, overlap_voxel_m)
     if ok.sum() < 6:
         return Alignment(float(ok.mean()), np.inf, overlap, np.zeros((6, 6)), centroid, radius)
     n_t = target_normals[idx[ok]]
@@ -320,6 +327,11 @@ def verify(target: PlacedCrop, source: PlacedCrop, max_shift_m: float, *,
     shifted = np.eye(4)
     shifted[:3, 3] = shift
     T = np.linalg.solve(pose_i, shifted @ pose_j)
+    shared = voxel_overlap(transform(T, source.body), target.body,
+                           cfg.overlap_voxel_frac * half_size_m)
+    if shared < cfg.min_overlap - cfg.coarse_overlap_slack:
+        return result(False, f"coarse: overlap {shared:.2f} < {cfg.min_overlap} less "
+                      f"{cfg.coarse_overlap_slack}", T_dr)
     for factor, voxel_frac, iterations in zip(cfg.correspondence_schedule, cfg.voxel_schedule,
                                               cfg.iteration_schedule):
         voxel = voxel_frac * half_size_m

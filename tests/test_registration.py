@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from bathyslam import registration
 from bathyslam.config import VerificationConfig
 from bathyslam.geometry import euler_to_matrix, make_poses, transform
 from bathyslam.registration import (LoopVerifier, PlacedCrop, _voxels, coarse_offset, masked_ncc,
@@ -139,6 +140,25 @@ def test_unrelated_crops_are_rejected():
                cfg=VerificationConfig(), half_size_m=D)
     assert not v.accepted and v.reason.split(":")[0] in ("coarse", "icp")
     assert np.all(np.isnan(v.covariance))
+
+
+def test_crops_sharing_too_few_voxels_are_rejected_before_icp(monkeypatch):
+    """Height grids that correlate (NCC is blind to a scaled relief) but surfaces that share
+    few voxels: rejected at the coarse offset without ICP, which rejects them too."""
+    h = terrain(5)
+    pose_i, pose_j = pose(0, 0, 10), pose(60, 20, 100)
+    target = crop_points(h, np.array([0.0, 0.0]), 1)
+    source = crop_points(h, np.array([60.0, 20.0]), 2)
+    source[:, 2] = (source[:, 2] + 200.0) * 10 - 200.0
+    crops = PlacedCrop.from_world(target, pose_i), PlacedCrop.from_world(source, pose_j)
+    calls = []
+    monkeypatch.setattr(registration, "fine_register",
+                        lambda *a, _run=registration.fine_register, **k: calls.append(1) or _run(*a, **k))
+    v = verify(*crops, 30.0, cfg=VerificationConfig(), half_size_m=D)
+    assert not v.accepted and v.reason.startswith("coarse: overlap") and not calls
+    assert np.all(np.isnan(v.covariance))
+    ran = verify(*crops, 30.0, cfg=VerificationConfig(coarse_overlap_slack=1.0), half_size_m=D)
+    assert calls and not ran.accepted and ran.reason.startswith("icp: overlap")
 
 
 def test_voxel_keys_are_the_occupied_voxels():
