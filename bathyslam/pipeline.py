@@ -15,7 +15,7 @@ import logging
 import time
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
@@ -46,8 +46,8 @@ from bathyslam.trajectory_io import write_tum
 
 log = logging.getLogger(__name__)
 
-STAGES = ("survey", "navigation", "submaps", "detection", "verification", "graph", "mapping",
-          "evaluation", "visualisation")
+STAGES = ("survey", "navigation", "submaps", "detection", "verification", "graph", "evaluation",
+          "mapping", "visualisation")
 Notify = Callable[[str, "dict | None"], None]
 
 
@@ -251,11 +251,18 @@ class Run:
                   g.poses)
         return result
 
-    def mapping(self, prep: Prepared, result: SlamResult) -> Mapped:
-        """Every ping's pose, the soundings again, consistency, PNG, PLY, GeoTIFF, LAZ. The DR
-        map's files are written on a second thread meanwhile: they need no corrected pose,
-        and numpy, GDAL and file writes release the GIL (the consistency of both maps, the
-        stage's largest temporaries, stays on this thread, one map after the other)."""
+    @staticmethod
+    def corrected(prep: Prepared, result: SlamResult) -> np.ndarray:
+        """Every ping's pose (P, 4, 4) after loop closure: the keyframes' optimised poses,
+        interpolated along the track."""
+        return correct_poses(prep.dr.poses, prep.dr.distance_m, prep.pings, result.graph.poses)
+
+    def mapping(self, prep: Prepared, poses: np.ndarray) -> Mapped:
+        """The soundings placed with every ping's pose (`corrected`), consistency, PNG, PLY,
+        GeoTIFF, LAZ, TUM. The DR map's files are written on a second thread meanwhile: they
+        need no corrected pose, and numpy, GDAL and file writes release the GIL (the
+        consistency of both maps, the stage's largest temporaries, stays on this thread, one
+        map after the other)."""
         cfg, data, dr = self.config.mapping, prep.survey, prep.dr
         with self.log.stage("mapping") as entry, ThreadPoolExecutor(1) as side:
             cell = cfg.cell_frac * self.d
@@ -263,7 +270,6 @@ class Run:
                 if data.ping_file is None else data.ping_file  # line files: one line each
             fields = SoundingFields.of(data, lines)  # once for both maps: 0.3 GiB at 100 %
             dr_files = side.submit(self._write_map, "before", data, prep.world_dr, fields, cell)
-            poses = correct_poses(dr.poses, dr.distance_m, prep.pings, result.graph.poses)
             write_tum(self.folder.path("trajectory_optimized.tum"), data.ping_time_s, poses)
             world = data.world_soundings(poses)
             files = self._write_map("after", data, world, fields, cell, laz=cfg.write_laz)
@@ -288,9 +294,10 @@ class Run:
                               grid_cell_m=cfg.grid_cell_m or cell, laz=laz)
 
     def evaluation(self, prep: Prepared, result: SlamResult, pool: Executor,
-                   mapped: Mapped | None = None) -> LoopTruth | None:
-        """With truth: the loops, the paper's protocol (pr_curve.png) and, after mapping,
-        the trajectories, into report["evaluation"]; None without truth."""
+                   poses: np.ndarray | None = None) -> LoopTruth | None:
+        """With truth: the loops, the paper's protocol (pr_curve.png) and, given every
+        ping's corrected pose, the trajectories, into report["evaluation"]; None without
+        truth."""
         ev = self.evaluator
         if ev is None:
             return None
@@ -308,8 +315,8 @@ class Run:
                 cfg = self.config.pcss
                 plot_pr(curves, self.folder.path("pr_curve.png"),
                         f"PCSS {cfg.pairing}, {cfg.curvature} ({self.config.name})")
-            if mapped is not None:
-                out.update(ev.trajectories(prep.dr.poses, mapped.poses, prep.dr.distance_m,
+            if poses is not None:
+                out.update(ev.trajectories(prep.dr.poses, poses, prep.dr.distance_m,
                                            result.graph.poses))
         return truth
 
@@ -368,8 +375,12 @@ def run(config: BathySlamConfig, run_dir: Path, visualise: bool = True,
             prep = r.prepare()
             with executor(config.compute) as pool:
                 result = r.slam(prep, pool, close_loops=close)
-                mapped = r.mapping(prep, result) if close else None
-                truth = r.evaluation(prep, result, pool, mapped)
+                poses = r.corrected(prep, result) if close else None
+                truth = r.evaluation(prep, result, pool, poses)
+            # nothing after the evaluation reads the feature maps (1.2 GB at Antarctica
+            # scale), and the workers are gone: the map is made in what they held
+            result = replace(result, features=[])
+            mapped = r.mapping(prep, poses) if close else None
             if mapped is not None and visualise:
                 r.visualisation(prep, result, mapped)
             r.log.running("writing the report")

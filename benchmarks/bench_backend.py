@@ -38,8 +38,9 @@ def main() -> None:
         prep = r.prepare()
         with executor(cfg.compute) as pool:
             result = r.slam(prep, pool)
-            mapped = r.mapping(prep, result)
-            r.evaluation(prep, result, pool, mapped)
+            poses = r.corrected(prep, result)
+            r.evaluation(prep, result, pool, poses)
+        r.mapping(prep, poses)
         rep = r.summary()
         wall = sum(s.seconds for s in rep.stages)
         kept = rep.kept_truth

@@ -33,8 +33,8 @@ ROOT = Path(__file__).resolve().parents[1]
 SIMULATED = ROOT / "configs" / "synthetic_antarctica.yaml"
 CONFIG = ROOT / "configs" / "antarctica.yaml"
 SCALE = {10: 1.85, 30: 6.3, 100: 23.0}  # simulation.scale giving ~10 / 30 / 100 % of the pings
-STAGES = ("survey", "navigation", "submaps", "detection", "verification", "graph", "mapping",
-          "evaluation", "visualisation")
+STAGES = ("survey", "navigation", "submaps", "detection", "verification", "graph", "evaluation",
+          "mapping", "visualisation")
 
 
 def child(run_dir: str, overrides: list[str]) -> None:

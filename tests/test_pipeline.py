@@ -77,8 +77,9 @@ def _run(config, folder, compute=None) -> Done:
     prep = r.prepare()
     with executor(compute or config.compute) as pool:
         result = r.slam(prep, pool)
-        mapped = r.mapping(prep, result)
-        r.evaluation(prep, result, pool, mapped)
+        poses = r.corrected(prep, result)
+        r.evaluation(prep, result, pool, poses)
+        mapped = r.mapping(prep, poses)
     return Done(r, prep, result, mapped)
 
 

@@ -172,8 +172,9 @@ def _slam_row(run: Run, prep: Prepared, pool, *, name: str, detector=None) -> di
         "pcss": run.config.pcss.model_copy(update={"place_search": False})})
     row = Run(config, run.run_dir / name)
     result = row.slam(prep, pool, detector=detector)
-    mapped = row.mapping(prep, result)
-    traj = run.evaluator.trajectories(prep.dr.poses, mapped.poses, prep.dr.distance_m,
+    poses = row.corrected(prep, result)
+    row.mapping(prep, poses)
+    traj = run.evaluator.trajectories(prep.dr.poses, poses, prep.dr.distance_m,
                                       result.graph.poses)
     mp, graph = row.log.stages["mapping"], row.log.stages["graph"]
     return {"loops_proposed": int(sum(r.is_loop for r in result.loops)),
