@@ -29,8 +29,8 @@ from bathyslam.compute import Recent, SerialExecutor
 from bathyslam.config import PcssConfig
 from bathyslam.outputs import atomic_path
 from bathyslam.pcss.features import FeatureMaps, feature_maps
-from bathyslam.pcss.similarity import (Similarity, all_pairs_similarity, nearest_index,
-                                       nearest_similarity, sort_map)
+from bathyslam.pcss.similarity import (PlanCells, Similarity, all_pairs_similarity,
+                                       nearest_index, nearest_similarity, sort_map)
 from bathyslam.submaps import Keyframe
 
 log = logging.getLogger(__name__)
@@ -58,10 +58,12 @@ def descriptor(maps: np.ndarray) -> np.ndarray:
     return np.quantile(m, DESCRIPTOR_QUANTILES, axis=0).T.ravel()
 
 
-def _maps_only(cache: "FeatureCache", points: np.ndarray) -> np.ndarray:
-    """A keyframe's (n, 6) maps: the points stay where they are (sent back, they were a
-    second copy of every keyframe's, 614 MB at 3,123 keyframes of 8,192 points)."""
-    return cache(points).maps
+def _maps_and_cells(cache: "FeatureCache", search: str | None, points: np.ndarray
+                    ) -> tuple[np.ndarray, PlanCells | None]:
+    """A keyframe's (n, 6) maps and, for the grid search, its plan cells; the points stay
+    where they are (sent back, they were a second copy of every keyframe's, 614 MB at 3,123
+    keyframes of 8,192 points)."""
+    return cache(points).maps, PlanCells.of(points) if search == "grid" else None
 
 
 class FeatureCache:
@@ -151,8 +153,8 @@ class DescriptorIndex:
 
 
 # this process's last nearest-pairing indices, by the name of their keyframe's features: a
-# keyframe is scored in many blocks (its window's and later revisits'), a grid costs ~3 ms to
-# build and ~340 kB to keep (its cells and the points they name)
+# keyframe is scored in many blocks (its window's and later revisits'); a grid from the cells
+# its block carries costs nothing to make, but its exact tree (where depth decides) does
 _INDICES = Recent(256)
 
 
@@ -176,7 +178,7 @@ class PairScorer:
             if self.cfg.pairing == "all_pairs":
                 self._prepared[k] = [sort_map(c, self.cfg.epsilon) for c in fm.maps.T]
             else:
-                make = partial(nearest_index, fm.points, self.cfg.nearest_search)
+                make = partial(nearest_index, fm.points, self.cfg.nearest_search, fm.cells)
                 self._prepared[k] = make() if self.key is None else _INDICES.get(
                     (self.key, k, self.cfg.nearest_search), make)
         return self._prepared[k]
@@ -352,9 +354,11 @@ class LoopDetector:
                       progress: Progress | None = None) -> list[FeatureMaps]:
         """Feature maps of every keyframe, on `pool`; starts a new candidate search."""
         pool = pool or SerialExecutor()
-        maps = pool.map(partial(_maps_only, self.cache), [kf.points for kf in keyframes],
-                        progress=progress)
-        self.features = [FeatureMaps(points=kf.points, maps=m) for kf, m in zip(keyframes, maps)]
+        search = self.cfg.nearest_search if self.cfg.pairing == "nearest" else None
+        made = pool.map(partial(_maps_and_cells, self.cache, search),
+                        [kf.points for kf in keyframes], progress=progress)
+        self.features = [FeatureMaps(points=kf.points, maps=maps, cells=cells)
+                         for kf, (maps, cells) in zip(keyframes, made)]
         self._key = uuid.uuid4().hex  # names these maps among the executor's shared data
         self._search = CandidateSearch(np.array([kf.ping for kf in keyframes]), self.features,
                                        self.cfg, self.half_size_m, self.window_pings,

@@ -14,21 +14,27 @@ G_mu, G_var, N_mu, N_var, C_mu, C_var.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.sparse import csr_matrix
 
 from bathyslam.pcss.knn import NeighbourIndex
 
+if TYPE_CHECKING:
+    from bathyslam.pcss.similarity import PlanCells
+
 MAP_NAMES = ("G_mu", "G_var", "N_mu", "N_var", "C_mu", "C_var")
 
 
 @dataclass(frozen=True)
 class FeatureMaps:
-    """Six feature maps of one cloud: `maps[:, k]` belongs to MAP_NAMES[k]."""
+    """Six feature maps of one cloud: `maps[:, k]` belongs to MAP_NAMES[k]; with the grid
+    search, the cloud's plan cells too, made with the maps."""
 
     points: np.ndarray  # (n, 3)
     maps: np.ndarray  # (n, 6)
+    cells: PlanCells | None = None
 
     def __getitem__(self, name: str) -> np.ndarray:
         return self.maps[:, MAP_NAMES.index(name)]

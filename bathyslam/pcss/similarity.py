@@ -76,34 +76,56 @@ class ExactNearest:
             return self._tree.query(np.ascontiguousarray(moved, dtype=np.float64), k=1)[1]
 
 
+@dataclass(frozen=True)
+class PlanCells:
+    """A `PlanGrid` without its cloud: square cells of `cell` m from `origin`, each naming
+    the point it holds. Built once per keyframe, in the task that makes its feature maps, and
+    carried with them (64 kB for 8192 points), instead of once in every worker scoring it."""
+
+    origin: np.ndarray  # (2,) the corner of cell (0, 0)
+    cell: float
+    spacing: float  # the cloud's mean point spacing over its xy box
+    shape: tuple[int, int]
+    ids: np.ndarray  # (rows * cols,) int16 (int32 past 32,767 points): each cell's point
+
+    @classmethod
+    def of(cls, points: np.ndarray, cell_frac: float = 0.5, margin: int = 2) -> "PlanCells":
+        """Cells of `cell_frac` times the mean point spacing over the cloud's xy box, plus
+        `margin` cells; each holds the point nearest its centre, an empty cell its nearest
+        filled cell's point (scipy's Euclidean distance transform)."""
+        xy = np.asarray(points, dtype=np.float64)[:, :2]
+        lo, hi = extent(xy)
+        spacing = max(np.sqrt(np.prod(np.maximum(hi - lo, 1e-9)) / len(xy)), 1e-6)
+        cell = cell_frac * spacing
+        origin = lo - margin * cell
+        shape = tuple(int(v) for v in np.floor((hi - origin) / cell) + margin + 1)
+        ij = np.floor((xy - origin) / cell).astype(np.int64)
+        flat = ij[:, 0] * shape[1] + ij[:, 1]
+        off = xy - (origin + (ij + 0.5) * cell)
+        # by cell, then by distance to the cell's centre (< 0.5 of a cell squared)
+        order = np.argsort(flat + (off[:, 0] ** 2 + off[:, 1] ** 2) / cell ** 2, kind="stable")
+        first = np.r_[True, flat[order[1:]] != flat[order[:-1]]]
+        small = np.int16 if len(xy) <= np.iinfo(np.int16).max else np.int32
+        ids = np.full(shape, -1, dtype=small)  # 4 cells a point: int64 quadruples a block
+        ids.flat[flat[order[first]]] = order[first]
+        ii, jj = ndimage.distance_transform_edt(ids < 0, return_distances=False, return_indices=True)
+        return cls(origin=origin, cell=cell, spacing=spacing, shape=shape,
+                   ids=ids.ravel()[ii.ravel() * shape[1] + jj.ravel()])
+
+
 class PlanGrid:
-    """The nearest point in plan, read from a grid, and the exact 3-D nearest where depth
-    decides. The grid has square cells of `cell_frac` times the cloud's mean point spacing
-    over its xy box (plus `margin` cells), each holding the point nearest its centre; an
-    empty cell holds its nearest filled cell's point, a query outside the grid reads the
+    """The nearest point in plan, read from a cloud's `PlanCells` (built here unless given),
+    and the exact 3-D nearest where depth decides. A query outside the grid reads the
     border cell below it (`plan_nearest`: within the grid at most 2 sqrt(2) cells further in
     plan than the exact nearest, tested). Where the partner read lies further off in depth
     than in plan and than the point spacing (crops at different depths: there the 3-D
     nearest is another point), `nearest` asks an exact KD-tree instead."""
 
-    def __init__(self, points: np.ndarray, cell_frac: float = 0.5, margin: int = 2) -> None:
+    def __init__(self, points: np.ndarray, cells: PlanCells | None = None) -> None:
         self.points = np.ascontiguousarray(points, dtype=np.float64)
-        xy = self.points[:, :2]
-        lo, hi = extent(xy)
-        self.spacing = max(np.sqrt(np.prod(np.maximum(hi - lo, 1e-9)) / len(xy)), 1e-6)
-        self.cell = cell_frac * self.spacing
-        self.origin = lo - margin * self.cell
-        self.shape = tuple(int(v) for v in np.floor((hi - self.origin) / self.cell) + margin + 1)
-        ij = np.floor((xy - self.origin) / self.cell).astype(np.int64)
-        cell = ij[:, 0] * self.shape[1] + ij[:, 1]
-        off = xy - (self.origin + (ij + 0.5) * self.cell)
-        # by cell, then by distance to the cell's centre (< 0.5 of a cell squared)
-        order = np.argsort(cell + (off[:, 0] ** 2 + off[:, 1] ** 2) / self.cell ** 2, kind="stable")
-        first = np.r_[True, cell[order[1:]] != cell[order[:-1]]]
-        ids = np.full(self.shape, -1, dtype=np.int32)  # 4 cells a point: int64 doubles a cache
-        ids.flat[cell[order[first]]] = order[first]
-        ii, jj = ndimage.distance_transform_edt(ids < 0, return_distances=False, return_indices=True)
-        self.ids = ids.ravel()[ii.ravel() * self.shape[1] + jj.ravel()]
+        layout = cells or PlanCells.of(self.points)
+        self.origin, self.cell, self.shape = layout.origin, layout.cell, layout.shape
+        self.spacing, self.ids = layout.spacing, layout.ids
         self._exact: ExactNearest | None = None  # built the first time depth decides
 
     def cells(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -130,10 +152,12 @@ class PlanGrid:
         return ids
 
 
-def nearest_index(points: np.ndarray, search: str = "grid") -> NearestIndex:
-    """The `nearest` pairing's index of a cloud for `PcssConfig.nearest_search`."""
+def nearest_index(points: np.ndarray, search: str = "grid", cells: PlanCells | None = None
+                  ) -> NearestIndex:
+    """The `nearest` pairing's index of a cloud for `PcssConfig.nearest_search` (the grid
+    from the cloud's `cells` where given)."""
     if search == "grid":
-        return PlanGrid(points)
+        return PlanGrid(points, cells)
     if search == "exact":
         return ExactNearest(points)
     raise ValueError(f"unknown nearest search {search!r}")
