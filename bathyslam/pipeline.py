@@ -39,7 +39,7 @@ from bathyslam.navigation import DeadReckoning, dead_reckon
 from bathyslam.products import products_entry, write_products
 from bathyslam.report import RunReport
 from bathyslam.run_folder import PlainFolder, RunFolder
-from bathyslam.submaps import Keyframe, build_keyframes, full_crop, ping_boxes
+from bathyslam.submaps import Keyframe, build_keyframes
 from bathyslam.summary import survey_summary
 from bathyslam.survey import Survey
 from bathyslam.trajectory_io import write_tum
@@ -199,13 +199,9 @@ class Run:
         baselines). Stages detection, verification and graph; graph.g2o."""
         cfg = self.config
 
-        boxes = ping_boxes(prep.world_dr, prep.survey.ping_offsets)
-
         def crop_of(k: int) -> np.ndarray:  # in the keyframe's DR body frame
             kf = prep.keyframes[k]
-            return transform(np.linalg.inv(kf.pose), full_crop(
-                prep.world_dr, prep.survey.ping_offsets, kf.ping, kf.pose, cfg.submaps,
-                breaks=prep.dr.jumps, boxes=boxes))
+            return transform(np.linalg.inv(kf.pose), prep.world_dr[kf.crop_rows])
 
         journal = None if self.folder.state is None else WindowJournal(
             self.folder.state / ("loops" if close_loops else "proposals"))  # `run` or `loops`

@@ -21,13 +21,18 @@ from bathyslam.survey import Survey
 
 @dataclass(frozen=True)
 class Keyframe:
-    """One keyframe: its ping, DR pose and the sampled submap in the DR world frame."""
+    """One keyframe: its ping, DR pose, the sampled submap in the DR world frame and which
+    soundings its full crop holds (verification registers those; kept as rows of the
+    survey's flat sounding array, 4 bytes a sounding, so the crop is gathered, not made
+    again)."""
 
     id: int
     ping: int
     pose: np.ndarray  # (4, 4) DR T_world_vehicle at the keyframe ping
     points: np.ndarray  # (n, 3) sampled cropped points, DR world frame
     n_cropped: int  # points in the full crop before sampling
+    crop_rows: np.ndarray | None = None  # (n_cropped,) the full crop's soundings in its order
+    #   (None: a keyframe made elsewhere than `build_keyframes`, which has no full crop)
 
     @property
     def position(self) -> np.ndarray:
@@ -42,6 +47,11 @@ def keyframe_pings(distance_m: np.ndarray, spacing_m: float) -> np.ndarray:
 
 def crop(points: np.ndarray, pose: np.ndarray, cfg: SubmapConfig) -> np.ndarray:
     """Points (N, 3) of the DR world frame inside the keyframe's crop, without duplicates."""
+    return points[crop_rows(points, pose, cfg)]
+
+
+def crop_rows(points: np.ndarray, pose: np.ndarray, cfg: SubmapConfig) -> np.ndarray:
+    """The rows of `points` that `crop` keeps, in its order."""
     d = cfg.crop_half_size_m
     rel = points[:, :2] - pose[:2, 3]
     if cfg.crop_frame == "vehicle":
@@ -52,7 +62,8 @@ def crop(points: np.ndarray, pose: np.ndarray, cfg: SubmapConfig) -> np.ndarray:
         keep = np.einsum("ij,ij->i", rel, rel) <= d * d
     else:
         keep = (np.abs(rel[:, 0]) <= d) & (np.abs(rel[:, 1]) <= d)  # np.all(axis=1): 10x slower
-    return unique_rows(points[keep])
+    rows = np.flatnonzero(keep)
+    return rows[unique_row_order(points[rows])]
 
 
 def overlap_reach_m(cfg: SubmapConfig) -> float:
@@ -78,13 +89,19 @@ def lexicographic_order(points: np.ndarray) -> np.ndarray:
 
 def unique_rows(points: np.ndarray) -> np.ndarray:
     """Rows of (N, 3) without exact duplicates, in lexicographic order (x, then y, then z)."""
+    return points[unique_row_order(points)]
+
+
+def unique_row_order(points: np.ndarray) -> np.ndarray:
+    """The rows `unique_rows` keeps, in its order (of tied rows, the first in sort order)."""
     if len(points) < 2:
-        return points.copy()
-    p = points[lexicographic_order(points)]
+        return np.arange(len(points))
+    order = lexicographic_order(points)
+    p = points[order]
     keep = np.empty(len(p), dtype=bool)
     keep[0] = True
     keep[1:] = (p[1:, 0] != p[:-1, 0]) | (p[1:, 1] != p[:-1, 1]) | (p[1:, 2] != p[:-1, 2])
-    return p[keep]
+    return order[keep]
 
 
 def ping_window(ping: int, n: int, n_pings: int, breaks: np.ndarray = ()) -> tuple[int, int]:
@@ -120,9 +137,16 @@ def full_crop(world: np.ndarray, offsets: np.ndarray, ping: int, pose: np.ndarra
     break, see `ping_window`), cropped. With the pings' `boxes` (`ping_boxes`) only the
     pings whose box meets the crop's are looked at: a straight line crosses a crop in a
     fifth of its +-250 pings."""
+    return world[full_crop_rows(world, offsets, ping, pose, cfg, breaks=breaks, boxes=boxes)]
+
+
+def full_crop_rows(world: np.ndarray, offsets: np.ndarray, ping: int, pose: np.ndarray,
+                   cfg: SubmapConfig, *, breaks: np.ndarray = (),
+                   boxes: np.ndarray | None = None) -> np.ndarray:
+    """The rows of `world` that `full_crop` holds, in its order."""
     lo, hi = ping_window(ping, cfg.half_window_pings, len(offsets) - 1, breaks)
     if boxes is None:
-        return crop(world[offsets[lo]:offsets[hi]], pose, cfg)
+        return offsets[lo] + crop_rows(world[offsets[lo]:offsets[hi]], pose, cfg)
     reach = cfg.crop_half_size_m  # the crop's box: a square or a cylinder in the world frame,
     if cfg.crop != "cylinder" and cfg.crop_frame == "vehicle":  # a turned square otherwise
         c, s = pose[0, 0], pose[1, 0]
@@ -131,8 +155,12 @@ def full_crop(world: np.ndarray, offsets: np.ndarray, ping: int, pose: np.ndarra
     meet = lo + np.flatnonzero((b[:, 0] <= x + reach) & (b[:, 2] >= x - reach)
                                & (b[:, 1] <= y + reach) & (b[:, 3] >= y - reach))
     runs = np.split(meet, np.flatnonzero(np.diff(meet) > 1) + 1) if len(meet) else []
-    parts = [world[offsets[r[0]]:offsets[r[-1] + 1]] for r in runs]
-    return crop(parts[0] if len(parts) == 1 else np.concatenate(parts or [world[:0]]), pose, cfg)
+    if len(runs) == 1:
+        first = offsets[runs[0][0]]
+        return first + crop_rows(world[first:offsets[runs[0][-1] + 1]], pose, cfg)
+    rows = np.concatenate([np.arange(offsets[r[0]], offsets[r[-1] + 1]) for r in runs]
+                          or [np.zeros(0, dtype=np.int64)])
+    return rows[crop_rows(world[rows], pose, cfg)]
 
 
 def build_keyframes(survey: Survey, poses: np.ndarray, distance_m: np.ndarray,
@@ -145,8 +173,9 @@ def build_keyframes(survey: Survey, poses: np.ndarray, distance_m: np.ndarray,
     boxes = ping_boxes(world, survey.ping_offsets)
     keyframes, skipped = [], 0
     for ping in keyframe_pings(distance_m, cfg.keyframe_spacing_m):
-        cropped = full_crop(world, survey.ping_offsets, int(ping), poses[ping], cfg, breaks=breaks,
-                            boxes=boxes)
+        rows = full_crop_rows(world, survey.ping_offsets, int(ping), poses[ping], cfg,
+                              breaks=breaks, boxes=boxes)
+        cropped = world[rows]
         if len(cropped) < cfg.min_points:
             skipped += 1
             continue
@@ -156,6 +185,8 @@ def build_keyframes(survey: Survey, poses: np.ndarray, distance_m: np.ndarray,
             cropped_sample = cropped[np.sort(rng.choice(len(cropped), cfg.n_points, replace=False))]
         else:
             cropped_sample = cropped
+        small = np.int32 if len(world) <= np.iinfo(np.int32).max else np.int64
         keyframes.append(Keyframe(id=kf_id, ping=int(ping), pose=poses[ping].copy(),
-                                  points=cropped_sample, n_cropped=len(cropped)))
+                                  points=cropped_sample, n_cropped=len(cropped),
+                                  crop_rows=rows.astype(small)))
     return keyframes, skipped

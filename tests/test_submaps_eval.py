@@ -92,6 +92,13 @@ def test_submaps_stop_at_the_navigation_jumps(tiny_deep):
     assert near.n_cropped == len(full_crop(world, s.ping_offsets, near.ping, near.pose, cfg,
                                            breaks=np.array([180, 230])))
     assert near.n_cropped < len(full_crop(world, s.ping_offsets, near.ping, near.pose, cfg))
+    # its crop rows gather the full crop: brute force, the distinct soundings of its pings
+    # inside the square, in lexicographic order
+    lo, hi = ping_window(near.ping, 60, len(s.ping_offsets) - 1, np.array([180, 230]))
+    window = world[s.ping_offsets[lo]:s.ping_offsets[hi]]
+    inside = np.all(np.abs(window[:, :2] - near.pose[:2, 3]) <= 100, axis=1)
+    assert np.array_equal(world[near.crop_rows], np.unique(window[inside], axis=0))
+    assert near.crop_rows.dtype == np.int32 and len(near.crop_rows) == near.n_cropped
 
 
 @pytest.mark.parametrize("shape, frame", [("square", "world"), ("square", "vehicle"),
