@@ -359,9 +359,9 @@ class VerificationConfig(StrictModel):
     overlap_voxel_frac: float = Field(0.05, gt=0, description="voxel of the overlap measure / d")
     coarse_overlap_slack: float = Field(
         0.05, ge=0, le=1, description="ICP runs only where the full crops' voxel overlap at the "
-        "coarse offset is at least min_overlap less this (ICP moved no accepted loop's overlap "
-        "by more than 0.03 on the 30 % bench survey; the crops it rejects cost 3x an accepted "
-        "loop's ICP)")
+        "coarse offset is at least min_overlap less this (ICP raised no accepted loop's overlap "
+        "by more than 0.03 on the 30 % bench survey, one of 391 by 0.075 at 10 %; the crops it "
+        "rejects cost 2x an accepted loop's ICP)")
     max_rmse_frac: float = Field(0.0035, gt=0, description="point-to-plane RMS limit / d (scale it "
                                  "with the sonar's range noise on real data)")
     noise_floor_frac: float = Field(0.001, gt=0, description="least residual sigma / d")
