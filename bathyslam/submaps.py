@@ -31,8 +31,7 @@ class Keyframe:
     pose: np.ndarray  # (4, 4) DR T_world_vehicle at the keyframe ping
     points: np.ndarray  # (n, 3) sampled cropped points, DR world frame
     n_cropped: int  # points in the full crop before sampling
-    crop_rows: np.ndarray | None = None  # (n_cropped,) the full crop's soundings in its order
-    #   (None: a keyframe made elsewhere than `build_keyframes`, which has no full crop)
+    crop_rows: np.ndarray  # (n_cropped,) the full crop's soundings, in its order
 
     @property
     def position(self) -> np.ndarray:
