@@ -30,12 +30,16 @@ class Keyframe:
     ping: int
     pose: np.ndarray  # (4, 4) DR T_world_vehicle at the keyframe ping
     points: np.ndarray  # (n, 3) sampled cropped points, DR world frame
-    n_cropped: int  # points in the full crop before sampling
     crop_rows: np.ndarray  # (n_cropped,) the full crop's soundings, in its order
 
     @property
     def position(self) -> np.ndarray:
         return self.pose[:3, 3]
+
+    @property
+    def n_cropped(self) -> int:
+        """Soundings in the full crop, before sampling."""
+        return len(self.crop_rows)
 
 
 def keyframe_pings(distance_m: np.ndarray, spacing_m: float) -> np.ndarray:
@@ -186,6 +190,5 @@ def build_keyframes(survey: Survey, poses: np.ndarray, distance_m: np.ndarray,
             cropped_sample = cropped
         small = np.int32 if len(world) <= np.iinfo(np.int32).max else np.int64
         keyframes.append(Keyframe(id=kf_id, ping=int(ping), pose=poses[ping].copy(),
-                                  points=cropped_sample, n_cropped=len(cropped),
-                                  crop_rows=rows.astype(small)))
+                                  points=cropped_sample, crop_rows=rows.astype(small)))
     return keyframes, skipped

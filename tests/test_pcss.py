@@ -210,7 +210,7 @@ def _keyframes(n: int, spacing: float = 10.0) -> list[Keyframe]:
         pose = np.eye(4)
         pose[0, 3] = spacing * (k % 10)
         out.append(Keyframe(id=k, ping=100 * k, pose=pose,
-                            points=terrain_cloud(300, 100 + k) + [pose[0, 3], 0, 0], n_cropped=300,
+                            points=terrain_cloud(300, 100 + k) + [pose[0, 3], 0, 0],
                             crop_rows=np.arange(300 * k, 300 * (k + 1))))  # its own 300 soundings
     return out
 

@@ -98,7 +98,7 @@ def test_submaps_stop_at_the_navigation_jumps(tiny_deep):
     window = world[s.ping_offsets[lo]:s.ping_offsets[hi]]
     inside = np.all(np.abs(window[:, :2] - near.pose[:2, 3]) <= 100, axis=1)
     assert np.array_equal(world[near.crop_rows], np.unique(window[inside], axis=0))
-    assert near.crop_rows.dtype == np.int32 and len(near.crop_rows) == near.n_cropped
+    assert near.crop_rows.dtype == np.int32
 
 
 @pytest.mark.parametrize("shape, frame", [("square", "world"), ("square", "vehicle"),
