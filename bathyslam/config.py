@@ -350,18 +350,21 @@ class VerificationConfig(StrictModel):
         [0.04, 0.02], min_length=1, description="ICP down-sampling voxel per round / d (the "
         "last round's clouds are also the checks')")
     iteration_schedule: list[Annotated[int, Field(ge=1)]] = Field(
-        [30, 15], min_length=1, description="ICP iterations per round at most")
+        [10, 15], min_length=1, description="ICP iterations per round at most (in the wide "
+        "round a loop converges in 2-10 or slides on to any cap: 30 cost 25 % more "
+        "verification at 30 % for the same loops)")
     convergence_frac: float = Field(5e-5, gt=0, description="small_gicp: a round ends when an "
                                     "iteration moves the source less than this / d (5 mm at "
                                     "d = 100 m; the library's 1 mm is a lidar's scale)")
     threads: int = Field(1, ge=1, le=MAX_WORKERS, description="threads of the ICP back end")
     min_overlap: float = Field(0.3, gt=0, le=1, description="voxel intersection / smaller cloud")
     overlap_voxel_frac: float = Field(0.05, gt=0, description="voxel of the overlap measure / d")
-    coarse_overlap_slack: float = Field(
-        0.05, ge=0, le=1, description="ICP runs only where the full crops' voxel overlap at the "
-        "coarse offset is at least min_overlap less this (ICP raised no accepted loop's overlap "
-        "by more than 0.03 on the 30 % bench survey, one of 391 by 0.075 at 10 %; the crops it "
-        "rejects cost 2x an accepted loop's ICP)")
+    overlap_slack: float = Field(
+        0.05, ge=0, le=1, description="ICP starts, and goes on to its next round, only where "
+        "the crops' voxel overlap is at least min_overlap less this (at the coarse offset: the "
+        "full crops; before a next round: the last round's clouds). On the 30 % bench survey "
+        "ICP raised no accepted loop's overlap by more than 0.03, one of 391 by 0.075 at 10 %; "
+        "the crops it rejects cost 2x an accepted loop's ICP")
     max_rmse_frac: float = Field(0.0035, gt=0, description="point-to-plane RMS limit / d (scale it "
                                  "with the sonar's range noise on real data)")
     noise_floor_frac: float = Field(0.001, gt=0, description="least residual sigma / d")

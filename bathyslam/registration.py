@@ -330,20 +330,30 @@ def verify(target: PlacedCrop, source: PlacedCrop, max_shift_m: float, *,
     shifted = np.eye(4)
     shifted[:3, 3] = shift
     T = np.linalg.solve(pose_i, shifted @ pose_j)
-    shared = voxel_overlap(transform(T, source.body), target.body,
-                           cfg.overlap_voxel_frac * half_size_m)
-    if shared < cfg.min_overlap - cfg.coarse_overlap_slack:
-        return result(False, f"coarse: overlap {shared:.2f} < {cfg.min_overlap} less "
-                      f"{cfg.coarse_overlap_slack}", T_dr)
-    for factor, voxel_frac, iterations in zip(cfg.correspondence_schedule, cfg.voxel_schedule,
-                                              cfg.iteration_schedule):
+    overlap_voxel = cfg.overlap_voxel_frac * half_size_m
+    least = cfg.min_overlap - cfg.overlap_slack
+
+    def too_little(shared: float, step: str) -> str | None:
+        return (f"{step}: overlap {shared:.2f} < {cfg.min_overlap} less "
+                f"{cfg.overlap_slack}") if shared < least else None
+
+    reason = too_little(voxel_overlap(transform(T, source.body), target.body, overlap_voxel),
+                        "coarse")
+    if reason:
+        return result(False, reason, T_dr)
+    for k, (factor, voxel_frac, iterations) in enumerate(zip(
+            cfg.correspondence_schedule, cfg.voxel_schedule, cfg.iteration_schedule)):
+        if k:  # the last round's clouds, not the full crops: 0.5 ms, within 0.03 of them
+            reason = too_little(voxel_overlap(transform(T, src.points), tgt.points,
+                                              overlap_voxel), f"icp round {k}")
+            if reason:
+                return result(False, reason, T)
         voxel = voxel_frac * half_size_m
         tgt, src = (_cloud(crop, voxel, cfg.threads) for crop in (target, source))
         T = fine_register(tgt, src, T, cfg, voxel_m=voxel, max_distance_m=factor * cell,
                           iterations=iterations, step_m=cfg.convergence_frac * half_size_m)
     final_distance = cfg.correspondence_schedule[-1] * cell
-    al = analyse_alignment(tgt, src.points, T, final_distance,
-                           cfg.overlap_voxel_frac * half_size_m)
+    al = analyse_alignment(tgt, src.points, T, final_distance, overlap_voxel)
     if al.overlap < cfg.min_overlap:
         return result(False, f"icp: overlap {al.overlap:.2f} < {cfg.min_overlap}", T, al=al)
     max_rmse = cfg.max_rmse_frac * half_size_m

@@ -157,8 +157,29 @@ def test_crops_sharing_too_few_voxels_are_rejected_before_icp(monkeypatch):
     v = verify(*crops, 30.0, cfg=VerificationConfig(), half_size_m=D)
     assert not v.accepted and v.reason.startswith("coarse: overlap") and not calls
     assert np.all(np.isnan(v.covariance))
-    ran = verify(*crops, 30.0, cfg=VerificationConfig(coarse_overlap_slack=1.0), half_size_m=D)
+    ran = verify(*crops, 30.0, cfg=VerificationConfig(overlap_slack=1.0), half_size_m=D)
     assert calls and not ran.accepted and ran.reason.startswith("icp: overlap")
+
+
+def test_a_round_that_slides_the_crops_apart_ends_icp(monkeypatch):
+    """After each round but the last, the clouds must still share min_overlap less the slack:
+    a round that slides the source 150 m off ends ICP before the next (finer, dearer) round."""
+    target, source, pose_i, dr_j, _ = scenario(terrain(5))
+    calls = []
+
+    def slide(*a, _run=registration.fine_register, **k):
+        calls.append(1)
+        T = _run(*a, **k).copy()
+        T[0, 3] += 150.0 if len(calls) == 1 else 0.0
+        return T
+
+    monkeypatch.setattr(registration, "fine_register", slide)
+    crops = PlacedCrop.from_world(target, pose_i), PlacedCrop.from_world(source, dr_j)
+    v = verify(*crops, 30.0, cfg=VerificationConfig(), half_size_m=D)
+    assert not v.accepted and v.reason.startswith("icp round 1: overlap 0.") and len(calls) == 1
+    calls.clear()
+    ran = verify(*crops, 30.0, cfg=VerificationConfig(overlap_slack=1.0), half_size_m=D)
+    assert len(calls) == 2 and not ran.accepted and ran.reason.startswith("icp: overlap")
 
 
 def test_voxel_keys_are_the_occupied_voxels():
