@@ -197,15 +197,15 @@ def _die_with_parent(parent: int) -> None:
 @contextmanager
 def executor(cfg: ComputeConfig) -> Iterator[Executor]:
     """The configured executor, shut down (or disconnected) on exit."""
-    if cfg.executor == "serial" or (cfg.executor == "processes" and _workers(cfg) <= 1):
+    if cfg.executor == "serial" or (cfg.executor == "processes" and local_workers(cfg) <= 1):
         yield SerialExecutor()
     elif cfg.executor == "processes":
         from concurrent.futures import ProcessPoolExecutor
 
-        pool = ProcessPoolExecutor(max_workers=_workers(cfg), initializer=_die_with_parent,
+        pool = ProcessPoolExecutor(max_workers=local_workers(cfg), initializer=_die_with_parent,
                                    initargs=(os.getpid(),))
         try:
-            yield ProcessExecutor(pool, _workers(cfg))
+            yield ProcessExecutor(pool, local_workers(cfg))
         except BaseException:  # interrupted or failed: stop the workers now, not after their tasks
             for process in list((getattr(pool, "_processes", None) or {}).values()):
                 process.terminate()
@@ -232,5 +232,9 @@ def executor(cfg: ComputeConfig) -> Iterator[Executor]:
             client.close()
 
 
-def _workers(cfg: ComputeConfig) -> int:
+def local_workers(cfg: ComputeConfig) -> int:
+    """How many cores of this machine the run may keep busy: the local pool's processes, or
+    the threads of work the core's process does itself (1 with the serial executor)."""
+    if cfg.executor == "serial":
+        return 1
     return cfg.workers or os.cpu_count() or 1

@@ -21,7 +21,7 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
-from bathyslam.compute import Executor, executor
+from bathyslam.compute import Executor, executor, local_workers
 from bathyslam.config import BathySlamConfig, dump_config, search_caps
 from bathyslam.core import Odometry, SlamCore, SlamResult
 from bathyslam.errors import BathyslamError, Interrupted
@@ -179,7 +179,8 @@ class Run:
         with self.log.stage("submaps") as entry:
             world = data.world_soundings(dr.poses)
             keyframes, skipped = build_keyframes(data, dr.poses, dr.distance_m, cfg.submaps,
-                                                 cfg.seed, world=world, breaks=dr.jumps)
+                                                 cfg.seed, world=world, breaks=dr.jumps,
+                                                 threads=local_workers(cfg.compute))
             entry.update(keyframes=len(keyframes), skipped_too_few_points=skipped)
             if len(keyframes) < 2:
                 entry["no_loops_because"] = (

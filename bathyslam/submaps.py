@@ -11,6 +11,7 @@ crop that held both would carry that error into every loop it takes part in.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -168,27 +169,32 @@ def full_crop_rows(world: np.ndarray, offsets: np.ndarray, ping: int, pose: np.n
 
 def build_keyframes(survey: Survey, poses: np.ndarray, distance_m: np.ndarray,
                     cfg: SubmapConfig, seed: int, *, world: np.ndarray | None = None,
-                    breaks: np.ndarray = ()) -> tuple[list[Keyframe], int]:
+                    breaks: np.ndarray = (), threads: int = 1) -> tuple[list[Keyframe], int]:
     """Keyframes with sampled submaps from DR poses; returns (keyframes, skipped count).
     `world` is the soundings georeferenced with `poses`, when the caller has them; no
-    submap spans a step in `breaks` (the navigation's jumps)."""
+    submap spans a step in `breaks` (the navigation's jumps). Keyframes are cropped on
+    `threads` threads (numpy's sorts and gathers release the GIL), each from its own seed,
+    so the keyframes do not depend on the thread count."""
     world = survey.world_soundings(poses) if world is None else world
     boxes = ping_boxes(world, survey.ping_offsets)
-    keyframes, skipped = [], 0
-    for ping in keyframe_pings(distance_m, cfg.keyframe_spacing_m):
-        rows = full_crop_rows(world, survey.ping_offsets, int(ping), poses[ping], cfg,
+    small = np.int32 if len(world) <= np.iinfo(np.int32).max else np.int64
+
+    def submap(ping: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """The keyframe's crop rows and sampled points (None: too few soundings)."""
+        rows = full_crop_rows(world, survey.ping_offsets, ping, poses[ping], cfg,
                               breaks=breaks, boxes=boxes)
-        cropped = world[rows]
-        if len(cropped) < cfg.min_points:
-            skipped += 1
-            continue
-        kf_id = len(keyframes)
-        if len(cropped) > cfg.n_points:
-            rng = np.random.default_rng([seed, int(ping)])
-            cropped_sample = cropped[np.sort(rng.choice(len(cropped), cfg.n_points, replace=False))]
-        else:
-            cropped_sample = cropped
-        small = np.int32 if len(world) <= np.iinfo(np.int32).max else np.int64
-        keyframes.append(Keyframe(id=kf_id, ping=int(ping), pose=poses[ping].copy(),
-                                  points=cropped_sample, crop_rows=rows.astype(small)))
-    return keyframes, skipped
+        if len(rows) < cfg.min_points:
+            return None
+        if len(rows) > cfg.n_points:
+            rng = np.random.default_rng([seed, ping])
+            return rows, world[rows[np.sort(rng.choice(len(rows), cfg.n_points, replace=False))]]
+        return rows, world[rows]
+
+    pings = [int(p) for p in keyframe_pings(distance_m, cfg.keyframe_spacing_m)]
+    with ThreadPoolExecutor(max(threads, 1)) as pool:
+        made = list(pool.map(submap, pings))
+    keyframes = [Keyframe(id=n, ping=ping, pose=poses[ping].copy(), points=points,
+                          crop_rows=rows.astype(small))
+                 for n, (ping, (rows, points)) in enumerate(
+                     (ping, m) for ping, m in zip(pings, made) if m is not None)]
+    return keyframes, sum(m is None for m in made)

@@ -61,10 +61,11 @@ def test_build_keyframes_is_seeded_and_skips_thin_crops(tiny_deep):
     dist = np.r_[0, np.cumsum(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1))]
     cfg = SubmapConfig(keyframe_spacing_m=100, crop_half_size_m=100, n_points=2048)
     a, skipped = build_keyframes(s, poses, dist, cfg, seed=1)
-    b, _ = build_keyframes(s, poses, dist, cfg, seed=1)
+    b, _ = build_keyframes(s, poses, dist, cfg, seed=1, threads=3)  # the same on any threads
     c, _ = build_keyframes(s, poses, dist, cfg, seed=2)
-    assert len(a) > 5 and skipped == 0
-    assert all(np.array_equal(x.points, y.points) for x, y in zip(a, b))
+    assert len(a) > 5 and skipped == 0 and len(b) == len(a)
+    assert all(np.array_equal(x.points, y.points) and np.array_equal(x.crop_rows, y.crop_rows)
+               and (x.id, x.ping) == (y.id, y.ping) for x, y in zip(a, b))
     assert not np.array_equal(a[3].points, c[3].points)
     assert all(len(k.points) == 2048 and k.n_cropped > 2048 for k in a)
     strict = SubmapConfig(keyframe_spacing_m=100, crop_half_size_m=100, min_points=10**7)
