@@ -343,7 +343,7 @@ def verify(target: PlacedCrop, source: PlacedCrop, max_shift_m: float, *,
         return result(False, reason, T_dr)
     for k, (factor, voxel_frac, iterations) in enumerate(zip(
             cfg.correspondence_schedule, cfg.voxel_schedule, cfg.iteration_schedule)):
-        if k:  # the last round's clouds, not the full crops: 0.5 ms, within 0.03 of them
+        if k:  # on the last round's clouds (0.3 ms; the full crops' overlap within 0.024)
             reason = too_little(voxel_overlap(transform(T, src.points), tgt.points,
                                               overlap_voxel), f"icp round {k}")
             if reason:

@@ -185,16 +185,16 @@ def build_keyframes(survey: Survey, poses: np.ndarray, distance_m: np.ndarray,
                               breaks=breaks, boxes=boxes)
         if len(rows) < cfg.min_points:
             return None
+        sample = rows
         if len(rows) > cfg.n_points:
             rng = np.random.default_rng([seed, ping])
-            return rows, world[rows[np.sort(rng.choice(len(rows), cfg.n_points, replace=False))]]
-        return rows, world[rows]
+            sample = rows[np.sort(rng.choice(len(rows), cfg.n_points, replace=False))]
+        return rows.astype(small), world[sample]
 
     pings = [int(p) for p in keyframe_pings(distance_m, cfg.keyframe_spacing_m)]
     with ThreadPoolExecutor(max(threads, 1)) as pool:
         made = list(pool.map(submap, pings))
-    keyframes = [Keyframe(id=n, ping=ping, pose=poses[ping].copy(), points=points,
-                          crop_rows=rows.astype(small))
-                 for n, (ping, (rows, points)) in enumerate(
-                     (ping, m) for ping, m in zip(pings, made) if m is not None)]
-    return keyframes, sum(m is None for m in made)
+    kept = [(ping, m) for ping, m in zip(pings, made) if m is not None]
+    keyframes = [Keyframe(id=n, ping=ping, pose=poses[ping].copy(), points=points, crop_rows=rows)
+                 for n, (ping, (rows, points)) in enumerate(kept)]
+    return keyframes, len(pings) - len(kept)
