@@ -177,10 +177,11 @@ class Run:
                          jumps=len(dr.jumps), largest_jump_m=round(float(dr.jump_sizes_m.max(
                              initial=0.0)), 2))
         with self.log.stage("submaps") as entry:
-            world = data.world_soundings(dr.poses)
+            threads = local_workers(cfg.compute)
+            world = data.world_soundings(dr.poses, threads=threads)
             keyframes, skipped = build_keyframes(data, dr.poses, dr.distance_m, cfg.submaps,
                                                  cfg.seed, world=world, breaks=dr.jumps,
-                                                 threads=local_workers(cfg.compute))
+                                                 threads=threads)
             entry.update(keyframes=len(keyframes), skipped_too_few_points=skipped)
             if len(keyframes) < 2:
                 entry["no_loops_because"] = (
@@ -268,7 +269,7 @@ class Run:
             fields = SoundingFields.of(data, lines)  # once for both maps: 0.3 GiB at 100 %
             dr_files = side.submit(self._write_map, "before", data, prep.world_dr, fields, cell)
             write_tum(self.folder.path("trajectory_optimized.tum"), data.ping_time_s, poses)
-            world = data.world_soundings(poses)
+            world = data.world_soundings(poses, threads=local_workers(self.config.compute))
             files = self._write_map("after", data, world, fields, cell, laz=cfg.write_laz)
             before = consistency(prep.world_dr, lines, data.ping_offsets, cell)
             after = consistency(world, lines, data.ping_offsets, cell)

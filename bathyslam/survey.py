@@ -7,6 +7,7 @@ Poses are (P, 4, 4) `T_world_vehicle` arrays in ENU. Optional parts are None.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -94,20 +95,27 @@ class Survey:
         """Ping index of every sounding, (N,)."""
         return np.repeat(np.arange(self.n_pings), self.beams_per_ping())
 
-    def world_soundings(self, poses: np.ndarray, chunk_pings: int = 4096) -> np.ndarray:
+    def world_soundings(self, poses: np.ndarray, chunk_pings: int = 1024, *,
+                        threads: int = 1) -> np.ndarray:
         """Soundings georeferenced with per-ping poses (P, 4, 4) -> world (N, 3).
 
-        Works in blocks of pings so memory stays near the size of the output.
+        Works in blocks of pings so memory stays near the size of the output, on `threads`
+        threads (numpy's gathers and einsum release the GIL: 0.46 -> 0.25 s for 6 million
+        soundings on 2), each block the same whatever the count.
         """
         out = np.empty_like(self.soundings)
         counts = self.beams_per_ping()
-        for start in range(0, self.n_pings, chunk_pings):
+
+        def block(start: int) -> None:
             stop = min(start + chunk_pings, self.n_pings)
             a, b = self.ping_offsets[start], self.ping_offsets[stop]
             idx = np.repeat(np.arange(stop - start), counts[start:stop])
-            block = poses[start:stop]
-            out[a:b] = np.einsum("nij,nj->ni", block[idx, :3, :3], self.soundings[a:b])
-            out[a:b] += block[idx, :3, 3]
+            poses_here = poses[start:stop]
+            out[a:b] = np.einsum("nij,nj->ni", poses_here[idx, :3, :3], self.soundings[a:b])
+            out[a:b] += poses_here[idx, :3, 3]
+
+        with ThreadPoolExecutor(max(threads, 1)) as pool:
+            list(pool.map(block, range(0, self.n_pings, chunk_pings)))
         return out
 
 

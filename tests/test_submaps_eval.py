@@ -72,6 +72,17 @@ def test_build_keyframes_is_seeded_and_skips_thin_crops(tiny_deep):
     assert build_keyframes(s, poses, dist, strict, seed=1) == ([], len(a))
 
 
+def test_world_soundings_place_each_ping_by_its_pose(tiny_deep):
+    """Each ping placed by its R p + t (to 1e-9 m); the same bits on any threads and block."""
+    s = tiny_deep.survey
+    poses = s.true_poses
+    o = s.ping_offsets
+    slow = np.concatenate([s.soundings[o[k]:o[k + 1]] @ poses[k, :3, :3].T + poses[k, :3, 3]
+                           for k in range(s.n_pings)])
+    assert np.allclose(s.world_soundings(poses), slow, rtol=0, atol=1e-9)
+    assert np.array_equal(s.world_soundings(poses, 7, threads=3), s.world_soundings(poses))
+
+
 def test_submaps_stop_at_the_navigation_jumps(tiny_deep):
     assert ping_window(50, 10, 100) == (40, 61)
     assert ping_window(50, 10, 100, np.array([44, 55, 80])) == (45, 56)  # jumps 44|45, 55|56
