@@ -570,7 +570,9 @@ def _short(value: Any) -> str:
 
 # keys an earlier release had, and what took their place
 REPLACED = {"verification.voxel_frac": "verification.voxel_schedule (a voxel / d per ICP round)",
-            "verification.max_iterations": "verification.iteration_schedule (one per ICP round)"}
+            "verification.max_iterations": "verification.iteration_schedule (one per ICP round)",
+            "verification.coarse_overlap_slack": "verification.overlap_slack (before every ICP "
+                                                 "round)"}
 
 
 def _format_error(source: str, err: ValidationError) -> str:

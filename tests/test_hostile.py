@@ -67,6 +67,7 @@ BOMB = "a: &a [x, x, x, x, x, x, x, x, x]\n" + "".join(
     ("verification.correspondence_schedule=[-1]", "correspondence_schedule.0: Input should be greater"),
     ("verification.voxel_schedule=[0.02]", "need one entry per ICP round each (lengths 2, 1, 2)"),
     ("verification.voxel_frac=0.02", "verification.voxel_frac: replaced by verification.voxel_schedule"),
+    ("verification.coarse_overlap_slack=0.1", "replaced by verification.overlap_slack"),
     ("compute.workers=10000", "compute.workers: Input should be less than or equal to 1024"),
 ])
 def test_absurd_config_values_are_one_line(override, fragment):
