@@ -351,7 +351,7 @@ class VerificationConfig(StrictModel):
         "last round's clouds are also the checks')")
     iteration_schedule: list[Annotated[int, Field(ge=1)]] = Field(
         [10, 15], min_length=1, description="ICP iterations per round at most (in the wide "
-        "round a loop converges in 2-10 or slides on to any cap: with 10 instead of 30, "
+        "round a loop converges in 10 or fewer or slides on to any cap: with 10 instead of 30, "
         "verification took 25-33 % less on the 30 % bench survey, for the same loops)")
     convergence_frac: float = Field(5e-5, gt=0, description="small_gicp: a round ends when an "
                                     "iteration moves the source less than this / d (5 mm at "
