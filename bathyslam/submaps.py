@@ -192,8 +192,11 @@ def build_keyframes(survey: Survey, poses: np.ndarray, distance_m: np.ndarray,
         return rows.astype(small), world[sample]
 
     pings = [int(p) for p in keyframe_pings(distance_m, cfg.keyframe_spacing_m)]
-    with ThreadPoolExecutor(max(threads, 1)) as pool:
+    pool = ThreadPoolExecutor(max(threads, 1))
+    try:
         made = list(pool.map(submap, pings))
+    finally:  # interrupted or failed: the keyframes not started yet are dropped, not made
+        pool.shutdown(cancel_futures=True)
     kept = [(ping, m) for ping, m in zip(pings, made) if m is not None]
     keyframes = [Keyframe(id=n, ping=ping, pose=poses[ping].copy(), points=points, crop_rows=rows)
                  for n, (ping, (rows, points)) in enumerate(kept)]
