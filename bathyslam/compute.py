@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import fields, is_dataclass
 from functools import cache, partial
@@ -230,6 +231,16 @@ def executor(cfg: ComputeConfig) -> Iterator[Executor]:
             yield DaskExecutor(client)
         finally:
             client.close()
+
+
+def thread_map(fn: Callable, items: Iterable, threads: int) -> list:
+    """`[fn(item) for item in items]` on `threads` threads of this process, for numpy work that
+    releases the GIL; interrupted or failed, the items not started yet are dropped, not run."""
+    pool = ThreadPoolExecutor(max(threads, 1))
+    try:
+        return list(pool.map(fn, items))
+    finally:
+        pool.shutdown(cancel_futures=True)
 
 
 def local_workers(cfg: ComputeConfig) -> int:

@@ -11,11 +11,11 @@ crop that held both would carry that error into every loop it takes part in.
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 
+from bathyslam.compute import thread_map
 from bathyslam.config import SubmapConfig
 from bathyslam.survey import Survey
 
@@ -192,11 +192,7 @@ def build_keyframes(survey: Survey, poses: np.ndarray, distance_m: np.ndarray,
         return rows.astype(small), world[sample]
 
     pings = [int(p) for p in keyframe_pings(distance_m, cfg.keyframe_spacing_m)]
-    pool = ThreadPoolExecutor(max(threads, 1))
-    try:
-        made = list(pool.map(submap, pings))
-    finally:  # interrupted or failed: the keyframes not started yet are dropped, not made
-        pool.shutdown(cancel_futures=True)
+    made = thread_map(submap, pings, threads)
     kept = [(ping, m) for ping, m in zip(pings, made) if m is not None]
     keyframes = [Keyframe(id=n, ping=ping, pose=poses[ping].copy(), points=points, crop_rows=rows)
                  for n, (ping, (rows, points)) in enumerate(kept)]

@@ -7,12 +7,12 @@ Poses are (P, 4, 4) `T_world_vehicle` arrays in ENU. Optional parts are None.
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from bathyslam.compute import thread_map
 from bathyslam.errors import SurveyFormatError
 
 
@@ -114,8 +114,7 @@ class Survey:
             out[a:b] = np.einsum("nij,nj->ni", poses_here[idx, :3, :3], self.soundings[a:b])
             out[a:b] += poses_here[idx, :3, 3]
 
-        with ThreadPoolExecutor(max(threads, 1)) as pool:
-            list(pool.map(block, range(0, self.n_pings, chunk_pings)))
+        thread_map(block, range(0, self.n_pings, chunk_pings), threads)
         return out
 
 
