@@ -1,20 +1,26 @@
 """One executor interface for per-keyframe work: serial, local processes, or a Dask cluster.
 
 `executor(cfg)` yields an object with `map(fn, items, progress=None) -> list` that returns
-results in input order, so every backend gives exactly the serial results, and
+results in input order, so every backend gives exactly the serial results;
+`hold(value)`: an object the workers keep for the run (a survey's keyframes, its feature
+maps), which a local pool's workers inherit when they fork, so that items refer to it; and
 `shared(key, make)`: data many tasks read (a keyframe's feature maps, its crop), which a
-cluster receives once and keeps, so that tasks carry a reference instead of the arrays.
+cluster receives once and keeps, and local workers make themselves from what they hold, so
+that tasks carry a reference instead of the arrays.
 `dask` connects to an existing dask.distributed scheduler (`compute.scheduler`); no
 home-made job queue.
 """
 
 from __future__ import annotations
 
+import multiprocessing
 import os
+import sys
+import uuid
 from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
-from dataclasses import fields, is_dataclass
+from dataclasses import dataclass, fields, is_dataclass, replace
 from functools import cache, partial
 from typing import Any, Callable, Hashable, Iterable, Iterator, Protocol, Sequence
 
@@ -35,10 +41,17 @@ class Executor(Protocol):
 
     def map(self, fn: Callable, items: Sequence, progress: Progress | None = None) -> list: ...
 
+    def hold(self, value: Any) -> Any:
+        """What to put in an item for `value`, which the workers keep for the run (it must
+        not change after): a reference the workers of a forked local pool resolve from
+        their own memory, else the value itself. The same object gives the same reference."""
+        ...
+
     def shared(self, key: Hashable, make: Callable[[], Any]) -> Any:
         """What to put in an item for `make()`'s value, which many tasks read: the value
         itself where tasks run beside it, a reference the cluster resolves on a cluster
-        (made and sent once per key)."""
+        (made and sent once per key), or, in a forked local pool, `make` itself, called in
+        the worker (build it from `hold`'s references, so that it pickles small)."""
         ...
 
 
@@ -84,14 +97,7 @@ def _one_thread(fn: Callable, item: Any) -> Any:
         return fn(item)
 
 
-class _Local:
-    """Executors on this machine: shared data is the value (nothing is kept)."""
-
-    def shared(self, key: Hashable, make: Callable[[], Any]) -> Any:
-        return make()
-
-
-class SerialExecutor(_Local):
+class SerialExecutor:
     """Runs everything in this process."""
 
     workers = 1
@@ -99,17 +105,118 @@ class SerialExecutor(_Local):
     def map(self, fn: Callable, items: Sequence, progress: Progress | None = None) -> list:
         return _collect(map(partial(_one_thread, fn), items), len(items), progress)
 
+    def hold(self, value: Any) -> Any:
+        return value
 
-class ProcessExecutor(_Local):
-    """A local process pool (one process per core by default)."""
+    def shared(self, key: Hashable, make: Callable[[], Any]) -> Any:
+        return make()
 
-    def __init__(self, pool, workers: int) -> None:
-        self.pool, self.workers = pool, workers
+
+# what this process holds for its pool's workers, by key: a worker forked after an entry was
+# made has its own copy of the entry (and of the object), and resolves `Held(key)` to it
+_HELD: dict[str, Any] = {}
+
+
+class Held:
+    """A reference to an object held in `_HELD`: pickled as its key, so that an item refers
+    to a survey-sized object without carrying it."""
+
+    def __init__(self, key: str) -> None:
+        self.key = key
+
+    def __reduce__(self):
+        return _inherited, (self.key,)
+
+
+def _inherited(key: str) -> Any:
+    """The object `Held(key)` refers to, in a worker forked after it was held."""
+    if key not in _HELD:
+        raise RuntimeError(f"held object {key} is not in this process (forked before it "
+                           "was held, or not forked)")
+    return _HELD[key]
+
+
+@dataclass(frozen=True)
+class _Made:
+    """`make()`'s value, made where the item is run (a forked worker)."""
+
+    make: Callable[[], Any]
+
+
+def _resolved(value: Any) -> Any:
+    """`value` with each `_Made` in it (through tuples, lists, dicts and dataclass fields)
+    replaced by what it makes."""
+    if isinstance(value, _Made):
+        return value.make()
+    if isinstance(value, (tuple, list)):
+        return type(value)(_resolved(v) for v in value)
+    if isinstance(value, dict):
+        return {k: _resolved(v) for k, v in value.items()}
+    if is_dataclass(value) and not isinstance(value, type):
+        return replace(value, **{f.name: _resolved(getattr(value, f.name))
+                                 for f in fields(value) if f.init})
+    return value
+
+
+def _run_resolved(fn: Callable, item: Any) -> Any:
+    """A forked worker's task: the item's `_Made` values made, then fn on one BLAS thread."""
+    return _one_thread(fn, _resolved(item))
+
+
+class ProcessExecutor:
+    """A local process pool (one process per core by default). Forked (on Linux), its
+    workers inherit what this process holds: items refer to it, and `shared` data is made
+    in the worker from it. A pool forked before the latest `hold` is replaced by a fresh
+    fork at the next `map` (a run holds its feature maps once they are made: one re-fork)."""
+
+    def __init__(self, workers: int, initializer: Callable | None = None,
+                 initargs: tuple = ()) -> None:
+        from concurrent.futures import ProcessPoolExecutor
+
+        self.workers, self._make = workers, ProcessPoolExecutor
+        self._start = dict(initializer=initializer, initargs=initargs)
+        self._forks = sys.platform.startswith("linux")  # fork is safe, and the default, there
+        self._keys: dict[int, str] = {}  # id of each held object -> its key in _HELD
+        self._pool, self._pool_holds = None, 0  # the pool and how many keys it was forked with
+
+    def hold(self, value: Any) -> Any:
+        if not self._forks:
+            return value
+        if id(value) not in self._keys:
+            self._keys[id(value)] = key = uuid.uuid4().hex
+            _HELD[key] = value
+        return Held(self._keys[id(value)])
+
+    def shared(self, key: Hashable, make: Callable[[], Any]) -> Any:
+        return _Made(make) if self._forks else make()
+
+    def _current(self):
+        """The pool, forked after every hold so far."""
+        if self._pool is None or self._pool_holds < len(self._keys):
+            if self._pool is not None:
+                self._pool.shutdown()
+            context = multiprocessing.get_context("fork") if self._forks else None
+            self._pool = self._make(max_workers=self.workers, mp_context=context, **self._start)
+            self._pool_holds = len(self._keys)
+        return self._pool
 
     def map(self, fn: Callable, items: Sequence, progress: Progress | None = None) -> list:
         chunk = max(1, len(items) // (16 * self.workers))
-        return _collect(self.pool.map(partial(_one_thread, fn), items, chunksize=chunk),
+        return _collect(self._current().map(partial(_run_resolved, fn), items, chunksize=chunk),
                         len(items), progress)
+
+    def close(self, *, now: bool = False) -> None:
+        """Shut the pool down (`now`: its workers stopped at once, queued tasks dropped) and
+        let go of what it held."""
+        if self._pool is not None:
+            if now:
+                for process in list((getattr(self._pool, "_processes", None) or {}).values()):
+                    process.terminate()
+            self._pool.shutdown(wait=True, cancel_futures=now)
+            self._pool = None
+        for key in self._keys.values():
+            _HELD.pop(key, None)
+        self._keys.clear()
 
 
 class DaskExecutor:
@@ -126,6 +233,9 @@ class DaskExecutor:
     def workers(self) -> int:
         """Threads over the cluster's workers now (it may grow or shrink)."""
         return max(1, sum(self.client.nthreads().values()))
+
+    def hold(self, value: Any) -> Any:
+        return value
 
     def shared(self, key: Hashable, make: Callable[[], Any]) -> Any:
         if key not in self._shared:
@@ -165,7 +275,6 @@ def keep_freed_memory() -> None:
     heap, and up to 128 MB of free heap is kept; the CLI and its workers call this. No-op
     off glibc."""
     import ctypes
-    import sys
 
     if not sys.platform.startswith("linux"):
         return
@@ -184,7 +293,6 @@ def _die_with_parent(parent: int) -> None:
     parent dies (kill -9 of a run left its workers computing for minutes)."""
     import ctypes
     import signal
-    import sys
 
     keep_freed_memory()
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -201,18 +309,14 @@ def executor(cfg: ComputeConfig) -> Iterator[Executor]:
     if cfg.executor == "serial" or (cfg.executor == "processes" and local_workers(cfg) <= 1):
         yield SerialExecutor()
     elif cfg.executor == "processes":
-        from concurrent.futures import ProcessPoolExecutor
-
-        pool = ProcessPoolExecutor(max_workers=local_workers(cfg), initializer=_die_with_parent,
-                                   initargs=(os.getpid(),))
+        pool = ProcessExecutor(local_workers(cfg), initializer=_die_with_parent,
+                               initargs=(os.getpid(),))
         try:
-            yield ProcessExecutor(pool, local_workers(cfg))
+            yield pool
         except BaseException:  # interrupted or failed: stop the workers now, not after their tasks
-            for process in list((getattr(pool, "_processes", None) or {}).values()):
-                process.terminate()
-            pool.shutdown(wait=True, cancel_futures=True)
+            pool.close(now=True)
             raise
-        pool.shutdown()
+        pool.close()
     else:
         try:
             from distributed import Client

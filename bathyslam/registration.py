@@ -13,6 +13,7 @@ seabed leaves x, y and yaw unobservable), which are inflated instead of trusted.
 
 from __future__ import annotations
 
+import operator
 import time
 import uuid
 from dataclasses import dataclass
@@ -375,24 +376,36 @@ def _verify_item(item: tuple[tuple, tuple, float], cfg: VerificationConfig,
                   half_size_m=half_size_m)
 
 
+class _Crops:
+    """Keyframes' full crops from `crop_of`, each made on first use and kept while among the
+    last 64 used (the windows' searches return to the same old keyframes), wherever the
+    verification runs: in this process, or in each worker of a local pool that holds it."""
+
+    def __init__(self, crop_of: Callable[[int], np.ndarray]) -> None:
+        self.crop_of, self._recent = crop_of, Recent(64)
+
+    def __getitem__(self, k: int) -> np.ndarray:
+        return self._recent.get(k, partial(self.crop_of, k))
+
+
 class LoopVerifier:
     """Registers proposed loops (at most `max_per_query` per query keyframe and `per_pass`
     per revisiting pass, those using least of their gate first) in the frame the caller
     places the keyframes in. Crops come from `crop_of(k)`, the keyframe's full crop in its
-    own (DR) body frame: made once per keyframe while among the last 64 used (the windows'
-    searches return to the same old keyframes; on a cluster once per keyframe, kept there),
-    and down-sampled once per worker while among the last 16 clouds it made."""
+    own (DR) body frame, made where the pair is registered (a local pool's workers hold
+    `crop_of`; a cluster gets each crop once and keeps it) and down-sampled once per worker
+    while among the last 16 clouds it made."""
 
     def __init__(self, cfg: VerificationConfig, *, half_size_m: float,
                  crop_of: Callable[[int], np.ndarray], pass_keyframes: int = 1) -> None:
         if cfg.max_per_query == "auto":
             raise ValueError("verification.max_per_query is auto: pass "
                              "BathySlamConfig.resolved().verification")
-        self.cfg, self.half_size_m, self.crop_of = cfg, half_size_m, crop_of
+        self.cfg, self.half_size_m = cfg, half_size_m
         self.pass_keyframes = pass_keyframes
         self._key = uuid.uuid4().hex  # names this verifier's crops among an executor's shared
         #   data and their clouds in the workers' caches
-        self._crops = Recent(64)  # full crops (a ProcessExecutor sends them with each pair)
+        self._crops = _Crops(crop_of)
 
     @classmethod
     def from_config(cls, cfg: VerificationConfig, *, half_size_m: float,
@@ -428,8 +441,8 @@ class LoopVerifier:
         `poses` (keyframes, 4, 4: body -> the search frame), or, where `seeds` has a world
         transform, j's moved on by it (a place match). Runs on `pool` (any
         `compute.executor`)."""
-        crops = {k: pool.shared((self._key, k),
-                                partial(self._crops.get, k, partial(self.crop_of, k)))
+        held = pool.hold(self._crops)
+        crops = {k: pool.shared((self._key, k), partial(operator.getitem, held, k))
                  for k in {k for pair in pairs for k in pair}}
         seeds = seeds or [None] * len(pairs)
         items = [((crops[i], poses[i], (self._key, i)),  # plain tuples: a cluster resolves

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import operator
+import pickle
 import warnings
+from functools import partial
 
 import numpy as np
 import pytest
 
-from bathyslam.compute import executor
+from bathyslam.compute import _HELD, executor
 from bathyslam.config import ComputeConfig, PcssConfig
 from bathyslam.errors import BathyslamError
 from bathyslam.pcss.detector import FeatureCache
@@ -36,6 +39,34 @@ def test_processes_equal_serial():
     serial = _maps(ComputeConfig(executor="serial"), clouds)
     procs = _maps(ComputeConfig(executor="processes", workers=2), clouds)
     assert all(np.array_equal(a, b) for a, b in zip(serial, procs))
+
+
+def _row_sums(pool, rows: np.ndarray) -> list[float]:
+    """Sums of `rows`' rows, each task reading its row through `hold` and `shared`."""
+    held = pool.hold(rows)
+    items = [(pool.shared(("rows", k), partial(operator.getitem, held, k)), k)
+             for k in range(len(rows))]
+    return pool.map(_first_sum, items)
+
+
+def _first_sum(item) -> float:
+    return float(np.sum(item[0]))
+
+
+def test_a_local_pool_reads_held_data_in_the_workers_and_items_carry_only_references():
+    rows = np.arange(40 * 200_000, dtype=np.float64).reshape(40, -1)  # 64 MB
+    with executor(ComputeConfig(executor="serial")) as pool:
+        serial = _row_sums(pool, rows)
+    with executor(ComputeConfig(executor="processes", workers=2)) as pool:
+        warm = pool.map(float, [1, 2])  # workers forked before the hold: replaced
+        held = pool.hold(rows)
+        item = (pool.shared(("rows", 3), partial(operator.getitem, held, 3)), 3)
+        assert len(pickle.dumps(item)) < 1_000  # a 1.6 MB row by reference
+        assert pool.hold(rows).key == held.key  # the same object, held once
+        assert _row_sums(pool, rows) == serial
+        assert _HELD
+    assert warm == [1.0, 2.0]
+    assert not _HELD  # let go when the executor closes
 
 
 def test_dask_local_cluster_equals_serial():

@@ -14,6 +14,7 @@ Blocks are scored by one function wherever they run, so every executor gives the
 from __future__ import annotations
 
 import hashlib
+import operator
 import logging
 import uuid
 import zipfile
@@ -219,16 +220,20 @@ def score_pairs(pairs: np.ndarray, features: Sequence[FeatureMaps], cfg: PcssCon
     """The six S (n, 6) of keyframe pairs (n, 2), scored in blocks by `pool` (any executor);
     `transform` (keyframes, 4, 4) moves each keyframe's points first (another frame). With
     `shared_as` (a name unique to these features), each keyframe's maps go to the executor's
-    shared data under it: a cluster receives them once, not with every block. There are
+    shared data under it: a cluster receives them once, not with every block, and a local
+    pool's workers, which hold `features`, find them there (which `features` must not change
+    after). There are
     at least two blocks per worker where there are pairs enough: a window's few dozen pairs
     in one block kept one worker busy and the other idle (2 workers, windows of 30-64
     pairs: 10.1 ms a pair in one block, 5.8 in four, 6.3 in sixteen)."""
     pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
     per_block = max(1, min(per_block, -(-len(pairs) // (2 * pool.workers))))
 
+    held = None if shared_as is None else pool.hold(features)
+
     def maps(k: int):
-        return features[k] if shared_as is None else pool.shared((shared_as, k),
-                                                                 partial(features.__getitem__, k))
+        return features[k] if held is None else pool.shared((shared_as, k),
+                                                            partial(operator.getitem, held, k))
     blocks = []
     for start in range(0, len(pairs), per_block):
         part = pairs[start:start + per_block]
