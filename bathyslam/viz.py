@@ -26,6 +26,7 @@ import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -217,24 +218,23 @@ def _tiles(scene: Scene, budget: int, seed: int, lo: float, hi: float
     return out
 
 
-def _replay_states(scene: Scene) -> list[tuple[float, int, np.ndarray, int]]:
-    """(time, keyframes so far, their poses, loops closed up to that keyframe) as the core
-    saw them: at each keyframe's ping,
-    the last window's estimate with odometry composed onto it up to that keyframe (as the
-    core predicts it); at a window's last keyframe, iSAM2's estimate after the window's
-    loops; at the last ping, the final solve."""
+def _replay_states(scene: Scene) -> Iterator[tuple[float, int, np.ndarray, int, int]]:
+    """(time, keyframes so far, their poses, loops closed up to that keyframe, the first
+    keyframe whose pose may differ from the state before) as the core saw them: at each
+    keyframe's ping, the last window's estimate with odometry composed onto it up to that
+    keyframe (as the core predicts it: only the new keyframe differs); at a window's last
+    keyframe, iSAM2's estimate after the window's loops; at the last ping, the final solve.
+    One state at a time: a list of them held 0.6 GB on the Antarctica-sized survey."""
     P, t = scene.keyframe_dr, scene.ping_time_s[scene.keyframe_pings]
-    states, base, start = [], P[:1], 0
+    base, start = P[:1], 0
     for stop, est in scene.estimates:
         anchor = base[start - 1] @ np.linalg.inv(P[start - 1]) if start else np.eye(4)
-        predicted = anchor @ P[start:stop]
+        poses = np.concatenate([base[:start], anchor @ P[start:stop]])
         for k in range(start, stop - 1):
-            states.append((float(t[k]), k + 1,
-                           np.concatenate([base[:start], predicted[:k + 1 - start]]), start))
-        states.append((float(t[stop - 1]), stop, est.astype(np.float64), stop))
+            yield float(t[k]), k + 1, poses[:k + 1], start, k
+        yield float(t[stop - 1]), stop, est.astype(np.float64), stop, 0
         base, start = est.astype(np.float64), stop
-    states.append((float(scene.ping_time_s[-1]), len(P), scene.keyframe_final, len(P)))
-    return states
+    yield float(scene.ping_time_s[-1]), len(P), scene.keyframe_final, len(P), 0
 
 
 def _log_replay(rec, rr, scene: Scene, origin: np.ndarray, *, budget: int, seed: int,
@@ -251,7 +251,7 @@ def _log_replay(rec, rr, scene: Scene, origin: np.ndarray, *, budget: int, seed:
     last = np.zeros((len(scene.keyframe_dr), 4, 4))  # the pose each tile was last placed at
     rows: list[list[tuple[float, np.ndarray]]] = [[] for _ in tiles]
     shown = 0
-    for time, n, est, closed in states:
+    for time, n, est, closed, changed in states:
         rec.set_time("ping_time", **{kind: time})
         xyz = est[:, :3, 3] - origin
         step = -(-n // _MAX_STRIP)  # long surveys: every step-th keyframe, and the newest
@@ -265,10 +265,11 @@ def _log_replay(rec, rr, scene: Scene, origin: np.ndarray, *, budget: int, seed:
         for k in range(shown, n):  # tiles of the keyframes that arrived
             tile, colours = tiles[k]
             rec.log(f"replay/map/kf{k:05d}", rr.Points3D(tile, colors=colours, radii=_POINT_RADIUS))
-        moved = np.flatnonzero(
-            (np.linalg.norm(est[:, :3, 3] - last[:n, :3, 3], axis=1) > _TILE_MOVE_M)
-            | (np.abs(est[:, :3, :3] - last[:n, :3, :3]).max(axis=(1, 2)) > 1e-3)
-            | (np.arange(n) >= shown))
+        now, before = est[changed:], last[changed:n]
+        moved = changed + np.flatnonzero(
+            (np.linalg.norm(now[:, :3, 3] - before[:, :3, 3], axis=1) > _TILE_MOVE_M)
+            | (np.abs(now[:, :3, :3] - before[:, :3, :3]).max(axis=(1, 2)) > 1e-3)
+            | (np.arange(changed, n) >= shown))
         for k in moved:
             rows[k].append((time, est[k]))
         last[moved] = est[moved]
