@@ -175,7 +175,9 @@ class ProcessExecutor:
 
         self.workers, self._make = workers, ProcessPoolExecutor
         self._start = dict(initializer=initializer, initargs=initargs)
-        self._forks = sys.platform.startswith("linux")  # fork is safe, and the default, there
+        # fork is safe on Linux, and asked for (Python 3.14 defaults to forkserver there);
+        # elsewhere workers start fresh, and items carry values
+        self._forks = sys.platform.startswith("linux")
         self._keys: dict[int, str] = {}  # id of each held object -> its key in _HELD
         self._pool, self._pool_holds = None, 0  # the pool and how many keys it was forked with
 

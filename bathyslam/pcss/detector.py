@@ -14,8 +14,8 @@ Blocks are scored by one function wherever they run, so every executor gives the
 from __future__ import annotations
 
 import hashlib
-import operator
 import logging
+import operator
 import uuid
 import zipfile
 from dataclasses import dataclass
