@@ -16,6 +16,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
+from functools import partial
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
@@ -255,32 +256,42 @@ class Run:
         interpolated along the track."""
         return correct_poses(prep.dr.poses, prep.dr.distance_m, prep.pings, result.graph.poses)
 
-    def mapping(self, prep: Prepared, poses: np.ndarray) -> Mapped:
+    def mapping(self, prep: Prepared, poses: np.ndarray, *,
+                alongside: Callable[[Mapped], None] | None = None) -> Mapped:
         """The soundings placed with every ping's pose (`corrected`), consistency, PNG, PLY,
-        GeoTIFF, LAZ, TUM. The DR map's files are written on a second thread meanwhile: they
-        need no corrected pose, and numpy, GDAL and file writes release the GIL (the
-        consistency of both maps, the stage's largest temporaries, stays on this thread, one
-        map after the other)."""
+        GeoTIFF, LAZ, TUM. Each map's files are written on a side thread (numpy, GDAL, LAZ
+        compression and file writes release the GIL) while this one makes the consistency of
+        both maps and the grids, one map after the other (the stage's largest temporaries),
+        and then runs `alongside(mapped)` (the recording) before waiting for the files. The
+        stage's seconds are its own: the time to the grids and the wait for the files after
+        `alongside`, not the time they ran beside it."""
         cfg, data, dr = self.config.mapping, prep.survey, prep.dr
-        with self.log.stage("mapping") as entry, ThreadPoolExecutor(1) as side:
-            cell = cfg.cell_frac * self.d
-            lines = survey_lines(dr.poses, dr.distance_m, cfg, self.d) \
-                if data.ping_file is None else data.ping_file  # line files: one line each
-            fields = SoundingFields.of(data, lines)  # once for both maps: 0.3 GiB at 100 %
-            dr_files = side.submit(self._write_map, "before", data, prep.world_dr, fields, cell)
-            write_tum(self.folder.path("trajectory_optimized.tum"), data.ping_time_s, poses)
-            world = data.world_soundings(poses, threads=local_workers(self.config.compute))
-            files = self._write_map("after", data, world, fields, cell, laz=cfg.write_laz)
-            before = consistency(prep.world_dr, lines, data.ping_offsets, cell)
-            after = consistency(world, lines, data.ping_offsets, cell)
-            grids = map_grids(prep.world_dr, world, before, after)
-            plot_maps(grids, before, after, self.folder.path("map_before_after.png"),
-                      title=f"{self.config.name}: map before and after loop closure")
-            entry.update(survey_lines=int(lines.max()) + 1, cell_m=cell,
-                         products=products_entry(data, cfg.grid_cell_m or cell,
-                                                 dr_files.result() + files),
-                         before=before.metrics(), after=after.metrics())
-        return Mapped(poses=poses, world=world, before=before, after=after, grids=grids)
+        with ThreadPoolExecutor(2) as side:
+            with self.log.stage("mapping") as entry:
+                cell = cfg.cell_frac * self.d
+                lines = survey_lines(dr.poses, dr.distance_m, cfg, self.d) \
+                    if data.ping_file is None else data.ping_file  # line files: one line each
+                fields = SoundingFields.of(data, lines)  # once for both maps: 0.3 GiB at 100 %
+                files = [side.submit(self._write_map, "before", data, prep.world_dr, fields, cell)]
+                write_tum(self.folder.path("trajectory_optimized.tum"), data.ping_time_s, poses)
+                world = data.world_soundings(poses, threads=local_workers(self.config.compute))
+                files.append(side.submit(self._write_map, "after", data, world, fields, cell,
+                                         laz=cfg.write_laz))
+                before = consistency(prep.world_dr, lines, data.ping_offsets, cell)
+                after = consistency(world, lines, data.ping_offsets, cell)
+                grids = map_grids(prep.world_dr, world, before, after)
+                plot_maps(grids, before, after, self.folder.path("map_before_after.png"),
+                          title=f"{self.config.name}: map before and after loop closure")
+                entry.update(survey_lines=int(lines.max()) + 1, cell_m=cell,
+                             before=before.metrics(), after=after.metrics())
+            mapped = Mapped(poses=poses, world=world, before=before, after=after, grids=grids)
+            if alongside is not None:
+                alongside(mapped)
+            start = time.perf_counter()
+            written = [name for f in files for name in f.result()]
+            entry["seconds"] = round(entry["seconds"] + time.perf_counter() - start, 3)
+            entry["products"] = products_entry(data, cfg.grid_cell_m or cell, written)
+        return mapped
 
     def _write_map(self, name: str, data: Survey, world: np.ndarray, fields: SoundingFields,
                    cell: float, *, laz: bool = False) -> list[str]:
@@ -378,9 +389,9 @@ def run(config: BathySlamConfig, run_dir: Path, visualise: bool = True,
             # nothing after the evaluation reads the feature maps (1.2 GB at Antarctica
             # scale), and the workers are gone: the map is made in what they held
             result = replace(result, features=[])
-            mapped = r.mapping(prep, poses) if close else None
-            if mapped is not None and visualise:
-                r.visualisation(prep, result, mapped)
+            if close:
+                r.mapping(prep, poses, alongside=partial(r.visualisation, prep, result)
+                          if visualise else None)
             r.log.running("writing the report")
             return r.finish(result, truth, last)
         except KeyboardInterrupt:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import logging
+import time
 import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -96,6 +97,27 @@ def test_loops_fix_the_trajectory_and_the_map(small_run):
     assert ev["optimised"]["ate_rmse_m"] <= 0.1 * ev["dr"]["ate_rmse_m"]
     mp = r.log.stages["mapping"]
     assert mp["after"]["consistency_mean_m"] <= 0.5 * mp["before"]["consistency_mean_m"]
+
+
+def test_the_recording_is_made_while_the_map_files_are_written(small_run):
+    """`alongside` gets the map as soon as its grids exist, before the files are waited
+    for; the stage's seconds leave out the time it ran, and its products are all listed."""
+    r, prep, poses = small_run.run, small_run.prep, small_run.mapped.poses
+    got = []
+
+    def alongside(mapped: Mapped) -> None:
+        time.sleep(1.5)
+        got.append(mapped)
+
+    start = time.perf_counter()
+    mapped = r.mapping(prep, poses, alongside=alongside)
+    took = time.perf_counter() - start
+    entry = r.log.stages["mapping"]
+    assert got == [mapped] and np.array_equal(mapped.world, small_run.mapped.world)
+    assert entry["seconds"] <= took - 1.4
+    assert set(entry["products"]["files"]) == {"map_before.tif", "map_after.tif",
+                                               "soundings_after.laz"}
+    assert all(r.folder.path(f).stat().st_size > 0 for f in entry["products"]["files"])
 
 
 def test_the_graph_holds_each_keyframe_at_the_depth_its_sensor_measured(small_run):
