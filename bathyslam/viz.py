@@ -241,7 +241,9 @@ def _log_replay(rec, rr, scene: Scene, origin: np.ndarray, *, budget: int, seed:
                 lo: float, hi: float) -> None:
     """The SLAM replayed on the ping_time timeline, one state per keyframe (`_replay_states`):
     trajectory, accepted loops so far, and each keyframe's tile of the map placed by its
-    estimated pose (logged again only when that moves)."""
+    estimated pose (logged again only when that moves). The trajectory and loops go as
+    columns, one row a state, their colour and radius once (static): logged state by state
+    they were most of the recording's time on the Antarctica-sized survey."""
     if not scene.estimates:
         return
     states, kind = _replay_states(scene), _time_kind(scene)
@@ -250,20 +252,19 @@ def _log_replay(rec, rr, scene: Scene, origin: np.ndarray, *, budget: int, seed:
     tiles = _tiles(scene, budget, seed, lo, hi)
     last = np.zeros((len(scene.keyframe_dr), 4, 4))  # the pose each tile was last placed at
     rows: list[list[tuple[float, np.ndarray]]] = [[] for _ in tiles]
+    times, strips, segments, closed_so_far = [], [], [], []
     shown = 0
     for time, n, est, closed, changed in states:
-        rec.set_time("ping_time", **{kind: time})
-        xyz = est[:, :3, 3] - origin
+        xyz = (est[:, :3, 3] - origin).astype(np.float32)
         step = -(-n // _MAX_STRIP)  # long surveys: every step-th keyframe, and the newest
-        strip = np.vstack([xyz[:-1:step], xyz[-1:]]) if step > 1 else xyz
-        rec.log("replay/trajectory", rr.LineStrips3D([strip], colors=[TRAJECTORY_COLOURS["optimised"]],
-                                                      radii=_LINE_RADIUS))
+        times.append(time)
+        strips.append(np.vstack([xyz[:-1:step], xyz[-1:]]) if step > 1 else xyz)
         ids = pairs[pairs[:, 1] < closed]
-        rec.log("replay/loops", rr.LineStrips3D(_segments(xyz, ids),
-                                                colors=[VERDICT_COLOURS["accepted"]],
-                                                radii=_LOOP_RADIUS))
+        segments.append(_segments(xyz, ids))
+        closed_so_far.append(len(ids))
         for k in range(shown, n):  # tiles of the keyframes that arrived
             tile, colours = tiles[k]
+            rec.set_time("ping_time", **{kind: time})
             rec.log(f"replay/map/kf{k:05d}", rr.Points3D(tile, colors=colours, radii=_POINT_RADIUS))
         now, before = est[changed:], last[changed:n]
         moved = changed + np.flatnonzero(
@@ -275,6 +276,15 @@ def _log_replay(rec, rr, scene: Scene, origin: np.ndarray, *, budget: int, seed:
         last[moved] = est[moved]
         shown = n
     rec.reset_time()
+    index = [rr.TimeColumn("ping_time", **{kind: times})]
+    for entity, colour, radius in (("replay/trajectory", TRAJECTORY_COLOURS["optimised"], _LINE_RADIUS),
+                                   ("replay/loops", VERDICT_COLOURS["accepted"], _LOOP_RADIUS)):
+        rec.log(entity, rr.LineStrips3D.from_fields(colors=[colour], radii=radius), static=True)
+    rec.send_columns("replay/trajectory", indexes=index,
+                     columns=rr.LineStrips3D.columns(strips=strips))
+    rec.send_columns("replay/loops", indexes=index,
+                     columns=rr.LineStrips3D.columns(strips=np.concatenate(segments))
+                     .partition(closed_so_far))
     for k, placed in enumerate(rows):
         if placed:
             poses = np.array([p for _, p in placed])
