@@ -210,11 +210,15 @@ def _sample_tiles(points: np.ndarray, bounds: np.ndarray, budget: int, seed: int
 def _tiles(scene: Scene, budget: int, seed: int, lo: float, hi: float
            ) -> list[tuple[np.ndarray, np.ndarray]]:
     """Per keyframe, its tile of the DR soundings (a share of `budget`) in that keyframe's
-    DR frame, and their depth colours."""
+    DR frame, and their depth colours (coloured all at once: one colour-map call a tile was
+    a tenth of the recording's time on the Antarctica-sized survey)."""
+    tiles = _sample_tiles(scene.before, _tile_bounds(scene), budget, seed)
+    colours = np.split(_depth_colours(-np.concatenate(tiles)[:, 2], lo, hi),
+                       np.cumsum([len(t) for t in tiles])[:-1])
     out = []
-    for k, pts in enumerate(_sample_tiles(scene.before, _tile_bounds(scene), budget, seed)):
-        inv = np.linalg.inv(scene.keyframe_dr[k])
-        out.append((pts @ inv[:3, :3].T + inv[:3, 3], _depth_colours(-pts[:, 2], lo, hi)))
+    for pts, rgb, pose in zip(tiles, colours, scene.keyframe_dr):
+        inv = np.linalg.inv(pose)
+        out.append((pts @ inv[:3, :3].T + inv[:3, 3], rgb))
     return out
 
 
@@ -285,15 +289,18 @@ def _log_replay(rec, rr, scene: Scene, origin: np.ndarray, *, budget: int, seed:
     rec.send_columns("replay/loops", indexes=index,
                      columns=rr.LineStrips3D.columns(strips=np.concatenate(segments))
                      .partition(closed_so_far))
-    for k, placed in enumerate(rows):
-        if placed:
-            poses = np.array([p for _, p in placed])
-            rec.send_columns(f"replay/map/kf{k:05d}",
-                             indexes=[rr.TimeColumn("ping_time",
-                                                    **{kind: [t for t, _ in placed]})],
-                             columns=rr.Transform3D.columns(
-                                 translation=poses[:, :3, 3] - origin,
-                                 quaternion=Rotation.from_matrix(poses[:, :3, :3]).as_quat()))
+    placed = [(k, t, pose) for k, row in enumerate(rows) for t, pose in row]
+    if not placed:
+        return
+    poses = np.array([pose for _, _, pose in placed])
+    quaternions = Rotation.from_matrix(poses[:, :3, :3]).as_quat()  # one call, not one a tile
+    ids = np.array([k for k, _, _ in placed])
+    at = np.flatnonzero(np.diff(ids, prepend=-1, append=-1))
+    for a, b in zip(at[:-1], at[1:]):
+        rec.send_columns(f"replay/map/kf{ids[a]:05d}",
+                         indexes=[rr.TimeColumn("ping_time", **{kind: [t for _, t, _ in placed[a:b]]})],
+                         columns=rr.Transform3D.columns(translation=poses[a:b, :3, 3] - origin,
+                                                        quaternion=quaternions[a:b]))
 
 
 def _log_loops(rec, rr, scene: Scene, seed: int) -> None:
