@@ -289,18 +289,16 @@ def _log_replay(rec, rr, scene: Scene, origin: np.ndarray, *, budget: int, seed:
     rec.send_columns("replay/loops", indexes=index,
                      columns=rr.LineStrips3D.columns(strips=np.concatenate(segments))
                      .partition(closed_so_far))
-    placed = [(k, t, pose) for k, row in enumerate(rows) for t, pose in row]
-    if not placed:
-        return
-    poses = np.array([pose for _, _, pose in placed])
+    poses = np.array([pose for row in rows for _, pose in row]).reshape(-1, 4, 4)
     quaternions = Rotation.from_matrix(poses[:, :3, :3]).as_quat()  # one call, not one a tile
-    ids = np.array([k for k, _, _ in placed])
-    at = np.flatnonzero(np.diff(ids, prepend=-1, append=-1))
-    for a, b in zip(at[:-1], at[1:]):
-        rec.send_columns(f"replay/map/kf{ids[a]:05d}",
-                         indexes=[rr.TimeColumn("ping_time", **{kind: [t for _, t, _ in placed[a:b]]})],
-                         columns=rr.Transform3D.columns(translation=poses[a:b, :3, 3] - origin,
-                                                        quaternion=quaternions[a:b]))
+    ends = np.cumsum([len(row) for row in rows])
+    for k, (row, end) in enumerate(zip(rows, ends)):  # tile k's placements: rows end - len..end
+        if row:
+            at = slice(end - len(row), end)
+            rec.send_columns(f"replay/map/kf{k:05d}",
+                             indexes=[rr.TimeColumn("ping_time", **{kind: [t for t, _ in row]})],
+                             columns=rr.Transform3D.columns(translation=poses[at, :3, 3] - origin,
+                                                            quaternion=quaternions[at]))
 
 
 def _log_loops(rec, rr, scene: Scene, seed: int) -> None:
