@@ -113,7 +113,8 @@ def test_the_recording_is_made_while_the_map_files_are_written(small_run):
     mapped = r.mapping(prep, poses, alongside=alongside)
     took = time.perf_counter() - start
     entry = r.log.stages["mapping"]
-    assert got == [mapped] and np.array_equal(mapped.world, small_run.mapped.world)
+    assert len(got) == 1 and got[0] is mapped
+    assert np.array_equal(mapped.world, small_run.mapped.world)
     assert entry["seconds"] <= took - 1.4
     assert set(entry["products"]["files"]) == {"map_before.tif", "map_after.tif",
                                                "soundings_after.laz"}

@@ -145,3 +145,21 @@ def test_maps_are_sampled_per_tile_so_sparse_parts_keep_their_points():
     tiles = _sample_tiles(points, np.array([0, 100_000, 100_300]), 1_000, seed=0)
     assert [len(t) for t in tiles] == [500, 300]  # a global sample would keep ~3 sparse points
     assert (tiles[1] == 1).all()
+
+
+def test_a_replay_without_closed_loops_has_empty_loop_rows(tmp_path):
+    """Every replayed state still has a row of loops (none), so scrubbing shows no stale ones."""
+    from dataclasses import replace
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        from rerun.chunk import RrdReader
+    scene = _scene()
+    scene = replace(scene, loops=[r for r in scene.loops if r.verdict not in ("accepted", "dropped")])
+    write_recording(tmp_path / "r.rrd", scene, max_points=5000, seed=1)
+    reader = RrdReader(tmp_path / "r.rrd")
+    assert _rows(reader, "/replay/loops", "ping_time") == len(scene.keyframe_pings) + 1
+    strips = [s for c in reader.store().stream() if c.entity_path == "/replay/loops"
+              and "ping_time" in c.timeline_names
+              for s in c.to_record_batch().column("LineStrips3D:strips").to_pylist()]
+    assert strips and all(s == [] for s in strips)
