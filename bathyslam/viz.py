@@ -281,8 +281,9 @@ def _log_replay(rec, rr, scene: Scene, origin: np.ndarray, *, budget: int, seed:
         shown = n
     rec.reset_time()
     index = [rr.TimeColumn("ping_time", **{kind: times})]
-    for entity, colour, radius in (("replay/trajectory", TRAJECTORY_COLOURS["optimised"], _LINE_RADIUS),
-                                   ("replay/loops", VERDICT_COLOURS["accepted"], _LOOP_RADIUS)):
+    for entity, colour, radius in (
+            ("replay/trajectory", TRAJECTORY_COLOURS["optimised"], _LINE_RADIUS),
+            ("replay/loops", VERDICT_COLOURS["accepted"], _LOOP_RADIUS)):
         rec.log(entity, rr.LineStrips3D.from_fields(colors=[colour], radii=radius), static=True)
     rec.send_columns("replay/trajectory", indexes=index,
                      columns=rr.LineStrips3D.columns(strips=strips))

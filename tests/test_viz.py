@@ -155,7 +155,8 @@ def test_a_replay_without_closed_loops_has_empty_loop_rows(tmp_path):
         warnings.simplefilter("ignore", DeprecationWarning)
         from rerun.chunk import RrdReader
     scene = _scene()
-    scene = replace(scene, loops=[r for r in scene.loops if r.verdict not in ("accepted", "dropped")])
+    scene = replace(scene, loops=[r for r in scene.loops
+                                  if r.verdict not in ("accepted", "dropped")])
     write_recording(tmp_path / "r.rrd", scene, max_points=5000, seed=1)
     reader = RrdReader(tmp_path / "r.rrd")
     assert _rows(reader, "/replay/loops", "ping_time") == len(scene.keyframe_pings) + 1
