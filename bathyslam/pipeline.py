@@ -167,7 +167,7 @@ class Run:
             if data.n_soundings == 0 and data.n_pings >= 2:
                 raise BathyslamError(f"{data.meta.get('source', 'the survey')}: none of its "
                                      f"{data.n_pings} pings has a sounding; nothing to map")
-            self.report["survey"] = survey_summary(data)
+            self.report["survey"] = survey_summary(data, threads=local_workers(cfg.compute))
             entry.update(pings=data.n_pings, soundings=data.n_soundings)
             if data.true_poses is not None:
                 write_tum(self.folder.path("trajectory_truth.tum"), data.ping_time_s, data.true_poses)

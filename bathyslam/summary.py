@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from bathyslam.geometry import extent, track_length
+from bathyslam.geometry import track_length
 from bathyslam.survey import Survey
 
 
@@ -14,8 +14,9 @@ def _rate(t: np.ndarray) -> float:
     return float(1.0 / np.median(np.diff(t))) if len(t) > 1 else float("nan")
 
 
-def survey_summary(survey: Survey) -> dict[str, Any]:
-    """Plain numbers describing a survey (JSON-friendly), keyed by what they mean."""
+def survey_summary(survey: Survey, *, threads: int = 1) -> dict[str, Any]:
+    """Plain numbers describing a survey (JSON-friendly), keyed by what they mean; the
+    soundings' extent is found on `threads` threads."""
     beams = survey.beams_per_ping()
     t = survey.ping_time_s
     out: dict[str, Any] = {
@@ -43,7 +44,7 @@ def survey_summary(survey: Survey) -> dict[str, Any]:
         out["poses_from"] = "ground truth" if survey.true_poses is not None else "provided navigation"
         out["track_length_m"] = track_length(poses[:, :3, 3])
         if survey.n_soundings:
-            lo, hi = extent(survey.world_soundings(poses))
+            lo, hi = survey.world_extent(poses, threads=threads)
             out["extent_m"] = {"x": [float(lo[0]), float(hi[0])], "y": [float(lo[1]), float(hi[1])]}
             out["depth_range_m"] = [float(-hi[2]), float(-lo[2])]
     sensors = {}

@@ -14,6 +14,7 @@ import numpy as np
 
 from bathyslam.compute import thread_map
 from bathyslam.errors import SurveyFormatError
+from bathyslam.geometry import extent
 
 
 @dataclass(frozen=True)
@@ -104,18 +105,40 @@ class Survey:
         soundings on 2), each block the same whatever the count.
         """
         out = np.empty_like(self.soundings)
-        counts = self.beams_per_ping()
 
         def block(start: int) -> None:
-            stop = min(start + chunk_pings, self.n_pings)
-            a, b = self.ping_offsets[start], self.ping_offsets[stop]
-            idx = np.repeat(np.arange(stop - start), counts[start:stop])
-            poses_here = poses[start:stop]
-            out[a:b] = np.einsum("nij,nj->ni", poses_here[idx, :3, :3], self.soundings[a:b])
-            out[a:b] += poses_here[idx, :3, 3]
+            a, b, world = self._world_block(poses, start, chunk_pings)
+            out[a:b] = world
 
         thread_map(block, range(0, self.n_pings, chunk_pings), threads)
         return out
+
+    def world_extent(self, poses: np.ndarray, chunk_pings: int = 1024, *,
+                     threads: int = 1) -> np.ndarray:
+        """`geometry.extent` of `world_soundings(poses)`, (2, 3), block by block: the survey
+        stage wants only the box, not a second survey-sized array (0.47 GB at 100 %)."""
+        if not self.n_soundings:
+            raise ValueError("a survey without soundings has no extent")
+
+        def block(start: int) -> np.ndarray | None:
+            world = self._world_block(poses, start, chunk_pings)[2]
+            return extent(world) if len(world) else None
+
+        boxes = [b for b in thread_map(block, range(0, self.n_pings, chunk_pings), threads)
+                 if b is not None]
+        return np.stack([np.min([b[0] for b in boxes], axis=0),
+                         np.max([b[1] for b in boxes], axis=0)])
+
+    def _world_block(self, poses: np.ndarray, start: int, chunk_pings: int
+                     ) -> tuple[int, int, np.ndarray]:
+        """Rows a..b of the soundings (pings start..start + chunk_pings) in the world frame."""
+        stop = min(start + chunk_pings, self.n_pings)
+        a, b = self.ping_offsets[start], self.ping_offsets[stop]
+        idx = np.repeat(np.arange(stop - start), np.diff(self.ping_offsets[start:stop + 1]))
+        here = poses[start:stop]
+        world = np.einsum("nij,nj->ni", here[idx, :3, :3], self.soundings[a:b])
+        world += here[idx, :3, 3]
+        return a, b, world
 
 
 def sounding_index(starts: np.ndarray, counts: np.ndarray) -> np.ndarray:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +15,7 @@ from hypothesis import strategies as st
 
 from bathyslam.config import SubmapConfig
 from bathyslam.evaluation.loops import average_precision, balanced_pairs, evaluate, pair_labels
+from bathyslam.geometry import extent
 from bathyslam.submaps import (build_keyframes, crop, full_crop, keyframe_pings, ping_boxes,
                                lexicographic_order, ping_window, unique_rows)
 
@@ -81,6 +83,22 @@ def test_world_soundings_place_each_ping_by_its_pose(tiny_deep):
                            for k in range(s.n_pings)])
     assert np.allclose(s.world_soundings(poses), slow, rtol=0, atol=1e-9)
     assert np.array_equal(s.world_soundings(poses, 7, threads=3), s.world_soundings(poses))
+
+
+def test_world_extent_is_the_box_of_the_world_soundings(tiny_deep):
+    """Block by block, on threads, with empty pings among them: the same box as the whole
+    georeferenced array's."""
+    s = tiny_deep.survey
+    keep = np.ones(s.n_soundings, dtype=bool)
+    keep[s.ping_offsets[7]:s.ping_offsets[14]] = False  # pings 7-13: a block of 7 without any
+    counts = np.diff(s.ping_offsets)
+    counts[7:14] = 0
+    holed = replace(s, soundings=s.soundings[keep],
+                    ping_offsets=np.r_[0, np.cumsum(counts)].astype(np.int64))
+    poses = s.true_poses
+    box = extent(holed.world_soundings(poses))
+    assert np.array_equal(holed.world_extent(poses), box)
+    assert np.array_equal(holed.world_extent(poses, 7, threads=3), box)
 
 
 def test_submaps_stop_at_the_navigation_jumps(tiny_deep):
