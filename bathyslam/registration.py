@@ -182,9 +182,11 @@ class PlacedCrop:
         return transform(self.pose, self.body)
 
 
-# this process's last 16 clouds (8 keyframes at two voxel sizes): a window's pairs come back to
-# the same few keyframes; 48 measured 7 % faster at 10 % but held 0.5 GiB more (16: 0.17)
-_CLOUDS = Recent(16)
+# this process's last 32 clouds (16 keyframes at two voxel sizes, 1.8 MB a cloud at d = 100 m):
+# a window's pairs come back to the same keyframes, its queries' and their revisited passes'.
+# 30 % survey, 2 workers: 1,711 clouds made with 16, 1,475 with 32, 1,494 with 64 (the two
+# workers take pairs as they come, so each makes most keyframes once)
+_CLOUDS = Recent(32)
 
 
 def _cloud(crop: PlacedCrop, voxel_m: float, threads: int) -> Cloud:
@@ -394,7 +396,7 @@ class LoopVerifier:
     places the keyframes in. Crops come from `crop_of(k)`, the keyframe's full crop in its
     own (DR) body frame, made where the pair is registered (a local pool's workers hold
     `crop_of`; a cluster gets each crop once and keeps it) and down-sampled once per worker
-    while among the last 16 clouds it made."""
+    while among the last 32 clouds it made."""
 
     def __init__(self, cfg: VerificationConfig, *, half_size_m: float,
                  crop_of: Callable[[int], np.ndarray], pass_keyframes: int = 1) -> None:
