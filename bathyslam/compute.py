@@ -203,7 +203,10 @@ class ProcessExecutor:
         return self._pool
 
     def map(self, fn: Callable, items: Sequence, progress: Progress | None = None) -> list:
-        chunk = max(1, len(items) // (16 * self.workers))
+        # chunks of at most 1/64 of a worker's share: the last chunk one worker takes, while the
+        # other has none left, is the map's tail (the 100 % survey's feature maps came in
+        # chunks of 97 keyframes, 9 s of work; now 24)
+        chunk = max(1, len(items) // (64 * self.workers))
         return _collect(self._current().map(partial(_run_resolved, fn), items, chunksize=chunk),
                         len(items), progress)
 
