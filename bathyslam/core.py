@@ -48,8 +48,8 @@ Progress = Callable[[int, int], None]
 class Odometry:
     """What dead reckoning says about the keyframes: DR poses, the odometry edges between
     consecutive ones, and `sigma_m(a, b)`, the DR horizontal sigma of keyframe b's position
-    relative to keyframe a's, element by element (b not earlier than a), and the sigmas of
-    what it measures absolutely (tilt, depth)."""
+    relative to keyframe a's, element by element (b not earlier than a; either may be one
+    keyframe), and the sigmas of what it measures absolutely (tilt, depth)."""
 
     poses: np.ndarray  # (K, 4, 4)
     edges: tuple[Edge, ...]
@@ -190,10 +190,11 @@ class SlamCore:
         dr = self.odometry.sigma_m
         with self._timed("search"):
             found, far = [], []  # (match, query, gate m): the detector's; past its gate
-            for q in range(start, stop):
-                def relative(ids: np.ndarray, q: int = q) -> np.ndarray:
-                    qs = np.full(len(ids), q)
-                    return np.minimum(dr(ids, qs), dr(np.full(len(ids), base), qs) + from_base[ids])
+            queries = np.arange(start, stop)
+            via_base = dr(np.full(len(queries), base), queries)  # each query's DR sigma from base
+            for q, q_base in zip(queries.tolist(), via_base.tolist()):
+                def relative(ids: np.ndarray, q: int = q, q_base: float = q_base) -> np.ndarray:
+                    return np.minimum(dr(ids, q), q_base + from_base[ids])
                 ids, gate = self.detector.candidates(q, xy, relative)
                 found += [(int(i), q, float(g)) for i, g in zip(ids, gate)]
                 if self.place is not None:

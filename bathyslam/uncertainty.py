@@ -19,8 +19,9 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
-# sigma_DR(earlier ids, later ids) element by element (keyframe ids)
-PairSigma = Callable[[np.ndarray, np.ndarray], np.ndarray]
+# sigma_DR(earlier ids, later ids) element by element (keyframe ids; either may be one id,
+# broadcast: the core's search passes its query so, not an array of copies to gather for)
+PairSigma = Callable[[np.ndarray | int, np.ndarray | int], np.ndarray]
 
 
 class RelativeSigma:
