@@ -182,7 +182,7 @@ class PlacedCrop:
         return transform(self.pose, self.body)
 
 
-# this process's last 32 clouds (16 keyframes at two voxel sizes, 1.8 MB a cloud at d = 100 m):
+# this process's last 32 clouds (16 keyframes at two voxel sizes; 3.7 MB a keyframe at d = 100 m):
 # a window's pairs come back to the same keyframes, its queries' and their revisited passes'.
 # 30 % survey, 2 workers: 1,711 clouds made with 16, 1,475 with 32, 1,494 with 64 (the two
 # workers take pairs as they come, so each makes most keyframes once)
