@@ -266,9 +266,10 @@ def _log_replay(rec, rr, scene: Scene, origin: np.ndarray, *, budget: int, seed:
         ids = pairs[pairs[:, 1] < closed]
         segments.append(_segments(xyz, ids))
         closed_so_far.append(len(ids))
-        for k in range(shown, n):  # tiles of the keyframes that arrived
-            tile, colours = tiles[k]
+        if n > shown:  # tiles of the keyframes that arrived
             rec.set_time("ping_time", **{kind: time})
+        for k in range(shown, n):
+            tile, colours = tiles[k]
             rec.log(f"replay/map/kf{k:05d}", rr.Points3D(tile, colors=colours, radii=_POINT_RADIUS))
         now, before = est[changed:], last[changed:n]
         moved = changed + np.flatnonzero(
