@@ -271,6 +271,20 @@ def _remote(fn: Callable, call: tuple) -> Any:
     return _one_thread(fn, value if kind is None else kind(**value))
 
 
+@cache
+def _glibc():
+    """The C library when it is glibc (Linux), else None: the allocator calls below are
+    glibc's."""
+    import ctypes
+
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        return ctypes.CDLL("libc.so.6")
+    except OSError:
+        return None
+
+
 def keep_freed_memory() -> None:
     """Have glibc keep freed memory for reuse rather than hand it back to the OS at once.
     By default a process returns large freed blocks (numpy's temporaries: a keyframe's
@@ -279,17 +293,21 @@ def keep_freed_memory() -> None:
     score took 2 or 4 ms a pair by the allocator's history. Blocks under 32 MB come from the
     heap, and up to 128 MB of free heap is kept; the CLI and its workers call this. No-op
     off glibc."""
-    import ctypes
+    libc = _glibc()
+    if libc is not None:
+        m_trim_threshold, m_mmap_threshold = -1, -3
+        libc.mallopt(m_mmap_threshold, 32 << 20)
+        libc.mallopt(m_trim_threshold, 128 << 20)
 
-    if not sys.platform.startswith("linux"):
-        return
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-    except OSError:
-        return
-    m_trim_threshold, m_mmap_threshold = -1, -3
-    libc.mallopt(m_mmap_threshold, 32 << 20)
-    libc.mallopt(m_trim_threshold, 128 << 20)
+
+def return_freed_memory() -> None:
+    """Hand the heap's free pages back to the OS now (glibc's malloc_trim). What
+    `keep_freed_memory` keeps stays resident until then, and arrays over 32 MB come from
+    mmap, not from it: the 100 % survey's feature maps (3,123 arrays of 0.4 MB, 1.2 GB)
+    freed before the mapping stage still counted in the run's peak. No-op off glibc."""
+    libc = _glibc()
+    if libc is not None:
+        libc.malloc_trim(0)
 
 
 def _die_with_parent(parent: int) -> None:

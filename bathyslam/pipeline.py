@@ -22,7 +22,7 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
-from bathyslam.compute import Executor, executor, local_workers
+from bathyslam.compute import Executor, executor, local_workers, return_freed_memory
 from bathyslam.config import BathySlamConfig, dump_config, search_caps
 from bathyslam.core import Odometry, SlamCore, SlamResult
 from bathyslam.errors import BathyslamError, Interrupted
@@ -387,8 +387,9 @@ def run(config: BathySlamConfig, run_dir: Path, visualise: bool = True,
                 poses = r.corrected(prep, result) if close else None
                 truth = r.evaluation(prep, result, pool, poses)
             # nothing after the evaluation reads the feature maps (1.2 GB at Antarctica
-            # scale), and the workers are gone: the map is made in what they held
+            # scale), and the workers are gone: their memory goes back before the map is made
             result = replace(result, features=[])
+            return_freed_memory()
             if close:
                 r.mapping(prep, poses, alongside=partial(r.visualisation, prep, result)
                           if visualise else None)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import operator
 import pickle
+import sys
 import warnings
 from functools import partial
 
@@ -118,7 +119,6 @@ def test_feature_cache_recomputes_damaged_entries(tmp_path):
 
 def test_two_processes_writing_one_cache_entry_never_collide(tmp_path):
     import subprocess
-    import sys
 
     np.save(tmp_path / "cloud.npy", _clouds(1)[0])
     code = ("import numpy as np, sys; from pathlib import Path\n"
@@ -132,3 +132,26 @@ def test_two_processes_writing_one_cache_entry_never_collide(tmp_path):
     errors = [p.communicate()[1] for p in procs]
     assert [p.returncode for p in procs] == [0, 0], errors
     assert all(len(list((tmp_path / "cache" / str(k)).iterdir())) == 1 for k in range(15))
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's allocator")
+def test_freed_memory_stays_resident_until_returned():
+    """The run frees its feature maps (many 0.4 MB arrays) before the mapping stage; with
+    the CLI's allocator settings they stay resident until `return_freed_memory`."""
+    import subprocess
+
+    code = ("import numpy as np\n"
+            "from bathyslam.compute import keep_freed_memory, return_freed_memory\n"
+            "def rss():\n"
+            "    return next(int(l.split()[1]) for l in open('/proc/self/status')\n"
+            "                if l.startswith('VmRSS')) / 1024\n"
+            "keep_freed_memory()\n"
+            "maps, records = [], []\n"
+            "for k in range(500):  # 200 MB, with small survivors between the arrays\n"
+            "    maps.append(np.ones((8192, 6))); records.append(np.ones(300))\n"
+            "held = rss(); maps = None; freed = rss(); return_freed_memory()\n"
+            "print(held, freed, rss())\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    held, freed, returned = map(float, out.stdout.split())
+    assert freed > held - 20  # freed, but still resident
+    assert returned < freed - 150  # MB handed back
