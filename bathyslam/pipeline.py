@@ -387,7 +387,8 @@ def run(config: BathySlamConfig, run_dir: Path, visualise: bool = True,
                 poses = r.corrected(prep, result) if close else None
                 truth = r.evaluation(prep, result, pool, poses)
             # nothing after the evaluation reads the feature maps (1.2 GB at Antarctica
-            # scale), and the workers are gone: their memory goes back before the map is made
+            # scale), and the workers are gone: freed, the maps' memory goes back to the OS
+            # before the map is made (glibc would keep it resident, unused)
             result = replace(result, features=[])
             return_freed_memory()
             if close:
