@@ -407,6 +407,9 @@ class GraphConfig(StrictModel):
     tilt_factor: bool = Field(False, description="a roll and pitch factor on every keyframe at "
                               "its DR tilt (sigma: navigation.roll_pitch_sigma_deg); off: with "
                               "the depth held, loops and odometry tilt the keyframes better")
+    compass_north: bool = Field(True, description="turn the solution about keyframe 0 to the "
+                                "compass's north over all keyframes (their DR headings, the "
+                                "compass deviation fitted out), not keyframe 0's heading alone")
     prior_sigma_deg: float = Field(0.01, gt=0, description="prior on the first keyframe: rotation")
     prior_sigma_m: float = Field(0.01, gt=0, description="prior on the first keyframe: position")
     odometry_sigma_floor_deg: float = Field(0.01, ge=0, description="least odometry rotation sigma")

@@ -8,7 +8,8 @@ BetweenFactorPose3 loop factors under a robust kernel (Cauchy by default). `Pose
 grows in survey order and iSAM2 gets only the new factors at each update, as an online
 system's would (the SLAM core searches the next keyframes in that estimate); an optional
 batch solve (Levenberg-Marquardt, or GNC) polishes the result. Loops whose robust weight at the solution falls below `reject_weight` (they
-disagree with the odometry and the other loops) are dropped and the graph solved once more.
+disagree with the odometry and the other loops) are dropped and the graph solved once more;
+the solution is then turned to the compass's north over the whole survey (`north`).
 Covariances are in gtsam's Pose3 tangent order [rot, trans].
 """
 
@@ -22,6 +23,7 @@ import numpy as np
 
 from bathyslam.config import GraphConfig
 from bathyslam.errors import BathyslamError
+from bathyslam.north import NorthFit, fit_north, turned
 from bathyslam.outputs import atomic_path
 
 
@@ -82,6 +84,7 @@ class GraphResult:
     loop_weights: np.ndarray  # (L,) robust weight of each loop at the solution (1 = trusted)
     kept: np.ndarray  # (L,) False for loops dropped for a weight below `reject_weight`, or lone
     lone: np.ndarray  # (L,) dropped because no other kept loop confirms them (`lone_loops`)
+    north: NorthFit | None = None  # the turn taken out of `poses` (`compass_north`; None: off)
 
 
 def clean_pose(T: np.ndarray):
@@ -276,10 +279,14 @@ class PoseGraph:
                                                          gtsam.LevenbergMarquardtParams()).optimize()
             weights = np.where(kept, [_weight(_factor(e, cfg), estimate, cfg) for e in loops],
                                weights)
-        return GraphResult(poses=_poses(estimate, n), online_poses=_poses(online, n),
+        poses, north = _poses(estimate, n), None
+        if cfg.compass_north:
+            north = fit_north(poses, np.array(self.initial))
+            poses = turned(poses, north.turn_rad)
+        return GraphResult(poses=poses, online_poses=_poses(online, n),
                            initial_error=float(full.error(_values(self.initial))),
                            final_error=float(full.error(estimate)), loop_weights=weights,
-                           kept=kept, lone=lone)
+                           kept=kept, lone=lone, north=north)
 
     def _graph(self, loops: list[Edge], *, robust: bool = True):
         """Prior, absolute factors, odometry and `loops` (under the kernel if `robust`) as

@@ -245,7 +245,11 @@ class Run:
                         loops_lone=int(np.sum(g.lone)),
                         loops_kept=int(np.sum(g.kept)), initial_error=g.initial_error,
                         final_error=g.final_error,
-                        loops_down_weighted=int(np.sum(g.loop_weights[g.kept] < 0.5)))
+                        loops_down_weighted=int(np.sum(g.loop_weights[g.kept] < 0.5)),
+                        north_turn_deg=(None if g.north is None
+                                        else float(np.degrees(g.north.turn_rad))),
+                        compass_deviation_deg=(None if g.north is None else
+                                               [float(np.degrees(v)) for v in g.north.deviation_rad]))
         write_g2o(self.folder.path("graph.g2o"), list(result.odometry), result.kept_factors(),
                   g.poses)
         return result

@@ -11,6 +11,12 @@ from bathyslam.geometry import euler_to_matrix, make_poses, se3_exp, se3_log
 from bathyslam.graph import Absolute, Edge, lone_loops, optimise, write_g2o
 from bathyslam.evaluation.trajectory import ate
 
+def _config(**fields) -> GraphConfig:
+    """These graphs' DR headings are integrated odometry noise, not compass readings, so
+    the turn to the compass's north (`tests/test_north.py`) is off."""
+    return GraphConfig(compass_north=False, **fields)
+
+
 SIG = np.array([0.002, 0.002, 0.01, 0.05, 0.05, 0.02])  # odometry sigmas [rot, trans]
 
 
@@ -46,7 +52,7 @@ def square_laps(seed: int = 0, laps: int = 4, side: int = 10):
 
 def test_loops_correct_the_drift():
     truth, dr, odometry, loops = square_laps()
-    res = optimise(dr, odometry, loops, GraphConfig())
+    res = optimise(dr, odometry, loops, _config())
     a_dr, a_opt = ate(dr, truth)["ate_rmse_m"], ate(res.poses, truth)["ate_rmse_m"]
     assert a_opt < 0.3 * a_dr
     assert res.final_error < res.initial_error
@@ -81,8 +87,8 @@ def test_tilt_and_depth_factors_hold_what_is_measured_absolutely(batch):
     bias = se3_exp(np.r_[0.0, 0.003, 0.0, 0.0, 0.0, 0.15])  # within the loops' sigma x 3
     loops = [Edge(k - 40, k, np.linalg.solve(truth[k - 40], truth[k]) @ bias, loop_cov)
              for k in range(40, n, 3)]
-    relative = optimise(dr, odometry, loops, GraphConfig(batch=batch)).poses
-    held = optimise(dr, odometry, loops, GraphConfig(batch=batch, tilt_factor=True),
+    relative = optimise(dr, odometry, loops, _config(batch=batch)).poses
+    held = optimise(dr, odometry, loops, _config(batch=batch, tilt_factor=True),
                     absolute=Absolute(tilt_rad=0.002, depth_m=0.05)).poses
     assert np.abs(relative[:, 2, 3] - truth[:, 2, 3]).max() > 0.5
     assert np.abs(held[:, 2, 3] - truth[:, 2, 3]).max() < 0.15
@@ -91,11 +97,11 @@ def test_tilt_and_depth_factors_hold_what_is_measured_absolutely(batch):
     assert _tilt_deg(held, truth).mean() < 1.2 * measured
     assert ate(held, truth)["ate_rmse_m"] < 0.3 * ate(dr, truth)["ate_rmse_m"]
     # the default: depth held, tilt left to the loops and the odometry
-    depth_only = optimise(dr, odometry, loops, GraphConfig(batch=batch),
+    depth_only = optimise(dr, odometry, loops, _config(batch=batch),
                           absolute=Absolute(tilt_rad=0.002, depth_m=0.05)).poses
     assert np.abs(depth_only[:, 2, 3] - truth[:, 2, 3]).max() < 0.15
     # switched off in the config, the factors are not there
-    off = optimise(dr, odometry, loops, GraphConfig(batch=batch, tilt_factor=False, depth_factor=False),
+    off = optimise(dr, odometry, loops, _config(batch=batch, tilt_factor=False, depth_factor=False),
                    absolute=Absolute(tilt_rad=0.002, depth_m=0.05)).poses
     assert np.abs(off - relative).max() < 1e-6
 
@@ -103,15 +109,15 @@ def test_tilt_and_depth_factors_hold_what_is_measured_absolutely(batch):
 @pytest.mark.parametrize("batch", ["lm", "gnc", "none"])
 def test_a_false_loop_is_down_weighted(batch):
     truth, dr, odometry, loops = square_laps()
-    clean = optimise(dr, odometry, loops, GraphConfig(batch=batch)).poses
+    clean = optimise(dr, odometry, loops, _config(batch=batch)).poses
     bad = Edge(5, 100, np.linalg.solve(truth[5], truth[100]) @ se3_exp(np.r_[0, 0, 0.3, 8, -6, 0]),
                loops[0].covariance)
-    res = optimise(dr, odometry, loops + [bad], GraphConfig(batch=batch))
+    res = optimise(dr, odometry, loops + [bad], _config(batch=batch))
     assert ate(res.poses, truth)["ate_rmse_m"] < 1.1 * ate(clean, truth)["ate_rmse_m"] + 0.02
     if batch == "gnc":
         return  # GNC weighs Gaussian loops itself; there is no kernel to switch off
     assert res.loop_weights[-1] < 0.05
-    plain = optimise(dr, odometry, loops + [bad], GraphConfig(robust_kernel="none", batch=batch))
+    plain = optimise(dr, odometry, loops + [bad], _config(robust_kernel="none", batch=batch))
     assert ate(plain.poses, truth)["ate_rmse_m"] > 2 * ate(res.poses, truth)["ate_rmse_m"]
 
 
@@ -140,24 +146,24 @@ def test_a_loop_no_neighbouring_loop_confirms_is_dropped():
     """The square's loops come every third keyframe: lone within 2 keyframes, confirmed
     within 3; a dropped loop leaves the kept ones' solution to the others."""
     truth, dr, odometry, loops = square_laps()
-    near = optimise(dr, odometry, loops, GraphConfig(), support_keyframes=3)
+    near = optimise(dr, odometry, loops, _config(), support_keyframes=3)
     assert not near.lone.any() and near.kept.all()
-    far = optimise(dr, odometry, loops, GraphConfig(), support_keyframes=2)
+    far = optimise(dr, odometry, loops, _config(), support_keyframes=2)
     assert far.lone.all() and not far.kept.any()
     assert ate(far.poses, truth)["ate_rmse_m"] > 2 * ate(near.poses, truth)["ate_rmse_m"]
-    keep = optimise(dr, odometry, loops, GraphConfig(lone_loops="keep"), support_keyframes=2)
+    keep = optimise(dr, odometry, loops, _config(lone_loops="keep"), support_keyframes=2)
     assert not keep.lone.any() and keep.kept.all()
 
 
 def test_huber_kernel_also_runs():
     truth, dr, odometry, loops = square_laps()
-    res = optimise(dr, odometry, loops, GraphConfig(robust_kernel="huber", kernel_width=1.345))
+    res = optimise(dr, odometry, loops, _config(robust_kernel="huber", kernel_width=1.345))
     assert ate(res.poses, truth)["ate_rmse_m"] < 0.3 * ate(dr, truth)["ate_rmse_m"]
 
 
 def test_g2o_round_trip(tmp_path):
     truth, dr, odometry, loops = square_laps()
-    res = optimise(dr, odometry, loops, GraphConfig())
+    res = optimise(dr, odometry, loops, _config())
     path = write_g2o(tmp_path / "graph.g2o", odometry, loops, res.poses)
     graph, values = gtsam.readG2o(str(path), True)
     assert graph.size() == len(odometry) + len(loops)
@@ -182,4 +188,4 @@ def test_an_ill_posed_graph_is_a_clear_error():
     truth, dr, odometry, loops = square_laps()
     broken = [Edge(e.i, e.j, e.T, np.zeros((6, 6)) + np.diag([1e-300] * 6)) for e in odometry]
     with pytest.raises(BathyslamError, match="pose graph"):
-        optimise(dr, broken, [], GraphConfig())
+        optimise(dr, broken, [], _config())
