@@ -407,6 +407,10 @@ class GraphConfig(StrictModel):
     tilt_factor: bool = Field(False, description="a roll and pitch factor on every keyframe at "
                               "its DR tilt (sigma: navigation.roll_pitch_sigma_deg); off: with "
                               "the depth held, loops and odometry tilt the keyframes better")
+    odometry_scale: bool = Field(True, description="the batch solve estimates one scale error "
+                                 "shared by all odometry (the DVL's; prior sigma "
+                                 "navigation.dvl_scale_sigma) instead of taking it as "
+                                 "independent noise on every edge, as iSAM2 does")
     compass_north: bool = Field(True, description="turn the solution about keyframe 0 to the "
                                 "compass's north over all keyframes (their DR headings, the "
                                 "compass deviation fitted out), not keyframe 0's heading alone")

@@ -23,6 +23,7 @@ from __future__ import annotations
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
+from functools import partial
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
 
@@ -30,7 +31,7 @@ import numpy as np
 
 from bathyslam.compute import Executor, SerialExecutor
 from bathyslam.config import BathySlamConfig, keyframes_per_pass
-from bathyslam.graph import Absolute, Edge, GraphResult, PoseGraph, odometry_edges
+from bathyslam.graph import Absolute, Edge, GraphResult, OdometryScale, PoseGraph, odometry_edges
 from bathyslam.journal import WindowJournal, WindowOutcome
 from bathyslam.loops import LoopRecord
 from bathyslam.navigation import DeadReckoning
@@ -49,22 +50,28 @@ class Odometry:
     """What dead reckoning says about the keyframes: DR poses, the odometry edges between
     consecutive ones, and `sigma_m(a, b)`, the DR horizontal sigma of keyframe b's position
     relative to keyframe a's, element by element (b not earlier than a; either may be one
-    keyframe), and the sigmas of what it measures absolutely (tilt, depth)."""
+    keyframe), the sigmas of what it measures absolutely (tilt, depth), and its scale
+    error as the batch solve models it."""
 
     poses: np.ndarray  # (K, 4, 4)
     edges: tuple[Edge, ...]
     sigma_m: PairSigma
     absolute: Absolute
+    scale: OdometryScale | None = None
 
     @classmethod
     def from_dead_reckoning(cls, dr: DeadReckoning, pings: np.ndarray,
                             config: BathySlamConfig) -> "Odometry":
         poses = dr.poses[pings]
         edges = odometry_edges(poses, pings, dr.relative_covariance, config.graph)
+        scale_free = odometry_edges(poses, pings, partial(dr.relative_covariance, scale=False),
+                                    config.graph)
         tilt_rad, depth_m = dr.absolute_sigmas
         return cls(poses=poses, edges=tuple(edges),
                    sigma_m=lambda a, b: dr.relative_horizontal_sigma(pings[a], pings[b]),
-                   absolute=Absolute(tilt_rad=tilt_rad, depth_m=depth_m))
+                   absolute=Absolute(tilt_rad=tilt_rad, depth_m=depth_m),
+                   scale=OdometryScale(sigma=dr.config.dvl_scale_sigma,
+                                       covariances=tuple(e.covariance for e in scale_free)))
 
 
 @dataclass(frozen=True)
@@ -126,7 +133,7 @@ class SlamCore:
         support = max(1, round(d / config.submaps.keyframe_spacing_m))  # crops share half
         return cls(detector=detector, verifier=verifier,
                    graph=PoseGraph.from_config(config.graph, support_keyframes=support,
-                                               absolute=odometry.absolute),
+                                               absolute=odometry.absolute, scale=odometry.scale),
                    odometry=odometry,
                    window=config.graph.window_keyframes, journal=journal, place=place)
 

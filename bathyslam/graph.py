@@ -74,6 +74,18 @@ NO_ABSOLUTE = Absolute(tilt_rad=None, depth_m=None)
 
 
 @dataclass(frozen=True)
+class OdometryScale:
+    """The DVL's scale error is one number for the whole survey, not noise on each edge:
+    the batch solve estimates it as one s (prior sigma `sigma`), every odometry translation
+    measuring (1 + s) times the true one, with `covariances` (one per odometry edge, in
+    order) that leave it out. iSAM2's edges keep it as per-edge noise: one variable in
+    every odometry factor would tie all keyframes together."""
+
+    sigma: float
+    covariances: tuple[np.ndarray, ...]
+
+
+@dataclass(frozen=True)
 class GraphResult:
     """Optimised keyframe poses and how the solve went."""
 
@@ -85,6 +97,7 @@ class GraphResult:
     kept: np.ndarray  # (L,) False for loops dropped for a weight below `reject_weight`, or lone
     lone: np.ndarray  # (L,) dropped because no other kept loop confirms them (`lone_loops`)
     north: NorthFit | None = None  # the turn taken out of `poses` (`compass_north`; None: off)
+    odometry_scale_error: float | None = None  # s of `OdometryScale` at the solution (None: off)
 
 
 def clean_pose(T: np.ndarray):
@@ -129,6 +142,20 @@ def _factor(edge: Edge, robust: GraphConfig | None):
                                     _noise(edge.covariance, robust))
 
 
+def _rescaled(T: np.ndarray, factor: float) -> np.ndarray:
+    """T with its translation times `factor`."""
+    out = T.copy()
+    out[:3, 3] *= factor
+    return out
+
+
+def _lm(graph, start):
+    """gtsam's Levenberg-Marquardt from `start`, default parameters."""
+    import gtsam
+
+    return gtsam.LevenbergMarquardtOptimizer(graph, start, gtsam.LevenbergMarquardtParams()).optimize()
+
+
 def _prior(pose: np.ndarray, cfg: GraphConfig):
     import gtsam
     from gtsam.symbol_shorthand import X
@@ -156,10 +183,11 @@ class PoseGraph:
     current solution, `solve` polishes it and disowns loops."""
 
     def __init__(self, cfg: GraphConfig, *, support_keyframes: int = 0,
-                 absolute: Absolute = NO_ABSOLUTE) -> None:
+                 absolute: Absolute = NO_ABSOLUTE, scale: OdometryScale | None = None) -> None:
         import gtsam
 
         self.cfg, self.support_keyframes, self.absolute = cfg, support_keyframes, absolute
+        self.scale = scale
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(cfg.relinearize_threshold)
         params.relinearizeSkip = 1
@@ -174,14 +202,18 @@ class PoseGraph:
 
     @classmethod
     def from_config(cls, cfg: GraphConfig, *, support_keyframes: int,
-                    absolute: Absolute = NO_ABSOLUTE) -> "PoseGraph":
+                    absolute: Absolute = NO_ABSOLUTE, scale: OdometryScale | None = None
+                    ) -> "PoseGraph":
         """`support_keyframes`: how far (in keyframes) a loop's ends may be from another
         loop's for it to confirm this one, with `lone_loops: drop` (0: never dropped);
-        `absolute`: the DR's tilt and depth sigmas, each kept only if `cfg` asks for it."""
+        `absolute`: the DR's tilt and depth sigmas, each kept only if `cfg` asks for it;
+        `scale`: the odometry's shared scale error, kept with `odometry_scale` and a batch
+        solve."""
         absolute = Absolute(tilt_rad=absolute.tilt_rad if cfg.tilt_factor else None,
                             depth_m=absolute.depth_m if cfg.depth_factor else None)
+        keep = cfg.odometry_scale and cfg.batch != "none" and scale is not None and scale.sigma > 0
         return cls(cfg, support_keyframes=support_keyframes if cfg.lone_loops == "drop" else 0,
-                   absolute=absolute)
+                   absolute=absolute, scale=scale if keep else None)
 
     def __len__(self) -> int:
         return len(self.initial)
@@ -262,21 +294,21 @@ class PoseGraph:
             none, no = np.zeros((0, 4, 4)), np.zeros(0, dtype=bool)
             return GraphResult(none, none, 0.0, 0.0, np.zeros(0), no, no)
         online = self._isam.calculateEstimate()
-        full = self._graph(loops)
-        estimate = online
+        estimate, scale_error = online, 0.0
+        if self.scale is not None:
+            estimate, scale_error = self._profile_scale(loops, online)
+        full = self._graph(loops, scale_error=scale_error)
         if cfg.batch == "lm":
-            estimate = gtsam.LevenbergMarquardtOptimizer(full, online,
-                                                         gtsam.LevenbergMarquardtParams()).optimize()
+            estimate = _lm(full, estimate)
         elif cfg.batch == "gnc":
-            estimate = self._gnc(online)
+            estimate = self._gnc(estimate, scale_error)
         weights = np.array([_weight(_factor(e, cfg), estimate, cfg) for e in loops])
         kept = weights >= cfg.reject_weight
         lone = lone_loops(loops, kept, self.support_keyframes)
         kept &= ~lone
         if not kept.all():  # drop the loops the solution disowns and solve once more without them
-            full = self._graph([e for e, k in zip(loops, kept) if k])
-            estimate = gtsam.LevenbergMarquardtOptimizer(full, estimate,
-                                                         gtsam.LevenbergMarquardtParams()).optimize()
+            full = self._graph([e for e, k in zip(loops, kept) if k], scale_error=scale_error)
+            estimate = _lm(full, estimate)
             weights = np.where(kept, [_weight(_factor(e, cfg), estimate, cfg) for e in loops],
                                weights)
         poses, north = _poses(estimate, n), None
@@ -286,11 +318,14 @@ class PoseGraph:
         return GraphResult(poses=poses, online_poses=_poses(online, n),
                            initial_error=float(full.error(_values(self.initial))),
                            final_error=float(full.error(estimate)), loop_weights=weights,
-                           kept=kept, lone=lone, north=north)
+                           kept=kept, lone=lone, north=north,
+                           odometry_scale_error=None if self.scale is None else scale_error)
 
-    def _graph(self, loops: list[Edge], *, robust: bool = True):
+    def _graph(self, loops: list[Edge], *, robust: bool = True, scale_error: float = 0.0):
         """Prior, absolute factors, odometry and `loops` (under the kernel if `robust`) as
-        one factor graph, for the batch solves; the loops come last."""
+        one factor graph, for the batch solves; the loops come last. With `OdometryScale`,
+        the odometry's translations are divided by 1 + `scale_error` and its covariances
+        leave the scale error out."""
         import gtsam
 
         graph = gtsam.NonlinearFactorGraph()
@@ -298,17 +333,44 @@ class PoseGraph:
         for k, pose in enumerate(self.initial):
             for factor in self.absolute.factors(k, pose):
                 graph.add(factor)
-        for e in self.odometry:
+        if self.scale is None:
+            odometry = self.odometry
+        else:
+            odometry = [Edge(e.i, e.j, _rescaled(e.T, 1.0 / (1.0 + scale_error)), cov)
+                        for e, cov in zip(self.odometry, self.scale.covariances, strict=True)]
+        for e in odometry:
             graph.add(_factor(e, None))
         for e in loops:
             graph.add(_factor(e, self.cfg if robust else None))
         return graph
 
-    def _gnc(self, start):
+    def _profile_scale(self, loops: list[Edge], start) -> tuple[object, float]:
+        """The odometry's scale error s that minimises the graph's error at its best poses
+        for that s, plus s's prior. That error is near quadratic in s (s is small): the
+        parabola through s = -sigma, 0, +sigma (an LM solve each, from the last) finds it,
+        a second through its minimum and sigma / 10 either side refines it; kept within
+        3 sigma, and left where the curve opens downwards (no information on s: 0 in the
+        first round). Returns the poses at the last solve and s. (A variable s in every odometry factor would need a
+        Python factor, which gtsam calls with a copy of all values: O(keyframes^2).)"""
+        sigma, s, estimate = self.scale.sigma, 0.0, start
+        for step in (sigma, sigma / 10):
+            errors = []
+            for at in (s, s - step, s + step):
+                graph = self._graph(loops, scale_error=at)
+                estimate = _lm(graph, estimate)
+                errors.append(graph.error(estimate) + 0.5 * (at / sigma) ** 2)
+            curve = errors[2] + errors[1] - 2 * errors[0]  # 2 a step^2
+            if curve <= 0:
+                break
+            s = float(np.clip(s - step * (errors[2] - errors[1]) / (2 * curve),
+                              -3 * sigma, 3 * sigma))
+        return estimate, s
+
+    def _gnc(self, start, scale_error: float = 0.0):
         """Graduated non-convexity over Gaussian loops; all other factors are known inliers."""
         import gtsam
 
-        graph = self._graph(self.loops, robust=False)
+        graph = self._graph(self.loops, robust=False, scale_error=scale_error)
         params = gtsam.GncLMParams()
         params.setKnownInliers(list(range(graph.size() - len(self.loops))))
         return gtsam.GncLMOptimizer(graph, start, params).optimize()
@@ -353,11 +415,12 @@ def _graph_error(err: RuntimeError) -> BathyslamError:
 
 def optimise(initial: np.ndarray, odometry: list[Edge], loops: list[Edge],
              cfg: GraphConfig, *, support_keyframes: int = 0,
-             absolute: Absolute = NO_ABSOLUTE) -> GraphResult:
+             absolute: Absolute = NO_ABSOLUTE, scale: OdometryScale | None = None) -> GraphResult:
     """The whole graph at once: keyframes in survey order, each loop entering with its later
     keyframe, one iSAM2 update per keyframe, then `PoseGraph.solve`; loop weights in the
     order of `loops`."""
-    graph = PoseGraph.from_config(cfg, support_keyframes=support_keyframes, absolute=absolute)
+    graph = PoseGraph.from_config(cfg, support_keyframes=support_keyframes, absolute=absolute,
+                                  scale=scale)
     order = sorted(range(len(loops)), key=lambda n: loops[n].j)
     at = 0
     for k in range(len(initial)):

@@ -90,8 +90,10 @@ class DeadReckoning:
         T_ij = np.linalg.solve(self.poses[i], self.poses[j])
         return T_ij, self.relative_covariance(i, j)
 
-    def relative_covariance(self, i: int, j: int) -> np.ndarray:
-        """Covariance of the relative pose from ping i to ping j, in the body frame of j.
+    def relative_covariance(self, i: int, j: int, *, scale: bool = True) -> np.ndarray:
+        """Covariance of the relative pose from ping i to ping j, in the body frame of j
+        (`scale` False: without the DVL scale error, which the graph's batch solve carries
+        as one variable for the whole survey).
 
         The DR error model, keeping only what does not cancel between two poses of a track:
         - tilt errors of both poses (2 sigma_rp^2 per axis);
@@ -106,7 +108,7 @@ class DeadReckoning:
         A constant compass error rotates both poses alike and cancels. In provided mode the
         random part is (sigma_frac * L)^2 horizontally.
         """
-        return _to_body(self._world_covariance(i, j), self.poses[j, :3, :3])
+        return _to_body(self._world_covariance(i, j, scale=scale), self.poses[j, :3, :3])
 
     def relative_horizontal_sigma(self, i: np.ndarray, j: np.ndarray | int) -> np.ndarray:
         """sqrt of the world-frame horizontal variance (xx + yy) of ping j relative to ping i,
@@ -129,8 +131,9 @@ class DeadReckoning:
                + deviation + 2 * (self.jump_variance[j] - self.jump_variance[i]))
         return np.sqrt(var)
 
-    def _world_covariance(self, i: int | None, j: int) -> np.ndarray:
-        """World-frame [rot, trans] covariance of ping j relative to ping i (None: start)."""
+    def _world_covariance(self, i: int | None, j: int, *, scale: bool = True) -> np.ndarray:
+        """World-frame [rot, trans] covariance of ping j relative to ping i (None: start),
+        with the DVL scale error unless `scale` is False."""
         cfg = self.config
         i0 = 0 if i is None else i
         L = abs(self.distance_m[j] - self.distance_m[i0])
@@ -147,7 +150,7 @@ class DeadReckoning:
         else:
             random = _psd(self.random_position_cov[j] - self.random_position_cov[i])
         horizontal = q_psi * L**3 / 3.0 + self.jump_variance[j] - self.jump_variance[i0]
-        cov[3:, 3:] = (random + cfg.dvl_scale_sigma**2 * np.outer(D, D)
+        cov[3:, 3:] = (random + (cfg.dvl_scale_sigma**2 if scale else 0.0) * np.outer(D, D)
                        + np.diag([horizontal, horizontal, 0.0]) + _FLOOR * np.eye(3))
         g = self.deviation_levers[j] - (0.0 if i is None else self.deviation_levers[i])
         cov[2:, 2:] += np.radians(cfg.compass_deviation_sigma_deg) ** 2 * (g.T @ g)

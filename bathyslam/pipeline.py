@@ -249,7 +249,8 @@ class Run:
                         north_turn_deg=(None if g.north is None
                                         else float(np.degrees(g.north.turn_rad))),
                         compass_deviation_deg=(None if g.north is None else
-                                               [float(np.degrees(v)) for v in g.north.deviation_rad]))
+                                               [float(np.degrees(v)) for v in g.north.deviation_rad]),
+                        odometry_scale_error=g.odometry_scale_error)
         write_g2o(self.folder.path("graph.g2o"), list(result.odometry), result.kept_factors(),
                   g.poses)
         return result

@@ -189,3 +189,38 @@ def test_an_ill_posed_graph_is_a_clear_error():
     broken = [Edge(e.i, e.j, e.T, np.zeros((6, 6)) + np.diag([1e-300] * 6)) for e in odometry]
     with pytest.raises(BathyslamError, match="pose graph"):
         optimise(dr, broken, [], _config())
+
+
+def test_one_scale_error_of_all_odometry_is_estimated():
+    """Odometry whose every translation is 2 % long (a DVL scale error) and loops at the
+    true relative poses, 3 steps past a lap: as independent noise on each edge (iSAM2's
+    model) the graph bends the laps to fit the loops; as one variable (`OdometryScale`)
+    the batch solve finds the 2 % and the laps."""
+    from bathyslam.graph import OdometryScale
+
+    truth, _, _, _ = square_laps()
+    delta, sigma = 0.02, 0.03
+    free = np.diag(SIG**2)
+    dr, odometry = [truth[0]], []
+    for k in range(1, len(truth)):
+        T = np.linalg.solve(truth[k - 1], truth[k])
+        T[:3, 3] *= 1 + delta
+        d = T[:3, :3].T @ T[:3, 3]  # the step in frame k, where the covariance is
+        cov = free.copy()
+        cov[3:, 3:] += sigma**2 * np.outer(d, d)
+        odometry.append(Edge(k - 1, k, T, cov))
+        dr.append(dr[-1] @ T)
+    dr = np.array(dr)
+    loop_cov = np.diag(np.r_[[0.002] * 3, [0.05] * 3] ** 2)
+    loops = [Edge(i, i + 43, np.linalg.solve(truth[i], truth[i + 43]), loop_cov)
+             for i in range(0, len(truth) - 43, 2)]
+    shared = OdometryScale(sigma=sigma, covariances=(free,) * len(odometry))
+    each = optimise(dr, odometry, loops, _config())
+    one = optimise(dr, odometry, loops, _config(), scale=shared)
+    assert each.odometry_scale_error is None
+    assert one.odometry_scale_error == pytest.approx(delta, abs=0.002)
+    a_each, a_one = ate(each.poses, truth)["ate_rmse_m"], ate(one.poses, truth)["ate_rmse_m"]
+    assert a_one < 0.3 * a_each
+    off = optimise(dr, odometry, loops, _config(odometry_scale=False), scale=shared)
+    assert off.odometry_scale_error is None
+    assert ate(off.poses, truth)["ate_rmse_m"] == pytest.approx(a_each)

@@ -72,6 +72,21 @@ def test_relative_covariance_grows_with_separation_and_is_not_constant():
     assert np.all(np.linalg.eigvalsh(cov) > 0)
 
 
+def test_relative_covariance_without_the_scale_error_leaves_out_only_it():
+    """What the batch solve carries as one variable is sigma_s^2 D D^T, D the horizontal
+    displacement (world), rotated into the later pose's frame: nothing else changes."""
+    cfg, s = _survey()
+    dr = dead_reckon(s, cfg.navigation)
+    D = dr.poses[400, :3, 3] - dr.poses[100, :3, 3]
+    D[2] = 0.0
+    D_body = dr.poses[400, :3, :3].T @ D
+    gap = dr.relative_covariance(100, 400) - dr.relative_covariance(100, 400, scale=False)
+    expected = np.zeros((6, 6))
+    expected[3:, 3:] = cfg.navigation.dvl_scale_sigma**2 * np.outer(D_body, D_body)
+    assert np.abs(expected).max() > 0.01
+    assert np.allclose(gap, expected, atol=1e-12)
+
+
 def test_vectorised_gate_sigma_matches_the_full_covariance():
     cfg, s = _survey()
     dr = dead_reckon(s, cfg.navigation)
