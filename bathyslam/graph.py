@@ -7,9 +7,11 @@ depth, and 1 deg in tilt, by its end), optionally a tilt factor (gravity), and
 BetweenFactorPose3 loop factors under a robust kernel (Cauchy by default). `PoseGraph`
 grows in survey order and iSAM2 gets only the new factors at each update, as an online
 system's would (the SLAM core searches the next keyframes in that estimate); an optional
-batch solve (Levenberg-Marquardt, or GNC) polishes the result. Loops whose robust weight at the solution falls below `reject_weight` (they
-disagree with the odometry and the other loops) are dropped and the graph solved once more;
-the solution is then turned to the compass's north over the whole survey (`north`).
+batch solve (Levenberg-Marquardt, or GNC) polishes the result, with the DVL's scale error
+as one number for all the odometry (`OdometryScale`) where iSAM2 has it as noise on each
+edge. Loops whose robust weight at the solution falls below `reject_weight` (they disagree
+with the odometry and the other loops) are dropped and the graph solved once more; the
+solution is then turned to the compass's north over the whole survey (`north`).
 Covariances are in gtsam's Pose3 tangent order [rot, trans].
 """
 
@@ -350,8 +352,9 @@ class PoseGraph:
         parabola through s = -sigma, 0, +sigma (an LM solve each, from the last) finds it,
         a second through its minimum and sigma / 10 either side refines it; kept within
         3 sigma, and left where the curve opens downwards (no information on s: 0 in the
-        first round). Returns the poses at the last solve and s. (A variable s in every odometry factor would need a
-        Python factor, which gtsam calls with a copy of all values: O(keyframes^2).)"""
+        first round). Returns the poses at the last solve and s. (A variable s in every
+        odometry factor would need a Python factor, which gtsam calls with a copy of all
+        the values: O(keyframes^2).)"""
         sigma, s, estimate = self.scale.sigma, 0.0, start
         for step in (sigma, sigma / 10):
             errors = []
