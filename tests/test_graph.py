@@ -11,6 +11,7 @@ from bathyslam.geometry import euler_to_matrix, make_poses, se3_exp, se3_log
 from bathyslam.graph import Absolute, Edge, lone_loops, optimise, write_g2o
 from bathyslam.evaluation.trajectory import ate
 
+
 def _config(**fields) -> GraphConfig:
     """These graphs' DR headings are integrated odometry noise, not compass readings, so
     the turn to the compass's north (`tests/test_north.py`) is off."""
@@ -224,3 +225,18 @@ def test_one_scale_error_of_all_odometry_is_estimated():
     off = optimise(dr, odometry, loops, _config(odometry_scale=False), scale=shared)
     assert off.odometry_scale_error is None
     assert ate(off.poses, truth)["ate_rmse_m"] == pytest.approx(a_each)
+
+    # brute force: the graph's error at its solution for each s, minimised over s directly
+    from scipy.optimize import minimize_scalar
+
+    def profile(s: float) -> float:
+        rescaled = []
+        for e in odometry:
+            T = e.T.copy()
+            T[:3, 3] /= 1 + s
+            rescaled.append(Edge(e.i, e.j, T, free))
+        return optimise(dr, rescaled, loops, _config()).final_error + 0.5 * (s / sigma) ** 2
+
+    best = minimize_scalar(profile, bounds=(0.0, 0.04), method="bounded",
+                           options={"xatol": 1e-6}).x
+    assert one.odometry_scale_error == pytest.approx(best, abs=2e-5)
