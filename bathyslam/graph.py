@@ -182,7 +182,7 @@ def _poses(values, n: int) -> np.ndarray:
 class PoseGraph:
     """The keyframe graph as it grows: `add_keyframe` / `add_loop` queue factors, `update`
     hands only the new ones to iSAM2 (VisualISAM2Example style), `estimate` reads the
-    current solution, `solve` polishes it and disowns loops."""
+    current solution, `solve` polishes it and disowns loops, `write_g2o` writes it."""
 
     def __init__(self, cfg: GraphConfig, *, support_keyframes: int = 0,
                  absolute: Absolute = NO_ABSOLUTE, scale: OdometryScale | None = None) -> None:
@@ -335,16 +335,27 @@ class PoseGraph:
         for k, pose in enumerate(self.initial):
             for factor in self.absolute.factors(k, pose):
                 graph.add(factor)
-        if self.scale is None:
-            odometry = self.odometry
-        else:
-            odometry = [Edge(e.i, e.j, _rescaled(e.T, 1.0 / (1.0 + scale_error)), cov)
-                        for e, cov in zip(self.odometry, self.scale.covariances, strict=True)]
-        for e in odometry:
+        for e in self._odometry(scale_error):
             graph.add(_factor(e, None))
         for e in loops:
             graph.add(_factor(e, self.cfg if robust else None))
         return graph
+
+    def _odometry(self, scale_error: float) -> list[Edge]:
+        """The odometry edges as the batch solve takes them: with `OdometryScale`, their
+        translations divided by 1 + `scale_error` and their covariances without the scale
+        term; else as iSAM2 has them."""
+        if self.scale is None:
+            return self.odometry
+        return [Edge(e.i, e.j, _rescaled(e.T, 1.0 / (1.0 + scale_error)), cov)
+                for e, cov in zip(self.odometry, self.scale.covariances, strict=True)]
+
+    def write_g2o(self, path: Path, result: GraphResult) -> Path:
+        """graph.g2o of the solved graph: the odometry as the batch solve took it, the loops
+        `result` kept, at `result`'s poses (so that an optimiser reading it starts at its
+        own minimum, up to the prior and north's turn)."""
+        return write_g2o(path, self._odometry(result.odometry_scale_error or 0.0),
+                         [e for e, k in zip(self.loops, result.kept) if k], result.poses)
 
     def _profile_scale(self, loops: list[Edge], start) -> tuple[object, float]:
         """The odometry's scale error s that minimises the graph's error at its best poses

@@ -29,7 +29,6 @@ from bathyslam.errors import BathyslamError, Interrupted
 from bathyslam.evaluation.evaluator import LoopTruth, RunEvaluator
 from bathyslam.evaluation.loops import plot_pr
 from bathyslam.geometry import transform
-from bathyslam.graph import write_g2o
 from bathyslam.io import open_survey
 from bathyslam.journal import WindowJournal
 from bathyslam.loop_table import write_loops_csv
@@ -251,8 +250,7 @@ class Run:
                         compass_deviation_deg=(None if g.north is None else
                                                [float(np.degrees(v)) for v in g.north.deviation_rad]),
                         odometry_scale_error=g.odometry_scale_error)
-        write_g2o(self.folder.path("graph.g2o"), list(result.odometry), result.kept_factors(),
-                  g.poses)
+        core.graph.write_g2o(self.folder.path("graph.g2o"), g)
         return result
 
     @staticmethod

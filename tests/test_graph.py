@@ -192,11 +192,10 @@ def test_an_ill_posed_graph_is_a_clear_error():
         optimise(dr, broken, [], _config())
 
 
-def test_one_scale_error_of_all_odometry_is_estimated():
-    """Odometry whose every translation is 2 % long (a DVL scale error) and loops at the
-    true relative poses, 3 steps past a lap: as independent noise on each edge (iSAM2's
-    model) the graph bends the laps to fit the loops; as one variable (`OdometryScale`)
-    the batch solve finds the 2 % and the laps."""
+def _two_percent_long():
+    """Square laps whose odometry translations are all 2 % long (a DVL scale error, sigma
+    3 %, carried on each edge as iSAM2 has it), loops at the true relative poses 3 steps past
+    a lap, and the same scale error as the batch solve takes it."""
     from bathyslam.graph import OdometryScale
 
     truth, _, _, _ = square_laps()
@@ -211,11 +210,20 @@ def test_one_scale_error_of_all_odometry_is_estimated():
         cov[3:, 3:] += sigma**2 * np.outer(d, d)
         odometry.append(Edge(k - 1, k, T, cov))
         dr.append(dr[-1] @ T)
-    dr = np.array(dr)
     loop_cov = np.diag(np.r_[[0.002] * 3, [0.05] * 3] ** 2)
     loops = [Edge(i, i + 43, np.linalg.solve(truth[i], truth[i + 43]), loop_cov)
              for i in range(0, len(truth) - 43, 2)]
     shared = OdometryScale(sigma=sigma, covariances=(free,) * len(odometry))
+    return truth, np.array(dr), odometry, loops, shared, delta
+
+
+def test_one_scale_error_of_all_odometry_is_estimated():
+    """Odometry whose every translation is 2 % long (a DVL scale error) and loops at the
+    true relative poses, 3 steps past a lap: as independent noise on each edge (iSAM2's
+    model) the graph bends the laps to fit the loops; as one variable (`OdometryScale`)
+    the batch solve finds the 2 % and the laps."""
+    truth, dr, odometry, loops, shared, delta = _two_percent_long()
+    free, sigma = shared.covariances[0], shared.sigma
     each = optimise(dr, odometry, loops, _config())
     one = optimise(dr, odometry, loops, _config(), scale=shared)
     assert each.odometry_scale_error is None
@@ -240,3 +248,35 @@ def test_one_scale_error_of_all_odometry_is_estimated():
     best = minimize_scalar(profile, bounds=(0.0, 0.04), method="bounded",
                            options={"xatol": 1e-6}).x
     assert one.odometry_scale_error == pytest.approx(best, abs=2e-5)
+
+
+def test_g2o_holds_the_graph_as_solved(tmp_path):
+    """With the scale error, graph.g2o has the odometry as the batch solve took it: read
+    back and solved again (a prior on keyframe 0), its poses hardly move; the odometry as
+    measured would pull them 2 % apart."""
+    from bathyslam.graph import PoseGraph
+
+    _, dr, odometry, loops, shared, _ = _two_percent_long()
+    graph = PoseGraph.from_config(_config(), support_keyframes=0, scale=shared)
+    for k in range(len(dr)):
+        graph.add_keyframe(dr[k], odometry[k - 1] if k else None)
+        for e in loops:
+            if e.j == k:
+                graph.add_loop(e)
+        graph.update()
+    res = graph.solve()
+
+    def moved(path) -> float:
+        factors, values = gtsam.readG2o(str(path), True)
+        factors.add(gtsam.PriorFactorPose3(0, values.atPose3(0),
+                                           gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
+        out = gtsam.LevenbergMarquardtOptimizer(factors, values,
+                                                gtsam.LevenbergMarquardtParams()).optimize()
+        return max(np.linalg.norm(out.atPose3(k).translation() - res.poses[k, :3, 3])
+                   for k in range(len(dr)))
+
+    solved = moved(graph.write_g2o(tmp_path / "solved.g2o", res))
+    kept = [e for e, k in zip(loops, res.kept) if k]
+    measured = moved(write_g2o(tmp_path / "measured.g2o", odometry, kept, res.poses))
+    assert solved < 0.005  # 1e-5 m
+    assert measured > 0.2  # 0.58 m
