@@ -83,6 +83,7 @@ class SlamResult:
     graph: GraphResult
     odometry: tuple[Edge, ...]
     absolute: Absolute  # the sigmas of the keyframes' tilt and depth factors (None: off)
+    scale: OdometryScale | None  # the odometry's one scale error, as the batch solve took it
     loop_factors: tuple[Edge, ...]  # in the order of the records that are factors
     features: list[FeatureMaps]
     seconds: dict[str, float]  # features, search (candidates and Gamma), verification, graph
@@ -177,7 +178,7 @@ class SlamCore:
                         "ends)") if lone else
                 f"graph: robust weight {weight:.3f} < {limit} (disagrees with the rest)")
         return SlamResult(loops=tuple(records), graph=result, odometry=self.odometry.edges,
-                          absolute=self.graph.absolute,
+                          absolute=self.graph.absolute, scale=self.graph.scale,
                           loop_factors=tuple(self.graph.loops), features=features,
                           seconds={k: round(v, 3) for k, v in self.seconds.items()},
                           windows=windows, estimates=tuple(estimates))

@@ -16,7 +16,6 @@ import numpy as np
 
 from bathyslam.compute import executor
 from bathyslam.config import load_config
-from bathyslam.core import Odometry
 from bathyslam.evaluation.robustness import false_loops
 from bathyslam.evaluation.trajectory import ate
 from bathyslam.graph import optimise
@@ -53,8 +52,7 @@ def main() -> None:
         bad = false_loops(truth[pings, :2, 3], round(0.2 * len(loops)), r.d, cov,
                           np.random.default_rng(0))
         injected = optimise(prep.dr.poses[pings], list(result.odometry), [*loops, *bad], cfg.graph,
-                            absolute=result.absolute,
-                            scale=Odometry.from_dead_reckoning(prep.dr, pings, cfg).scale)
+                            absolute=result.absolute, scale=result.scale)
         poses = correct_poses(prep.dr.poses, prep.dr.distance_m, pings, injected.poses)
         a_bad = ate(poses, truth)["ate_rmse_m"]
         rows.append(f"| {name} | {rep.loops_proposed} / {rep.verified} / {rep.loops_kept} | "
