@@ -19,7 +19,7 @@ from pydantic import (AfterValidator, BaseModel, ConfigDict, Field, PlainValidat
                       ValidationError, model_validator)
 
 from bathyslam.errors import ConfigError
-from bathyslam.sim.presets import SENSOR_QUALITY, SURVEY_PRESETS, deep_merge
+from bathyslam.sim.presets import NAVIGATION_FAMILIES, SENSOR_QUALITY, SURVEY_PRESETS, deep_merge
 
 def _ordered(value: tuple[float, float]) -> tuple[float, float]:
     if value[0] > value[1]:
@@ -72,6 +72,10 @@ class DatasetConfig(StrictModel):
                      "EPSG:32631")
     truth: Path | None = Field(
         None, description="optional ground truth: a bathyslam survey with the same ping times")
+    fixes: Path | None = Field(
+        None, description="absolute position fixes (surface GNSS, USBL): a CSV with a header, "
+        "columns time (POSIX s, the survey's clock), lat,lon (WGS84 deg) or x,y (m, the "
+        "survey's CRS or frame) and sigma_m (1 sigma, horizontal); replaces the survey's own")
     frame: Literal["vehicle", "world"] = Field(
         "vehicle", description="frame of the soundings of a `table` survey")
 
@@ -177,9 +181,18 @@ class MbesConfig(StrictModel):
 
 
 class SensorsConfig(StrictModel):
-    """IMU, DVL and depth sensor; noise values default from the `quality` preset."""
+    """IMU, DVL, depth sensor, and an INS's attitude; noise values default from the `quality`
+    preset, the navigation errors' structure from the `family` preset at its `level`
+    (docs/simulator.md)."""
 
     quality: Literal["good", "poor"] = "poor"
+    family: Literal["compass", "gyro", "dvl_scale", "dvl_drift", "misalignment"] | None = Field(
+        None, description="navigation error family (its preset, at `level`, overrides "
+        "`quality`'s heading and DVL values): compass (magnetic heading, deviation by heading), "
+        "gyro (an INS's heading: a random walk from a calibrated start), dvl_scale (a constant "
+        "DVL scale error), dvl_drift (a drifting one), misalignment (the DVL's axes turned "
+        "from the vehicle's); none: `quality` alone")
+    level: Literal["mild", "strong"] = Field("strong", description="drift level of the family")
     imu_rate_hz: float = Field(gt=0)
     dvl_rate_hz: float = Field(gt=0)
     depth_rate_hz: float = Field(gt=0)
@@ -191,8 +204,25 @@ class SensorsConfig(StrictModel):
     mag_dip_deg: float = Field(ge=-90, le=90, description="inclination, + = field points down")
     mag_noise_ut: float = Field(ge=0)
     mag_bias_ut: float = Field(ge=0, description="hard-iron bias magnitude (body frame)")
+    heading_source: Literal["compass", "ins"] = Field(
+        "compass", description="compass: dead reckoning filters the IMU and magnetometer; ins: "
+        "the survey carries an INS's attitude (ins_*), which dead reckoning takes")
+    ins_rate_hz: float = Field(10.0, gt=0, description="rate of the INS's attitude output")
+    ins_heading_sigma_deg: float = Field(
+        0.1, ge=0, description="the INS's heading error at the start (its alignment), 1 sigma")
+    ins_heading_walk_deg_per_sqrt_h: float = Field(
+        0.5, ge=0, description="random walk of the INS's heading error")
+    ins_tilt_sigma_deg: float = Field(0.02, ge=0, description="white noise of its roll and pitch")
     dvl_noise_mps: float = Field(ge=0)
     dvl_scale_error: float = Field(ge=0, lt=0.2, description="std of the DVL scale factor error")
+    dvl_scale_offset: float = Field(
+        0.0, gt=-0.2, lt=0.2, description="a known scale error added to the random one (a "
+        "family's level)")
+    dvl_scale_walk_per_sqrt_h: float = Field(
+        0.0, ge=0, lt=0.2, description="random walk of the DVL scale error (sound speed, "
+        "water-track changes)")
+    dvl_misalignment_deg: float = Field(
+        0.0, ge=-20, le=20, description="yaw of the DVL's axes in the vehicle frame")
     dvl_dropout_per_hour: float = Field(ge=0, description="bottom-lock losses per hour")
     dvl_dropout_mean_s: float = Field(gt=0, description="mean duration of a bottom-lock loss")
     depth_noise_m: float = Field(ge=0)
@@ -201,7 +231,26 @@ class SensorsConfig(StrictModel):
     @model_validator(mode="before")
     @classmethod
     def _apply_quality(cls, data: Any) -> Any:
-        return _with_preset(data, "quality", "poor", SENSOR_QUALITY)
+        """Quality's values, then the family's at its level over them, then the explicit ones
+        (unknown names are left for validation to report)."""
+        if not isinstance(data, dict) or data.get("quality", "poor") not in SENSOR_QUALITY:
+            return data
+        levels = NAVIGATION_FAMILIES.get(data.get("family"), {})
+        family = levels.get(data.get("level", "strong"), {})
+        return deep_merge(deep_merge(SENSOR_QUALITY[data.get("quality", "poor")], family), data)
+
+
+class FixesConfig(StrictModel):
+    """Absolute position fixes the simulated survey carries (`Survey.fixes`)."""
+
+    gnss: bool = Field(False, description="surface GNSS fixes at the start and the end of the dive")
+    gnss_sigma_m: float = Field(2.0, gt=0, description="their error, 1 sigma per horizontal axis")
+    usbl_interval_s: float = Field(0.0, ge=0, description="a USBL fix every this many seconds "
+                                   "(0: none)")
+    usbl_sigma_m: float = Field(3.0, gt=0, description="USBL error, 1 sigma per horizontal axis")
+    usbl_outlier_prob: float = Field(0.05, ge=0, lt=1, description="share of USBL fixes that "
+                                     "are outliers (multipath, a lost reply)")
+    usbl_outlier_m: float = Field(60.0, ge=0, description="typical size of an outlier's error")
 
 
 class SimulationConfig(StrictModel):
@@ -213,6 +262,7 @@ class SimulationConfig(StrictModel):
     trajectory: TrajectoryConfig
     mbes: MbesConfig
     sensors: SensorsConfig
+    fixes: FixesConfig = FixesConfig()
 
     @model_validator(mode="before")
     @classmethod
@@ -244,12 +294,18 @@ class NavigationConfig(StrictModel):
     initial_position_sigma_m: float = Field(0.5, gt=0, description="start fix uncertainty")
     roll_pitch_sigma_deg: float = Field(0.3, gt=0, description="attitude filter tilt error")
     heading_bias_sigma_deg: float = Field(
-        1.0, ge=0, description="constant compass error (rotates the DR track about its start)")
+        1.0, gt=0, description="the heading's error at the start, 1 sigma: a compass's constant "
+        "offset, an INS's alignment (rotates the DR track about its start)")
     compass_deviation_sigma_deg: float = Field(
         1.0, ge=0, description="heading error that varies with heading (hard iron), 1 sigma")
     heading_walk_deg2_per_km: float = Field(
         0.02, ge=0, description="variance growth of the slowly varying heading error")
+    heading_white_deg: float = Field(
+        0.1, gt=0, description="white noise of the heading from keyframe to keyframe (where "
+        "the graph's heading model starts its search)")
     dvl_scale_sigma: float = Field(0.01, ge=0, description="DVL scale factor uncertainty")
+    dvl_misalignment_sigma_deg: float = Field(
+        1.0, ge=0, le=20, description="yaw misalignment of the DVL's axes, 1 sigma")
     provided_sigma_frac: float = Field(
         0.01, gt=0, description="provided poses: horizontal sigma per metre travelled")
     provided_sigma_z_m: float = Field(0.5, gt=0, description="provided poses: vertical sigma")
@@ -407,15 +463,33 @@ class GraphConfig(StrictModel):
     tilt_factor: bool = Field(False, description="a roll and pitch factor on every keyframe at "
                               "its DR tilt (sigma: navigation.roll_pitch_sigma_deg); off: with "
                               "the depth held, loops and odometry tilt the keyframes better")
-    odometry_scale: bool = Field(True, description="the batch solve estimates one scale error "
-                                 "shared by all odometry (the DVL's; prior sigma "
-                                 "navigation.dvl_scale_sigma) instead of taking it as "
-                                 "independent noise on every edge, as iSAM2 does")
-    compass_north: bool = Field(True, description="turn the solution about keyframe 0 to the "
-                                "compass's north over all keyframes (their DR headings, the "
-                                "compass deviation fitted out), not keyframe 0's heading alone")
-    prior_sigma_deg: float = Field(0.01, gt=0, description="prior on the first keyframe: rotation")
-    prior_sigma_m: float = Field(0.01, gt=0, description="prior on the first keyframe: position")
+    calibration: bool = Field(True, description="the batch solve estimates the survey's "
+                              "calibration, one of each term for the survey: the DVL's scale "
+                              "error and yaw misalignment (priors: navigation.dvl_scale_sigma, "
+                              "dvl_misalignment_sigma_deg) and the swath's across-track scale "
+                              "(swath_scale_sigma), and takes the crops' distortion by them out "
+                              "of the loops; iSAM2 has the DVL's as independent noise on every "
+                              "edge")
+    swath_scale_sigma: float = Field(0.005, ge=0, lt=0.1, description="prior sigma of the "
+                                     "swath's across-track scale error (the sonar's sound "
+                                     "speed), which stretches every crop across its track; "
+                                     "estimated only with two fixes or more (loops alone see "
+                                     "the DVL's scale against it; 0: never)")
+    scale_drift_knot_m: float = Field(1000.0, ge=0, description="the DVL scale's drift along "
+                                      "the track: knots this far apart (16 at most), its walk "
+                                      "as the evidence chooses (0 among them: constant; this 0: "
+                                      "a constant scale, no drift tried)")
+    heading_model: Literal["auto", "random_walk", "compass", "none"] = Field(
+        "auto", description="the batch solve carries DR's heading error as states: a random walk "
+        "from the start's stated sigma, white noise, and a compass deviation by heading, each "
+        "as the evidence chooses (auto); random_walk: never the deviation; compass: the "
+        "deviation and no walk (a compass's assumption); none: no states, the odometry's "
+        "relative yaw as iSAM2 has it, keyframe 0's heading held")
+    prior_sigma_deg: float = Field(0.01, gt=0, description="prior on the first keyframe: rotation, "
+                                   "where nothing else holds its heading (heading_model none)")
+    prior_sigma_m: float = Field(0.01, gt=0, description="least prior sigma of the first "
+                                 "keyframe's position (its own: navigation.initial_position_sigma_m; "
+                                 "free where there are fixes)")
     odometry_sigma_floor_deg: float = Field(0.01, ge=0, description="least odometry rotation sigma")
     odometry_sigma_floor_m: float = Field(0.01, ge=0, description="least odometry position sigma")
 
@@ -579,7 +653,11 @@ def _short(value: Any) -> str:
 REPLACED = {"verification.voxel_frac": "verification.voxel_schedule (a voxel / d per ICP round)",
             "verification.max_iterations": "verification.iteration_schedule (one per ICP round)",
             "verification.coarse_overlap_slack": "verification.overlap_slack (before every ICP "
-                                                 "round)"}
+                                                 "round)",
+            "graph.odometry_scale": "graph.calibration (the DVL's scale error and "
+                                    "misalignment, the swath's scale)",
+            "graph.compass_north": "graph.heading_model (the heading error as states; none: "
+                                   "keyframe 0's heading held)"}
 
 
 def _format_error(source: str, err: ValidationError) -> str:

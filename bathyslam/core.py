@@ -29,9 +29,13 @@ from typing import Callable, Iterator, Sequence
 
 import numpy as np
 
+from bathyslam.absolute import Absolute, Fix, StartPrior, keyframe_fixes
+from bathyslam.calibration import CalibrationPrior, drift_knots, track_directions
 from bathyslam.compute import Executor, SerialExecutor
 from bathyslam.config import BathySlamConfig, keyframes_per_pass
-from bathyslam.graph import Absolute, Edge, GraphResult, OdometryScale, PoseGraph, odometry_edges
+from bathyslam.batch import BatchModel
+from bathyslam.graph import Edge, GraphResult, PoseGraph, odometry_edges
+from bathyslam.heading import HeadingModel, HeadingTrack
 from bathyslam.journal import WindowJournal, WindowOutcome
 from bathyslam.loops import LoopRecord
 from bathyslam.navigation import DeadReckoning
@@ -43,6 +47,7 @@ from bathyslam.submaps import Keyframe, overlap_reach_m
 from bathyslam.uncertainty import PairSigma, RelativeSigma
 
 Progress = Callable[[int, int], None]
+MAX_DRIFT_KNOTS = 16  # the DVL scale's drift: each knot costs the batch solve a linearisation
 
 
 @dataclass(frozen=True)
@@ -50,28 +55,53 @@ class Odometry:
     """What dead reckoning says about the keyframes: DR poses, the odometry edges between
     consecutive ones, and `sigma_m(a, b)`, the DR horizontal sigma of keyframe b's position
     relative to keyframe a's, element by element (b not earlier than a; either may be one
-    keyframe), the sigmas of what it measures absolutely (tilt, depth), and its scale
-    error as the batch solve models it."""
+    keyframe); the sigmas of what it measures absolutely (tilt, depth) and of its start; the
+    survey's fixes on their keyframes; and what the batch solve carries as variables of its
+    own (its heading error, the DVL's calibration)."""
 
     poses: np.ndarray  # (K, 4, 4)
     edges: tuple[Edge, ...]
     sigma_m: PairSigma
     absolute: Absolute
-    scale: OdometryScale | None = None
+    batch: BatchModel | None = None
+    start: StartPrior | None = None
+    fixes: tuple[Fix, ...] = ()
 
     @classmethod
-    def from_dead_reckoning(cls, dr: DeadReckoning, pings: np.ndarray,
-                            config: BathySlamConfig) -> "Odometry":
+    def from_dead_reckoning(cls, dr: DeadReckoning, pings: np.ndarray, config: BathySlamConfig,
+                            *, ping_time_s: np.ndarray | None = None, fixes=None) -> "Odometry":
+        """`fixes` (`survey.FixData`) need the pings' times `ping_time_s`."""
+        nav, graph = dr.config, config.graph
         poses = dr.poses[pings]
-        edges = odometry_edges(poses, pings, dr.relative_covariance, config.graph)
-        scale_free = odometry_edges(poses, pings, partial(dr.relative_covariance, scale=False),
-                                    config.graph)
+        edges = odometry_edges(poses, pings, dr.relative_covariance, graph)
+        batch_edges = odometry_edges(
+            poses, pings, partial(dr.relative_covariance, scale=not graph.calibration,
+                                  heading=graph.heading_model == "none"), graph)
         tilt_rad, depth_m = dr.absolute_sigmas
+        fixes = keyframe_fixes(fixes, dr.poses, ping_time_s, pings, dr.relative_horizontal_sigma)
+        distances = dr.distance_m[pings]
+        knots = (drift_knots(float(distances[-1] - distances[0]), graph.scale_drift_knot_m,
+                             MAX_DRIFT_KNOTS) if graph.scale_drift_knot_m > 0 and len(pings) else ())
+        heading = HeadingModel(start_rad=np.radians(nav.heading_bias_sigma_deg),
+                               walk_rad2_per_m=np.radians(1.0) ** 2 * nav.heading_walk_deg2_per_km / 1e3,
+                               white_rad=np.radians(nav.heading_white_deg))
+        batch = BatchModel(covariances=tuple(e.covariance for e in batch_edges),
+                           directions=track_directions(dr.poses, pings),
+                           distances_m=distances - (distances[0] if len(pings) else 0.0),
+                           calibration=CalibrationPrior(
+                               scale=nav.dvl_scale_sigma,
+                               misalignment_rad=np.radians(nav.dvl_misalignment_sigma_deg),
+                               swath_scale=graph.swath_scale_sigma if len(fixes) >= 2 else 0.0,
+                               knots_m=knots),
+                           heading=heading, track=HeadingTrack.of(poses, distances),
+                           deviation_rad=np.radians(nav.compass_deviation_sigma_deg))
+        start = StartPrior(tilt_rad=np.radians(graph.prior_sigma_deg),
+                           yaw_rad=np.radians(graph.prior_sigma_deg),
+                           position_m=max(graph.prior_sigma_m, nav.initial_position_sigma_m))
         return cls(poses=poses, edges=tuple(edges),
                    sigma_m=lambda a, b: dr.relative_horizontal_sigma(pings[a], pings[b]),
-                   absolute=Absolute(tilt_rad=tilt_rad, depth_m=depth_m),
-                   scale=OdometryScale(sigma=dr.config.dvl_scale_sigma,
-                                       covariances=tuple(e.covariance for e in scale_free)))
+                   absolute=Absolute(tilt_rad=tilt_rad, depth_m=depth_m), batch=batch, start=start,
+                   fixes=fixes)
 
 
 @dataclass(frozen=True)
@@ -83,7 +113,9 @@ class SlamResult:
     graph: GraphResult
     odometry: tuple[Edge, ...]
     absolute: Absolute  # the sigmas of the keyframes' tilt and depth factors (None: off)
-    scale: OdometryScale | None  # the odometry's one scale error, as the batch solve took it
+    batch: BatchModel | None  # what the batch solve carried as variables of its own
+    start: StartPrior  # the prior on keyframe 0
+    fixes: tuple[Fix, ...]  # the fixes' factors
     loop_factors: tuple[Edge, ...]  # in the order of the records that are factors
     features: list[FeatureMaps]
     seconds: dict[str, float]  # features, search (candidates and Gamma), verification, graph
@@ -134,7 +166,8 @@ class SlamCore:
         support = max(1, round(d / config.submaps.keyframe_spacing_m))  # crops share half
         return cls(detector=detector, verifier=verifier,
                    graph=PoseGraph.from_config(config.graph, support_keyframes=support,
-                                               absolute=odometry.absolute, scale=odometry.scale),
+                                               absolute=odometry.absolute, batch=odometry.batch,
+                                               start=odometry.start, fixes=odometry.fixes),
                    odometry=odometry,
                    window=config.graph.window_keyframes, journal=journal, place=place)
 
@@ -178,7 +211,8 @@ class SlamCore:
                         "ends)") if lone else
                 f"graph: robust weight {weight:.3f} < {limit} (disagrees with the rest)")
         return SlamResult(loops=tuple(records), graph=result, odometry=self.odometry.edges,
-                          absolute=self.graph.absolute, scale=self.graph.scale,
+                          absolute=self.graph.absolute, batch=self.graph.batch,
+                          start=self.graph.start, fixes=self.graph.fixes,
                           loop_factors=tuple(self.graph.loops), features=features,
                           seconds={k: round(v, 3) for k, v in self.seconds.items()},
                           windows=windows, estimates=tuple(estimates))

@@ -1,18 +1,17 @@
-"""The pose graph (DESIGN.md, Pose graph): keyframe poses in gtsam, solved by iSAM2.
+"""The pose graph (docs/design.md, Pose graph): keyframe poses in gtsam, solved by iSAM2.
 
 A prior on the first keyframe, BetweenFactorPose3 odometry with the DR relative covariance,
-a depth factor on every keyframe (the pressure sensor measures depth absolutely: with
-relative factors only, loops walked the Antarctica-sized survey's keyframes 24 m off in
-depth, and 1 deg in tilt, by its end), optionally a tilt factor (gravity), and
-BetweenFactorPose3 loop factors under a robust kernel (Cauchy by default). `PoseGraph`
-grows in survey order and iSAM2 gets only the new factors at each update, as an online
-system's would (the SLAM core searches the next keyframes in that estimate); an optional
-batch solve (Levenberg-Marquardt, or GNC) polishes the result, with the DVL's scale error
-as one number for all the odometry (`OdometryScale`) where iSAM2 has it as noise on each
-edge. Loops whose robust weight at the solution falls below `reject_weight` (they disagree
-with the odometry and the other loops) are dropped and the graph solved once more; the
-solution is then turned to the compass's north over the whole survey (`north`).
-Covariances are in gtsam's Pose3 tangent order [rot, trans].
+what the survey measures absolutely (`absolute`: depth, and optionally tilt, on every
+keyframe; position fixes), and BetweenFactorPose3 loop factors under a robust kernel (Cauchy
+by default). `PoseGraph` grows in survey order and iSAM2 gets only the new factors at each
+update, as an online system's would (the SLAM core searches the next keyframes in that
+estimate). The batch solve (Levenberg-Marquardt, or GNC) then carries what iSAM2 has as noise
+on every edge as variables of its own (`BatchModel`): the heading error as states with the
+model the evidence chooses (`heading`), and the DVL's scale error and misalignment, one each
+for the survey (`calibration`). Loops whose robust weight at the solution falls below
+`reject_weight` (they disagree with the odometry and the other loops) are dropped, and so are
+fixes, and the graph is solved once more. Covariances are in gtsam's Pose3 tangent order
+[rot, trans].
 """
 
 from __future__ import annotations
@@ -23,15 +22,17 @@ from pathlib import Path
 
 import numpy as np
 
+from bathyslam.absolute import NO_ABSOLUTE, Absolute, Fix, StartPrior
+from bathyslam.batch import BatchGraphs, BatchModel, solve_batch
+from bathyslam.calibration import CalibrationFit
 from bathyslam.config import GraphConfig
 from bathyslam.errors import BathyslamError
-from bathyslam.north import NorthFit, fit_north, turned
+from bathyslam.heading import HeadingFit, heading_values
 from bathyslam.outputs import atomic_path
 
 
 LOOP_ITERATIONS = 20  # most extra iSAM2 iterations after an update that added loops
 SETTLED_M = 0.01  # ... stopping once no keyframe moves more than this
-FREE_M = 1e6  # sigma of the horizontal axes of the depth factor: no constraint
 
 
 @dataclass(frozen=True)
@@ -45,49 +46,6 @@ class Edge:
 
 
 @dataclass(frozen=True)
-class Absolute:
-    """How well dead reckoning knows what it measures absolutely at every keyframe: the
-    tilt (roll and pitch, from gravity; rad) and the depth (m). None: no factor for it."""
-
-    tilt_rad: float | None
-    depth_m: float | None
-
-    def factors(self, k: int, dr_pose: np.ndarray) -> list:
-        """Keyframe k's factors at its DR pose: the body-frame direction of up (yaw-free)
-        and the world z."""
-        import gtsam
-        from gtsam.symbol_shorthand import X
-
-        out = []
-        if self.tilt_rad is not None:
-            up = np.array([0.0, 0.0, 1.0])
-            out.append(gtsam.AttitudeFactorPose3(
-                X(k), gtsam.Unit3(up), gtsam.noiseModel.Isotropic.Sigma(2, self.tilt_rad),
-                gtsam.Unit3(np.asarray(dr_pose[:3, :3], dtype=float).T @ up)))
-        if self.depth_m is not None:
-            sigmas = np.array([FREE_M, FREE_M, self.depth_m])  # x, y unconstrained
-            out.append(gtsam.PoseTranslationPrior3D(
-                X(k), np.asarray(dr_pose[:3, 3], dtype=float),
-                gtsam.noiseModel.Diagonal.Sigmas(sigmas)))
-        return out
-
-
-NO_ABSOLUTE = Absolute(tilt_rad=None, depth_m=None)
-
-
-@dataclass(frozen=True)
-class OdometryScale:
-    """The DVL's scale error is one number for the whole survey, not noise on each edge:
-    the batch solve estimates it as one s (prior sigma `sigma`), every odometry translation
-    measuring (1 + s) times the true one, with `covariances` (one per odometry edge, in
-    order) that leave it out. iSAM2's edges keep it as per-edge noise: one variable in
-    every odometry factor would tie all keyframes together."""
-
-    sigma: float
-    covariances: tuple[np.ndarray, ...]
-
-
-@dataclass(frozen=True)
 class GraphResult:
     """Optimised keyframe poses and how the solve went."""
 
@@ -98,8 +56,25 @@ class GraphResult:
     loop_weights: np.ndarray  # (L,) robust weight of each loop at the solution (1 = trusted)
     kept: np.ndarray  # (L,) False for loops dropped for a weight below `reject_weight`, or lone
     lone: np.ndarray  # (L,) dropped because no other kept loop confirms them (`lone_loops`)
-    north: NorthFit | None = None  # the turn taken out of `poses` (`compass_north`; None: off)
-    odometry_scale_error: float | None = None  # s of `OdometryScale` at the solution (None: off)
+    heading: HeadingFit | None = None  # the heading model kept and its states (None: off)
+    calibration: CalibrationFit | None = None  # the survey's (None: not estimated)
+    fixes: tuple["FixOutcome", ...] = ()  # per fix, in order
+
+
+@dataclass(frozen=True)
+class FixOutcome:
+    """A fix's distance from the track before (DR) and after the solve, and its weight."""
+
+    fix: Fix
+    before_m: float
+    after_m: float
+    weight: float
+    kept: bool
+
+    def summary(self) -> dict:
+        return {"t_s": self.fix.t_s, "keyframe": self.fix.k, "sigma_m": self.fix.sigma_m,
+                "residual_dr_m": self.before_m, "residual_m": self.after_m,
+                "weight": self.weight, "kept": self.kept}
 
 
 def clean_pose(T: np.ndarray):
@@ -124,7 +99,7 @@ def odometry_edges(poses: np.ndarray, pings: np.ndarray, relative_covariance,
     return edges
 
 
-def _noise(cov: np.ndarray, cfg: GraphConfig | None):
+def noise_model(cov: np.ndarray, cfg: GraphConfig | None):
     """Gaussian model of `cov`, wrapped in the configured robust kernel when cfg is given."""
     import gtsam
 
@@ -141,29 +116,14 @@ def _factor(edge: Edge, robust: GraphConfig | None):
     from gtsam.symbol_shorthand import X
 
     return gtsam.BetweenFactorPose3(X(edge.i), X(edge.j), clean_pose(edge.T),
-                                    _noise(edge.covariance, robust))
+                                    noise_model(edge.covariance, robust))
 
 
-def _rescaled(T: np.ndarray, factor: float) -> np.ndarray:
-    """T with its translation times `factor`."""
-    out = T.copy()
-    out[:3, 3] *= factor
-    return out
-
-
-def _lm(graph, start):
+def lm(graph, start):
     """gtsam's Levenberg-Marquardt from `start`, default parameters."""
     import gtsam
 
     return gtsam.LevenbergMarquardtOptimizer(graph, start, gtsam.LevenbergMarquardtParams()).optimize()
-
-
-def _prior(pose: np.ndarray, cfg: GraphConfig):
-    import gtsam
-    from gtsam.symbol_shorthand import X
-
-    sig = np.array([np.radians(cfg.prior_sigma_deg)] * 3 + [cfg.prior_sigma_m] * 3)
-    return gtsam.PriorFactorPose3(X(0), clean_pose(pose), gtsam.noiseModel.Diagonal.Sigmas(sig))
 
 
 def _poses(values, n: int) -> np.ndarray:
@@ -185,11 +145,14 @@ class PoseGraph:
     current solution, `solve` polishes it and disowns loops, `write_g2o` writes it."""
 
     def __init__(self, cfg: GraphConfig, *, support_keyframes: int = 0,
-                 absolute: Absolute = NO_ABSOLUTE, scale: OdometryScale | None = None) -> None:
+                 absolute: Absolute = NO_ABSOLUTE, batch: BatchModel | None = None,
+                 start: StartPrior | None = None, fixes: tuple[Fix, ...] = ()) -> None:
         import gtsam
 
         self.cfg, self.support_keyframes, self.absolute = cfg, support_keyframes, absolute
-        self.scale = scale
+        self.batch, self.fixes = batch, tuple(fixes)
+        tight = np.radians(cfg.prior_sigma_deg)
+        self.start = start or StartPrior(tilt_rad=tight, yaw_rad=tight, position_m=cfg.prior_sigma_m)
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(cfg.relinearize_threshold)
         params.relinearizeSkip = 1
@@ -204,18 +167,21 @@ class PoseGraph:
 
     @classmethod
     def from_config(cls, cfg: GraphConfig, *, support_keyframes: int,
-                    absolute: Absolute = NO_ABSOLUTE, scale: OdometryScale | None = None
-                    ) -> "PoseGraph":
+                    absolute: Absolute = NO_ABSOLUTE, batch: BatchModel | None = None,
+                    start: StartPrior | None = None, fixes: tuple[Fix, ...] = ()) -> "PoseGraph":
         """`support_keyframes`: how far (in keyframes) a loop's ends may be from another
         loop's for it to confirm this one, with `lone_loops: drop` (0: never dropped);
         `absolute`: the DR's tilt and depth sigmas, each kept only if `cfg` asks for it;
-        `scale`: the odometry's shared scale error, kept with `odometry_scale` and a batch
-        solve."""
+        `batch`: what the batch solve estimates, kept where `cfg` asks for it; `start`: the
+        prior on keyframe 0 (None: tight, at its DR pose); `fixes`: absolute positions."""
         absolute = Absolute(tilt_rad=absolute.tilt_rad if cfg.tilt_factor else None,
                             depth_m=absolute.depth_m if cfg.depth_factor else None)
-        keep = cfg.odometry_scale and cfg.batch != "none" and scale is not None and scale.sigma > 0
+        if batch is not None:
+            batch = replace(batch, calibration=batch.calibration if cfg.calibration else None,
+                            heading=batch.heading if cfg.heading_model != "none" else None)
         return cls(cfg, support_keyframes=support_keyframes if cfg.lone_loops == "drop" else 0,
-                   absolute=absolute, scale=scale if keep else None)
+                   absolute=absolute, batch=batch if cfg.batch != "none" else None, start=start,
+                   fixes=fixes)
 
     def __len__(self) -> int:
         return len(self.initial)
@@ -228,7 +194,7 @@ class PoseGraph:
 
         k = len(self.initial)
         if k == 0:
-            self._new.add(_prior(dr_pose, self.cfg))
+            self._new.add(self.start.factor(dr_pose))
             guess = clean_pose(dr_pose)
         else:
             if odometry is None or (odometry.i, odometry.j) != (k - 1, k):
@@ -280,114 +246,53 @@ class PoseGraph:
         return self._estimate
 
     def solve(self) -> GraphResult:
-        """The optional batch polish of iSAM2's estimate, then the robust weight of each
-        loop; loops below `reject_weight` are dropped and the graph solved once more."""
+        """The batch solve from iSAM2's estimate (`batch`): the heading model and the survey's
+        calibration, then the robust weight of each loop and fix; those below `reject_weight`
+        are dropped and the graph solved once more."""
         try:
             return self._solve()
         except RuntimeError as err:
             raise _graph_error(err) from None
 
-    def _solve(self) -> GraphResult:
-        import gtsam
+    def _parts(self) -> BatchGraphs:
+        return BatchGraphs(self.cfg, initial=np.array(self.initial).reshape(-1, 4, 4), odometry=self.odometry,
+                           loops=list(self.loops), fixes=list(self.fixes), absolute=self.absolute,
+                           start=self.start, batch=self.batch)
 
+    def _solve(self) -> GraphResult:
         self.update()
-        cfg, n, loops = self.cfg, len(self.initial), self.loops
+        n = len(self.initial)
         if n == 0:  # no keyframes (a survey too short or too sparse): nothing to solve
             none, no = np.zeros((0, 4, 4)), np.zeros(0, dtype=bool)
             return GraphResult(none, none, 0.0, 0.0, np.zeros(0), no, no)
         online = self._isam.calculateEstimate()
-        estimate, scale_error = online, 0.0
-        if self.scale is not None:
-            estimate, scale_error = self._profile_scale(loops, online)
-        full = self._graph(loops, scale_error=scale_error)
-        if cfg.batch == "lm":
-            estimate = _lm(full, estimate)
-        elif cfg.batch == "gnc":
-            estimate = self._gnc(estimate, scale_error)
-        weights = np.array([_weight(_factor(e, cfg), estimate, cfg) for e in loops])
-        kept = weights >= cfg.reject_weight
-        lone = lone_loops(loops, kept, self.support_keyframes)
-        kept &= ~lone
-        if not kept.all():  # drop the loops the solution disowns and solve once more without them
-            full = self._graph([e for e, k in zip(loops, kept) if k], scale_error=scale_error)
-            estimate = _lm(full, estimate)
-            weights = np.where(kept, [_weight(_factor(e, cfg), estimate, cfg) for e in loops],
-                               weights)
-        poses, north = _poses(estimate, n), None
-        if cfg.compass_north:
-            north = fit_north(poses, np.array(self.initial))
-            poses = turned(poses, north.turn_rad)
+        out = solve_batch(self._parts(), online, support_keyframes=self.support_keyframes)
+        poses = _poses(out.values, n)
+        start = _values(self.initial)
+        if out.heading is not None:
+            start = heading_values(out.heading.model, n, start)
+        outcomes = tuple(FixOutcome(fix=f, before_m=f.residual_m(self.initial[f.k]),
+                                    after_m=f.residual_m(poses[f.k]), weight=float(w), kept=bool(k))
+                         for f, w, k in zip(self.fixes, out.fix_weights, out.kept_fixes))
         return GraphResult(poses=poses, online_poses=_poses(online, n),
-                           initial_error=float(full.error(_values(self.initial))),
-                           final_error=float(full.error(estimate)), loop_weights=weights,
-                           kept=kept, lone=lone, north=north,
-                           odometry_scale_error=None if self.scale is None else scale_error)
-
-    def _graph(self, loops: list[Edge], *, robust: bool = True, scale_error: float = 0.0):
-        """Prior, absolute factors, odometry and `loops` (under the kernel if `robust`) as
-        one factor graph, for the batch solves; the loops come last. With `OdometryScale`,
-        the odometry's translations are divided by 1 + `scale_error` and its covariances
-        leave the scale error out."""
-        import gtsam
-
-        graph = gtsam.NonlinearFactorGraph()
-        graph.add(_prior(self.initial[0], self.cfg))
-        for k, pose in enumerate(self.initial):
-            for factor in self.absolute.factors(k, pose):
-                graph.add(factor)
-        for e in self._odometry(scale_error):
-            graph.add(_factor(e, None))
-        for e in loops:
-            graph.add(_factor(e, self.cfg if robust else None))
-        return graph
-
-    def _odometry(self, scale_error: float) -> list[Edge]:
-        """The odometry edges as the batch solve takes them: with `OdometryScale`, their
-        translations divided by 1 + `scale_error` and their covariances without the scale
-        term; else as iSAM2 has them."""
-        if self.scale is None:
-            return self.odometry
-        return [Edge(e.i, e.j, _rescaled(e.T, 1.0 / (1.0 + scale_error)), cov)
-                for e, cov in zip(self.odometry, self.scale.covariances, strict=True)]
+                           initial_error=float(out.graph.error(start)),
+                           final_error=float(out.graph.error(out.values)),
+                           loop_weights=out.loop_weights, kept=out.kept, lone=out.lone,
+                           heading=out.heading, calibration=out.calibration, fixes=outcomes)
 
     def write_g2o(self, path: Path, result: GraphResult) -> Path:
-        """graph.g2o of the solved graph: the odometry as the batch solve took it, the loops
-        `result` kept, at `result`'s poses (so that an optimiser reading it starts at its
-        own minimum, up to the prior and north's turn)."""
-        return write_g2o(path, self._odometry(result.odometry_scale_error or 0.0),
-                         [e for e, k in zip(self.loops, result.kept) if k], result.poses)
-
-    def _profile_scale(self, loops: list[Edge], start) -> tuple[object, float]:
-        """The odometry's scale error s that minimises the graph's error at its best poses
-        for that s, plus s's prior. That error is near quadratic in s (s is small): the
-        parabola through s = -sigma, 0, +sigma (an LM solve each, from the last) finds it,
-        a second through its minimum and sigma / 10 either side refines it; kept within
-        3 sigma, and left where the curve opens downwards (no information on s: 0 in the
-        first round). Returns the poses at the last solve and s. (A variable s in every
-        odometry factor would need a Python factor, which gtsam calls with a copy of all
-        the values: O(keyframes^2).)"""
-        sigma, s, estimate = self.scale.sigma, 0.0, start
-        for step in (sigma, sigma / 10):
-            errors = []
-            for at in (s, s - step, s + step):
-                graph = self._graph(loops, scale_error=at)
-                estimate = _lm(graph, estimate)
-                errors.append(graph.error(estimate) + 0.5 * (at / sigma) ** 2)
-            curve = errors[2] + errors[1] - 2 * errors[0]  # 2 a step^2
-            if curve <= 0:
-                break
-            s = float(np.clip(s - step * (errors[2] - errors[1]) / (2 * curve),
-                              -3 * sigma, 3 * sigma))
-        return estimate, s
-
-    def _gnc(self, start, scale_error: float = 0.0):
-        """Graduated non-convexity over Gaussian loops; all other factors are known inliers."""
-        import gtsam
-
-        graph = self._graph(self.loops, robust=False, scale_error=scale_error)
-        params = gtsam.GncLMParams()
-        params.setKnownInliers(list(range(graph.size() - len(self.loops))))
-        return gtsam.GncLMOptimizer(graph, start, params).optimize()
+        """graph.g2o of the solved graph: the odometry as the batch solve took it (with the
+        heading states' correction of each edge's yaw, where there are any), the loops
+        `result` kept, at `result`'s poses (so that an optimiser reading it starts near its
+        own minimum; g2o holds no fix, heading or depth factor)."""
+        parts = self._parts()
+        cal = None if result.calibration is None else result.calibration.calibration
+        odometry = parts.odometry_edges(cal)
+        if result.heading is not None:
+            odometry = result.heading.corrected_odometry(odometry, self.batch.track,
+                                                         np.array(self.initial))
+        kept = [e for e, k in zip(parts.loop_edges(cal), result.kept) if k]
+        return write_g2o(path, odometry, kept, result.poses)
 
 
 def lone_loops(loops: list[Edge], kept: np.ndarray, reach: int) -> np.ndarray:
@@ -429,12 +334,13 @@ def _graph_error(err: RuntimeError) -> BathyslamError:
 
 def optimise(initial: np.ndarray, odometry: list[Edge], loops: list[Edge],
              cfg: GraphConfig, *, support_keyframes: int = 0,
-             absolute: Absolute = NO_ABSOLUTE, scale: OdometryScale | None = None) -> GraphResult:
+             absolute: Absolute = NO_ABSOLUTE, batch: BatchModel | None = None,
+             start: StartPrior | None = None, fixes: tuple[Fix, ...] = ()) -> GraphResult:
     """The whole graph at once: keyframes in survey order, each loop entering with its later
     keyframe, one iSAM2 update per keyframe, then `PoseGraph.solve`; loop weights in the
     order of `loops`."""
     graph = PoseGraph.from_config(cfg, support_keyframes=support_keyframes, absolute=absolute,
-                                  scale=scale)
+                                  batch=batch, start=start, fixes=fixes)
     order = sorted(range(len(loops)), key=lambda n: loops[n].j)
     at = 0
     for k in range(len(initial)):
@@ -449,11 +355,11 @@ def optimise(initial: np.ndarray, odometry: list[Edge], loops: list[Edge],
                    lone=result.lone[back])
 
 
-def _weight(factor, values, cfg: GraphConfig) -> float:
-    """Robust weight of a loop factor at `values` (1 for a plain Gaussian)."""
-    if cfg.robust_kernel == "none":
-        return 1.0
+def robust_weight(factor, values) -> float:
+    """Robust weight of a loop's (or a fix's) factor at `values` (1 without a kernel)."""
     model = factor.noiseModel()
+    if not hasattr(model, "robust"):
+        return 1.0
     whitened = float(np.linalg.norm(model.noise().whiten(factor.unwhitenedError(values))))
     return float(model.robust().weight(whitened))
 

@@ -1,7 +1,7 @@
 """Dead reckoning (paper III-A): per-ping poses, 6x6 covariances and travelled distance.
 
-Filter mode: attitude from the Madgwick MARG filter of `ahrs` (gyro + accelerometer +
-magnetometer); position from an extended Kalman filter over x = [p_world (3), u_body (3)],
+Filter mode: attitude from an INS's own output where the survey carries one, else from the
+Madgwick MARG filter of `ahrs` (gyro + accelerometer + magnetometer); position from an extended Kalman filter over x = [p_world (3), u_body (3)],
 where the body velocity u is measured by the DVL, p_z by the depth sensor, and the process
 model p' = R(q) u uses the Madgwick attitude as its input (Jacobians in `_predict`). While
 the DVL has no bottom lock the filter only predicts, so its covariance grows.
@@ -29,12 +29,13 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from bathyslam.config import NavigationConfig
 from bathyslam.errors import BathyslamError
-from bathyslam.geometry import make_poses, travelled
+from bathyslam.geometry import euler_to_matrix, make_poses, travelled
 from bathyslam.survey import Survey
 
 # Madgwick's world frame is x = magnetic north, y = west, z = up; ENU = Rz(+90 deg) of it
 _NWU_TO_ENU = Rotation.from_euler("z", 90, degrees=True)
 _FLOOR = 1e-10  # keeps covariances positive definite at zero distance
+FREE_YAW_RAD = 1.0  # sigma of an odometry edge's relative yaw where heading states carry it
 JUMP_WINDOW = 5  # steps either side whose median velocity is the local motion
 JUMP_FRAC = 0.5  # ... and a jump departs from it by more than this share of the step too,
 # so that sparse pings (seconds apart, speed changing between them) are not jumps
@@ -90,10 +91,13 @@ class DeadReckoning:
         T_ij = np.linalg.solve(self.poses[i], self.poses[j])
         return T_ij, self.relative_covariance(i, j)
 
-    def relative_covariance(self, i: int, j: int, *, scale: bool = True) -> np.ndarray:
+    def relative_covariance(self, i: int, j: int, *, scale: bool = True, heading: bool = True
+                            ) -> np.ndarray:
         """Covariance of the relative pose from ping i to ping j, in the body frame of j
         (`scale` False: without the DVL scale error, which the graph's batch solve carries
-        as one variable for the whole survey).
+        as a calibration of the whole survey; `heading` False: without the heading error's
+        terms and with a free relative yaw, where the graph carries the heading error as
+        states of its own, `heading.py`).
 
         The DR error model, keeping only what does not cancel between two poses of a track:
         - tilt errors of both poses (2 sigma_rp^2 per axis);
@@ -108,7 +112,12 @@ class DeadReckoning:
         A constant compass error rotates both poses alike and cancels. In provided mode the
         random part is (sigma_frac * L)^2 horizontally.
         """
-        return _to_body(self._world_covariance(i, j, scale=scale), self.poses[j, :3, :3])
+        body = _to_body(self._world_covariance(i, j, scale=scale, heading=heading),
+                        self.poses[j, :3, :3])
+        if not heading:
+            body[2, :] = body[:, 2] = 0.0
+            body[2, 2] = FREE_YAW_RAD**2
+        return body
 
     def relative_horizontal_sigma(self, i: np.ndarray, j: np.ndarray | int) -> np.ndarray:
         """sqrt of the world-frame horizontal variance (xx + yy) of ping j relative to ping i,
@@ -131,9 +140,11 @@ class DeadReckoning:
                + deviation + 2 * (self.jump_variance[j] - self.jump_variance[i]))
         return np.sqrt(var)
 
-    def _world_covariance(self, i: int | None, j: int, *, scale: bool = True) -> np.ndarray:
+    def _world_covariance(self, i: int | None, j: int, *, scale: bool = True,
+                          heading: bool = True) -> np.ndarray:
         """World-frame [rot, trans] covariance of ping j relative to ping i (None: start),
-        with the DVL scale error unless `scale` is False."""
+        with the DVL scale error unless `scale` is False and the heading error's yaw and
+        deviation terms unless `heading` is False."""
         cfg = self.config
         i0 = 0 if i is None else i
         L = abs(self.distance_m[j] - self.distance_m[i0])
@@ -142,7 +153,8 @@ class DeadReckoning:
         q_psi = np.radians(1.0) ** 2 * cfg.heading_walk_deg2_per_km / 1000.0  # rad^2 per m
         rp = np.radians(cfg.roll_pitch_sigma_deg) ** 2
         cov = np.zeros((6, 6))
-        cov[:3, :3] = np.diag([(1 if i is None else 2) * rp] * 2 + [q_psi * L + _FLOOR])
+        cov[:3, :3] = np.diag([(1 if i is None else 2) * rp] * 2
+                              + [(q_psi * L if heading else 0.0) + _FLOOR])
         if self.mode == "provided":
             random = np.diag([(cfg.provided_sigma_frac * L) ** 2] * 2 + [cfg.provided_sigma_z_m**2])
         elif i is None:
@@ -152,8 +164,9 @@ class DeadReckoning:
         horizontal = q_psi * L**3 / 3.0 + self.jump_variance[j] - self.jump_variance[i0]
         cov[3:, 3:] = (random + (cfg.dvl_scale_sigma**2 if scale else 0.0) * np.outer(D, D)
                        + np.diag([horizontal, horizontal, 0.0]) + _FLOOR * np.eye(3))
-        g = self.deviation_levers[j] - (0.0 if i is None else self.deviation_levers[i])
-        cov[2:, 2:] += np.radians(cfg.compass_deviation_sigma_deg) ** 2 * (g.T @ g)
+        if heading:
+            g = self.deviation_levers[j] - (0.0 if i is None else self.deviation_levers[i])
+            cov[2:, 2:] += np.radians(cfg.compass_deviation_sigma_deg) ** 2 * (g.T @ g)
         return cov
 
 
@@ -208,6 +221,13 @@ def madgwick_attitude(survey: Survey, cfg: NavigationConfig) -> tuple[np.ndarray
     return t, declination * _NWU_TO_ENU * R_nwu
 
 
+def sensor_attitude(survey: Survey) -> tuple[np.ndarray, Rotation]:
+    """Times and attitudes R_enu_body of the survey's attitude sensor (an INS's output)."""
+    att = survey.attitude
+    R = euler_to_matrix(att.rpy_rad[:, 0], att.rpy_rad[:, 1], att.rpy_rad[:, 2])
+    return att.t_s, Rotation.from_matrix(R)
+
+
 def block_average(rate_hz: float, t: np.ndarray, *series: np.ndarray):
     """Average consecutive samples into blocks at about `rate_hz` (no-op if already slower).
 
@@ -232,11 +252,19 @@ def initial_attitude_nwu(accel: np.ndarray, mag: np.ndarray) -> np.ndarray:
     return np.array([w, x, y, z])
 
 
+START_FIX_S = 10.0  # a fix this close to the first ping in time is where dead reckoning starts
+
+
 def _initial_position(survey: Survey) -> np.ndarray:
-    for poses in (survey.provided_poses, survey.true_poses):
-        if poses is not None:
-            return poses[0, :3, 3].copy()
-    return np.array([0.0, 0.0, float(survey.depth.z_m[0]) if survey.depth is not None else 0.0])
+    z0 = float(survey.depth.z_m[0]) if survey.depth is not None else 0.0
+    fixes = survey.fixes
+    if survey.provided_poses is not None:
+        return survey.provided_poses[0, :3, 3].copy()
+    if fixes is not None and abs(fixes.t_s[0] - survey.ping_time_s[0]) <= START_FIX_S:
+        return np.array([*fixes.xy_m[0], z0])
+    if survey.true_poses is not None:
+        return survey.true_poses[0, :3, 3].copy()
+    return np.array([0.0, 0.0, z0])
 
 
 def _predict(x, P, R, dt, q):
@@ -355,7 +383,8 @@ def dead_reckon(survey: Survey, cfg: NavigationConfig) -> DeadReckoning:
         raise BathyslamError("survey has neither IMU+DVL data nor provided poses: "
                              "nothing to dead-reckon from")
     if mode == "filter":
-        slerp = Slerp(*madgwick_attitude(survey, cfg))
+        slerp = Slerp(*(sensor_attitude(survey) if survey.attitude is not None
+                        else madgwick_attitude(survey, cfg)))
         t_ping = np.clip(survey.ping_time_s, slerp.times[0], slerp.times[-1])
         positions, random_cov = _filter_positions(survey, slerp, cfg)
         poses = make_poses(slerp(t_ping).as_matrix(), positions)

@@ -207,7 +207,10 @@ class Run:
 
         journal = None if self.folder.state is None else WindowJournal(
             self.folder.state / ("loops" if close_loops else "proposals"))  # `run` or `loops`
-        core = SlamCore.from_config(cfg, odometry=Odometry.from_dead_reckoning(prep.dr, prep.pings, cfg),
+        odometry = Odometry.from_dead_reckoning(prep.dr, prep.pings, cfg,
+                                                ping_time_s=prep.survey.ping_time_s,
+                                                fixes=prep.survey.fixes)
+        core = SlamCore.from_config(cfg, odometry=odometry,
                                     crop_of=crop_of, close_loops=close_loops,
                                     cache_folder=self.folder.cache / "features",
                                     detector=detector, journal=journal)
@@ -245,11 +248,9 @@ class Run:
                         loops_kept=int(np.sum(g.kept)), initial_error=g.initial_error,
                         final_error=g.final_error,
                         loops_down_weighted=int(np.sum(g.loop_weights[g.kept] < 0.5)),
-                        north_turn_deg=(None if g.north is None
-                                        else float(np.degrees(g.north.turn_rad))),
-                        compass_deviation_deg=(None if g.north is None else
-                                               [float(np.degrees(v)) for v in g.north.deviation_rad]),
-                        odometry_scale_error=g.odometry_scale_error)
+                        heading=None if g.heading is None else g.heading.summary(),
+                        calibration=None if g.calibration is None else g.calibration.summary(),
+                        fixes=[f.summary() for f in g.fixes])
         core.graph.write_g2o(self.folder.path("graph.g2o"), g)
         return result
 

@@ -45,6 +45,26 @@ class DepthData:
 
 
 @dataclass(frozen=True)
+class AttitudeData:
+    """An attitude sensor's own output (an INS or gyrocompass): roll, pitch and heading as
+    ZYX Euler angles of R_world_body (rad; yaw ENU, 0 = east). Dead reckoning takes the
+    attitude from it instead of filtering the IMU and magnetometer."""
+
+    t_s: np.ndarray  # (A,)
+    rpy_rad: np.ndarray  # (A, 3) roll, pitch, yaw
+
+
+@dataclass(frozen=True)
+class FixData:
+    """Absolute horizontal position fixes (surface GNSS, USBL) in the survey's local frame,
+    each with its stated 1-sigma (m, per horizontal axis)."""
+
+    t_s: np.ndarray  # (F,)
+    xy_m: np.ndarray  # (F, 2)
+    sigma_m: np.ndarray  # (F,)
+
+
+@dataclass(frozen=True)
 class Survey:
     """One survey: what every reader returns and every stage consumes."""
 
@@ -54,6 +74,8 @@ class Survey:
     imu: ImuData | None = None
     dvl: DvlData | None = None
     depth: DepthData | None = None
+    attitude: AttitudeData | None = None
+    fixes: FixData | None = None
     provided_poses: np.ndarray | None = None  # (P, 4, 4) navigation carried by the file
     true_poses: np.ndarray | None = None  # (P, 4, 4) ground truth, when known
     ping_file: np.ndarray | None = None  # (P,) int, index into meta["files"] (many line files)
@@ -76,7 +98,7 @@ class Survey:
 
     def ping_subset(self, pings: np.ndarray) -> Survey:
         """The pings at the indices `pings` (increasing) with their soundings and poses; the
-        sensor streams (IMU, DVL, depth) are left out."""
+        sensor streams (IMU, DVL, depth, attitude) and the fixes are left out."""
         counts = self.beams_per_ping()[pings]
         index = sounding_index(self.ping_offsets[pings], counts)
 
@@ -152,6 +174,7 @@ def _fail(name: str, problem: str) -> None:
     raise SurveyFormatError(f"survey {name}: {problem}")
 
 
+SENSOR_GROUPS = ("imu", "dvl", "depth", "attitude", "fixes")  # time series beside the pings
 MAX_COORDINATE_M = 1e8  # no pose of a survey on (or under) the Earth lies farther out
 
 
@@ -200,20 +223,25 @@ def validate(s: Survey) -> None:
                         "with determinant 1)")
     if s.ping_file is not None and s.ping_file.shape != (p,):
         _fail(name, f"ping_file must be ({p},), got {s.ping_file.shape}")
-    for group in ("imu", "dvl", "depth"):
+    for group in SENSOR_GROUPS:
         data = getattr(s, group)
         if data is None:
             continue
         n = len(data.t_s)
         for key, value in vars(data).items():
             value = np.asarray(value)
-            if value.shape[:1] != (n,) or (value.ndim == 2 and value.shape[1] != 3):
+            width = 2 if key == "xy_m" else 3
+            if value.shape[:1] != (n,) or (value.ndim == 2 and value.shape[1] != width):
                 _fail(name, f"{group}.{key} has shape {value.shape}; {group}.t_s has {n} samples")
             if key != "valid" and value.dtype.kind != "f":
                 _fail(name, f"{group}.{key} must be real numbers, got {value.dtype}")
         t = np.asarray(data.t_s)
         if not np.all(np.isfinite(t)):
             _fail(name, f"{group}.t_s contains NaN or inf")
+        if group in ("attitude", "fixes") and not all(np.isfinite(v).all() for v in vars(data).values()):
+            _fail(name, f"{group} contains NaN or inf")
+        if group == "fixes" and np.any(data.sigma_m <= 0):
+            _fail(name, f"fixes: sigma_m must be > 0 (fix {int(np.argmax(data.sigma_m <= 0))})")
         back = np.flatnonzero(np.diff(t) < 0)
         if len(back):  # DR would interpolate the stream as if it were in order
             _fail(name, f"{group}.t_s goes back in time at sample {back[0] + 1} ({t[back[0]]:.3f} "

@@ -8,14 +8,15 @@ import pytest
 
 from bathyslam.config import GraphConfig
 from bathyslam.geometry import euler_to_matrix, make_poses, se3_exp, se3_log
-from bathyslam.graph import Absolute, Edge, lone_loops, optimise, write_g2o
+from bathyslam.absolute import Absolute
+from bathyslam.graph import Edge, lone_loops, optimise, write_g2o
 from bathyslam.evaluation.trajectory import ate
 
 
 def _config(**fields) -> GraphConfig:
-    """These graphs' DR headings are integrated odometry noise, not compass readings, so
-    the turn to the compass's north (`tests/test_north.py`) is off."""
-    return GraphConfig(compass_north=False, **fields)
+    """These graphs have no heading states (`tests/test_heading.py` has those): the
+    odometry's relative yaw as iSAM2 has it, keyframe 0's heading held."""
+    return GraphConfig(**{"heading_model": "none", **fields})
 
 
 SIG = np.array([0.002, 0.002, 0.01, 0.05, 0.05, 0.02])  # odometry sigmas [rot, trans]
@@ -192,72 +193,98 @@ def test_an_ill_posed_graph_is_a_clear_error():
         optimise(dr, broken, [], _config())
 
 
-def _two_percent_long():
-    """Square laps whose odometry translations are all 2 % long (a DVL scale error, sigma
-    3 %, carried on each edge as iSAM2 has it), loops at the true relative poses 3 steps past
-    a lap, and the same scale error as the batch solve takes it."""
-    from bathyslam.graph import OdometryScale
+def _miscalibrated(scale: float = 0.02, misalignment: float = 0.0):
+    """Square laps whose odometry translations are all `scale` long and turned by
+    `misalignment` (a DVL's calibration, prior sigmas 3 % and 0.05 rad, carried on each edge
+    as iSAM2 has it), loops 3 steps past a lap at the true relative poses plus the crops'
+    distortion by that calibration (`calibration.loop_distortion`), and the batch model."""
+    from bathyslam.calibration import Calibration, CalibrationPrior, loop_distortion
+    from bathyslam.batch import BatchModel
 
     truth, _, _, _ = square_laps()
-    delta, sigma = 0.02, 0.03
+    sigma = np.array([0.03, 0.05])
+    c, s = np.cos(misalignment), np.sin(misalignment)
+    M = (1 + scale) * np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1 / (1 + scale)]])
     free = np.diag(SIG**2)
     dr, odometry = [truth[0]], []
     for k in range(1, len(truth)):
         T = np.linalg.solve(truth[k - 1], truth[k])
-        T[:3, 3] *= 1 + delta
+        T[:3, 3] = M @ T[:3, 3]
         d = T[:3, :3].T @ T[:3, 3]  # the step in frame k, where the covariance is
         cov = free.copy()
-        cov[3:, 3:] += sigma**2 * np.outer(d, d)
+        cov[3:, 3:] += sigma[0] ** 2 * np.outer(d, d)
         odometry.append(Edge(k - 1, k, T, cov))
         dr.append(dr[-1] @ T)
+    dr = np.array(dr)
+    u = dr[:, :2, 0]  # the laps run straight ahead: the track's direction is the heading
+    distance = 4.0 * np.arange(len(dr))
+    cal = Calibration(scale, misalignment)
     loop_cov = np.diag(np.r_[[0.002] * 3, [0.05] * 3] ** 2)
-    loops = [Edge(i, i + 43, np.linalg.solve(truth[i], truth[i + 43]), loop_cov)
-             for i in range(0, len(truth) - 43, 2)]
-    shared = OdometryScale(sigma=sigma, covariances=(free,) * len(odometry))
-    return truth, np.array(dr), odometry, loops, shared, delta
+    loops = []
+    for i in range(0, len(truth) - 43, 2):
+        T = np.linalg.solve(truth[i], truth[i + 43])
+        b = loop_distortion(T, dr[i, :3, :3], u[i], u[i + 43])
+        t = (dr[i, :3, :3] @ T[:3, 3])[:2]
+        T[:3, 3] += dr[i, :3, :3].T @ np.r_[cal.loop_offset(t, *b, (distance[i], distance[i + 43])), 0.0]
+        loops.append(Edge(i, i + 43, T, loop_cov))
+    batch = BatchModel(covariances=(free,) * len(odometry), directions=u, distances_m=distance,
+                       calibration=CalibrationPrior(scale=sigma[0], misalignment_rad=sigma[1]),
+                       heading=None, track=None)
+    return truth, dr, odometry, loops, batch
 
 
-def test_one_scale_error_of_all_odometry_is_estimated():
-    """Odometry whose every translation is 2 % long (a DVL scale error) and loops at the
-    true relative poses, 3 steps past a lap: as independent noise on each edge (iSAM2's
-    model) the graph bends the laps to fit the loops; as one variable (`OdometryScale`)
-    the batch solve finds the 2 % and the laps."""
-    truth, dr, odometry, loops, shared, delta = _two_percent_long()
-    free, sigma = shared.covariances[0], shared.sigma
+def test_the_dvls_calibration_is_estimated():
+    """Odometry 2 % long and turned by 0.02 rad (a DVL's scale error and misalignment), loops
+    from crops distorted by it: as independent noise on each edge (iSAM2's model) the graph
+    bends the laps to fit the loops; as the survey's calibration (`BatchModel`) the batch
+    solve finds both and the laps, the profile's minimum that of a brute-force search."""
+    truth, dr, odometry, loops, batch = _miscalibrated(0.02, 0.02)
     each = optimise(dr, odometry, loops, _config())
-    one = optimise(dr, odometry, loops, _config(), scale=shared)
-    assert each.odometry_scale_error is None
-    assert one.odometry_scale_error == pytest.approx(delta, abs=0.002)
+    one = optimise(dr, odometry, loops, _config(), batch=batch)
+    assert each.calibration is None
+    found = one.calibration.calibration
+    assert found.scale == pytest.approx(0.02, abs=0.002)
+    assert found.misalignment_rad == pytest.approx(0.02, abs=0.002)
     a_each, a_one = ate(each.poses, truth)["ate_rmse_m"], ate(one.poses, truth)["ate_rmse_m"]
     assert a_one < 0.3 * a_each
-    off = optimise(dr, odometry, loops, _config(odometry_scale=False), scale=shared)
-    assert off.odometry_scale_error is None
-    assert ate(off.poses, truth)["ate_rmse_m"] == pytest.approx(a_each)
+    off = optimise(dr, odometry, loops, _config(calibration=False), batch=batch)
+    assert off.calibration is None
 
-    # brute force: the graph's error at its solution for each s, minimised over s directly
-    from scipy.optimize import minimize_scalar
+    # brute force: the graph's least error at each calibration, minimised over both directly
+    from scipy.optimize import minimize
 
-    def profile(s: float) -> float:
-        rescaled = []
-        for e in odometry:
-            T = e.T.copy()
-            T[:3, 3] /= 1 + s
-            rescaled.append(Edge(e.i, e.j, T, free))
-        return optimise(dr, rescaled, loops, _config()).final_error + 0.5 * (s / sigma) ** 2
+    from bathyslam.calibration import Calibration, corrected_loop, loop_distortion
+    from bathyslam.batch import BatchModel
 
-    best = minimize_scalar(profile, bounds=(0.0, 0.04), method="bounded",
-                           options={"xatol": 1e-6}).x
-    assert one.odometry_scale_error == pytest.approx(best, abs=2e-5)
+    fixed = BatchModel(covariances=batch.covariances, directions=batch.directions,
+                       distances_m=batch.distances_m, calibration=None, heading=None, track=None)
+    d = batch.distances_m
+
+    def least(x: np.ndarray) -> float:
+        cal = Calibration(*x)
+        odo = [Edge(e.i, e.j, np.block([[e.T[:3, :3], cal.true_translation(
+            e.T[:3, 3], 0.5 * (d[e.i] + d[e.j]))[:, None]], [np.zeros((1, 3)), np.ones((1, 1))]]),
+            e.covariance) for e in odometry]
+        lps = [Edge(e.i, e.j, corrected_loop(e.T, dr[e.i, :3, :3], loop_distortion(
+            e.T, dr[e.i, :3, :3], batch.directions[e.i], batch.directions[e.j]), cal,
+            (d[e.i], d[e.j])), e.covariance) for e in loops]
+        return (optimise(dr, odo, lps, _config(), batch=fixed).final_error
+                + batch.calibration.penalty(cal))
+
+    best = minimize(least, [0.02, 0.02], method="Nelder-Mead",
+                    options={"xatol": 1e-6, "fatol": 1e-9}).x
+    assert found.scale == pytest.approx(best[0], abs=2e-4)
+    assert found.misalignment_rad == pytest.approx(best[1], abs=2e-4)
 
 
 def test_g2o_holds_the_graph_as_solved(tmp_path):
-    """With the scale error, graph.g2o has the odometry as the batch solve took it: read
-    back and solved again (a prior on keyframe 0), its poses hardly move; the odometry as
-    measured would pull them 2 % apart."""
+    """With the DVL's calibration, graph.g2o has the odometry as the batch solve took it (and
+    the loops without the crops' distortion): read back and solved again (a prior on
+    keyframe 0), its poses hardly move; the odometry as measured would pull them 2 % apart."""
     from bathyslam.graph import PoseGraph
 
-    _, dr, odometry, loops, shared, _ = _two_percent_long()
-    graph = PoseGraph.from_config(_config(), support_keyframes=0, scale=shared)
+    _, dr, odometry, loops, batch = _miscalibrated()
+    graph = PoseGraph.from_config(_config(), support_keyframes=0, batch=batch)
     for k in range(len(dr)):
         graph.add_keyframe(dr[k], odometry[k - 1] if k else None)
         for e in loops:

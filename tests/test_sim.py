@@ -182,3 +182,59 @@ def test_terrain_families_differ_in_character():
     assert 0.7 < np.mean(gx**2) / np.mean(gy**2) < 1.4  # the fractal bed has no direction
     # plain: a fraction of the deep bed's detail
     assert _detail(plain.heights, 1.0).std() < 0.25 * _detail(deep.heights, 1.0).std()
+
+
+def _navigation_family(family: str, level: str = "strong", **sensors):
+    cfg = tiny_config("deep", sensors={"family": family, "level": level, "dvl_noise_mps": 0.0,
+                                       "dvl_dropout_per_hour": 0.0, **sensors})
+    return cfg, simulate(cfg.simulation, cfg.seed)
+
+
+def _dvl_against_truth(result) -> tuple[np.ndarray, np.ndarray]:
+    """The DVL's speed over the true one and its direction less the true one's (rad), per
+    sample, in the vehicle frame."""
+    dvl, motion = result.survey.dvl, result.motion
+    v_true = np.einsum("nji,nj->ni", motion.rotation(dvl.t_s), motion.velocity(dvl.t_s))
+    v = dvl.velocity_mps
+    ratio = np.linalg.norm(v[:, :2], axis=1) / np.linalg.norm(v_true[:, :2], axis=1)
+    turn = wrap_angle(np.arctan2(v[:, 1], v[:, 0]) - np.arctan2(v_true[:, 1], v_true[:, 0]))
+    return ratio, turn
+
+
+def test_each_navigation_family_makes_its_own_error():
+    """compass: the magnetometer, no INS; gyro: an INS whose heading error starts near its
+    alignment sigma and walks; dvl_scale: 2 % long; dvl_drift: a scale that wanders;
+    misalignment: the DVL's axes turned 2 deg; mild levels smaller than strong."""
+    cfg, compass = _navigation_family("compass")
+    assert compass.survey.attitude is None and cfg.simulation.sensors.mag_bias_ut == 0.8
+    cfg, gyro = _navigation_family("gyro")
+    att = gyro.survey.attitude
+    error = np.degrees(wrap_angle(att.rpy_rad[:, 2] - matrix_to_euler(gyro.motion.rotation(att.t_s))[2]))
+    s = cfg.simulation.sensors
+    hours = att.t_s[-1] / 3600
+    assert abs(error[0]) < 4 * s.ins_heading_sigma_deg
+    assert 0.05 * s.ins_heading_walk_deg_per_sqrt_h * np.sqrt(hours) < np.ptp(error) \
+        < 6 * s.ins_heading_walk_deg_per_sqrt_h * np.sqrt(hours)
+    ratio, turn = _dvl_against_truth(_navigation_family("dvl_scale")[1])
+    assert np.median(ratio) == pytest.approx(1.02, abs=1e-4) and np.abs(turn).max() < 1e-6
+    assert np.median(_dvl_against_truth(_navigation_family("dvl_scale", "mild")[1])[0]) == pytest.approx(1.005, abs=1e-4)
+    ratio, _ = _dvl_against_truth(_navigation_family("dvl_drift", dvl_scale_error=0.0)[1])
+    assert np.ptp(ratio) > 0.001 and ratio[0] == pytest.approx(1.0, abs=1e-9)
+    ratio, turn = _dvl_against_truth(_navigation_family("misalignment", dvl_scale_error=0.0)[1])
+    assert np.degrees(np.median(turn)) == pytest.approx(-2.0, abs=1e-6)
+    assert np.median(ratio) == pytest.approx(1.0, abs=1e-9)
+
+
+def test_fixes_come_from_gnss_at_the_ends_and_usbl_with_outliers():
+    cfg = tiny_config("deep", fixes={"gnss": True, "usbl_interval_s": 20.0,
+                                     "usbl_outlier_prob": 0.2, "usbl_outlier_m": 50.0})
+    result = simulate(cfg.simulation, cfg.seed)
+    fixes, t = result.survey.fixes, result.survey.ping_time_s
+    assert fixes.t_s[0] == t[0] and fixes.t_s[-1] == t[-1] and np.all(np.diff(fixes.t_s) >= 0)
+    usbl = fixes.sigma_m == cfg.simulation.fixes.usbl_sigma_m
+    assert usbl.sum() == len(np.arange(t[0] + 20.0, t[-1], 20.0))
+    off = np.linalg.norm(fixes.xy_m - result.motion.position(fixes.t_s)[:, :2], axis=1)
+    assert np.all(off[~usbl] < 5 * cfg.simulation.fixes.gnss_sigma_m)
+    outliers = off[usbl] > 20.0
+    assert 0.05 < outliers.mean() < 0.4
+    assert simulate(tiny_config("deep").simulation, 3).survey.fixes is None

@@ -204,9 +204,22 @@ def open_survey(config: BathySlamConfig) -> Survey:
     if ds.format == "synthetic":
         from bathyslam.sim.simulate import simulate
 
-        return localise(simulate(config.simulation, config.seed, name=config.name).survey)
+        survey = localise(simulate(config.simulation, config.seed, name=config.name).survey)
+        return attach_fixes(survey, ds.fixes) if ds.fixes is not None else survey
     if ds.path is None or ds.path == []:
         src = config._source or "the config"
         raise BathyslamError(f"{src}: dataset.path is not set (edit it or pass --set dataset.path=...)")
     survey = open_path(ds.path, ds.format, crs=ds.crs, frame=ds.frame)
+    if ds.fixes is not None:
+        survey = attach_fixes(survey, ds.fixes)
     return attach_truth(survey, ds.truth) if ds.truth is not None else survey
+
+
+def attach_fixes(survey: Survey, path: Path) -> Survey:
+    """The survey with the fixes of a CSV file (`io.fixes`) instead of its own; how many fell
+    outside its pings' time span in meta["fixes_dropped"]."""
+    from bathyslam.io.fixes import read_fixes
+
+    fixes, dropped = read_fixes(path, survey)
+    return replace(survey, fixes=fixes, meta={**survey.meta, "fixes_file": str(path),
+                                              "fixes_dropped": dropped})

@@ -17,12 +17,13 @@ import numpy as np
 
 from bathyslam.errors import SurveyFormatError
 from bathyslam.io import survey_name
-from bathyslam.survey import DepthData, DvlData, ImuData, Survey
+from bathyslam.survey import AttitudeData, DepthData, DvlData, FixData, ImuData, Survey
 
 FORMAT_NAME = "bathyslam-survey"
 FORMAT_VERSION = 1
 SURVEY_FILE = "survey.npz"
-_GROUPS = {"imu": ImuData, "dvl": DvlData, "depth": DepthData}
+_GROUPS = {"imu": ImuData, "dvl": DvlData, "depth": DepthData, "attitude": AttitudeData,
+           "fixes": FixData}
 
 
 def survey_arrays(survey: Survey) -> dict[str, np.ndarray]:

@@ -2,7 +2,8 @@
 
 As `.cereal` (auvlib): pos_/attitude are the dead-reckoned navigation computed from the
 simulated sensors, beams are georeferenced with it, times are POSIX milliseconds from
-`EPOCH_S`; the ground truth goes beside it in bathyslam's own format with the same times.
+`EPOCH_S`; the ground truth goes beside it in bathyslam's own format with the same times,
+and the fixes (if any) in fixes.csv, as `dataset.fixes` reads them.
 As GSF line files: the same navigation placed on the Earth at `ANCHOR` (the simulator's
 origin), soundings levelled per ping; the truth beside them in projected coordinates.
 """
@@ -16,6 +17,7 @@ import numpy as np
 
 from bathyslam.config import NavigationConfig
 from bathyslam.io.auvlib import write_survey_auvlib
+from bathyslam.io.fixes import write_fixes
 from bathyslam.io.native import write_survey
 from bathyslam.navigation import dead_reckon
 from bathyslam.survey import Survey
@@ -26,14 +28,22 @@ ANCHOR = (51.37, 3.14)  # lat, lon of the simulator's origin in GSF exports (off
 
 def export_auvlib(survey: Survey, nav: NavigationConfig, folder: str | Path,
                   name: str) -> tuple[Path, Path]:
-    """Write `<folder>/<name>.cereal` and the truth `<folder>/truth/survey.npz`."""
+    """Write `<folder>/<name>.cereal`, the truth `<folder>/truth/survey.npz` and, when the
+    survey has fixes, `<folder>/fixes.csv` (the file's frame and clock: `dataset.fixes`)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     dr = dead_reckon(survey, nav)
     shifted = replace(survey, ping_time_s=survey.ping_time_s + EPOCH_S)
     cereal = write_survey_auvlib(shifted, folder / f"{name}.cereal", dr.poses)
-    truth = write_survey(replace(shifted, imu=None, dvl=None, depth=None), folder / "truth")
+    if survey.fixes is not None:
+        write_fixes(folder / "fixes.csv", replace(survey.fixes, t_s=survey.fixes.t_s + EPOCH_S))
+    truth = write_survey(_truth_only(shifted), folder / "truth")
     return cereal, truth
+
+
+def _truth_only(survey: Survey) -> Survey:
+    """The survey without its sensor streams and fixes: what a truth file holds."""
+    return replace(survey, imu=None, dvl=None, depth=None, attitude=None, fixes=None)
 
 
 def export_gsf(survey: Survey, nav: NavigationConfig, folder: str | Path, name: str,
@@ -54,6 +64,5 @@ def export_gsf(survey: Survey, nav: NavigationConfig, folder: str | Path, name: 
         files.append(write_gsf(folder / f"{name}_line{k + 1}.gsf", part, dr.poses[pings], georef))
     truth = shifted.true_poses.copy()
     truth[:, :2, 3] += georef.origin_m
-    truth_path = write_survey(replace(shifted, imu=None, dvl=None, depth=None, true_poses=truth),
-                              folder / "truth")
+    truth_path = write_survey(replace(_truth_only(shifted), true_poses=truth), folder / "truth")
     return files, truth_path

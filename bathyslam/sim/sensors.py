@@ -2,17 +2,21 @@
 
 IMU: specific force (reads +g up when level at rest, the convention ahrs expects), angular
 rate and magnetic field in the body frame, with constant biases (a hard-iron offset for the
-magnetometer) and white noise. DVL: body-frame velocity with a scale error, noise and
-bottom-lock dropouts. Depth sensor: world z with a bias and noise.
+magnetometer) and white noise. DVL: body-frame velocity with a scale error (constant, or
+drifting as a random walk), axes that may be turned from the vehicle's, noise and
+bottom-lock dropouts. Depth sensor: world z with a bias and noise. INS: its attitude
+output, the heading error a random walk from a calibrated start. Fixes: surface GNSS at the
+ends of the dive and USBL, with outliers.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from bathyslam.config import SensorsConfig
+from bathyslam.config import FixesConfig, SensorsConfig
+from bathyslam.geometry import matrix_to_euler
 from bathyslam.sim.trajectory import GRAVITY_MPS2, Motion
-from bathyslam.survey import DepthData, DvlData, ImuData
+from bathyslam.survey import AttitudeData, DepthData, DvlData, FixData, ImuData
 
 
 def magnetic_field_world(cfg: SensorsConfig) -> np.ndarray:
@@ -59,15 +63,59 @@ def bottom_lock(t: np.ndarray, per_hour: float, mean_s: float,
     return valid
 
 
+def random_walk(t: np.ndarray, per_sqrt_h: float, rng: np.random.Generator) -> np.ndarray:
+    """A random walk from 0 at t[0] sampled at times t, growing by `per_sqrt_h` in an hour."""
+    steps = per_sqrt_h * np.sqrt(np.diff(t) / 3600.0) * rng.standard_normal(len(t) - 1)
+    return np.concatenate([[0.0], np.cumsum(steps)])
+
+
 def simulate_dvl(cfg: SensorsConfig, motion: Motion, rng: np.random.Generator) -> DvlData:
     t = _times(motion.t_end_s, cfg.dvl_rate_hz)
     Rt = np.swapaxes(motion.rotation(t), 1, 2)
     v_body = np.einsum("nij,nj->ni", Rt, motion.velocity(t))
-    scale = 1.0 + cfg.dvl_scale_error * rng.standard_normal()
+    scale = 1.0 + cfg.dvl_scale_offset + cfg.dvl_scale_error * rng.standard_normal()
+    if cfg.dvl_misalignment_deg:  # the DVL's axes turned about the vehicle's z
+        c, s = np.cos(np.radians(cfg.dvl_misalignment_deg)), np.sin(np.radians(cfg.dvl_misalignment_deg))
+        v_body = v_body @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     v_meas = scale * v_body + cfg.dvl_noise_mps * rng.standard_normal(v_body.shape)
     valid = bottom_lock(t, cfg.dvl_dropout_per_hour, cfg.dvl_dropout_mean_s, rng)
+    if cfg.dvl_scale_walk_per_sqrt_h:
+        v_meas *= (1.0 + random_walk(t, cfg.dvl_scale_walk_per_sqrt_h, rng))[:, None]
     v_meas[~valid] = np.nan
     return DvlData(t_s=t, velocity_mps=v_meas, valid=valid)
+
+
+def simulate_ins(cfg: SensorsConfig, motion: Motion, rng: np.random.Generator) -> AttitudeData:
+    """An INS's attitude: the true roll and pitch with white noise, the true heading plus an
+    error that starts at N(0, ins_heading_sigma_deg) (its alignment) and walks."""
+    t = _times(motion.t_end_s, cfg.ins_rate_hz)
+    roll, pitch, yaw = matrix_to_euler(motion.rotation(t))
+    start = np.radians(cfg.ins_heading_sigma_deg) * rng.standard_normal()
+    heading_error = start + np.radians(random_walk(t, cfg.ins_heading_walk_deg_per_sqrt_h, rng))
+    tilt = np.radians(cfg.ins_tilt_sigma_deg) * rng.standard_normal((2, len(t)))
+    return AttitudeData(t_s=t, rpy_rad=np.column_stack([roll + tilt[0], pitch + tilt[1],
+                                                        yaw + heading_error]))
+
+
+def simulate_fixes(cfg: FixesConfig, motion: Motion, ping_time_s: np.ndarray,
+                   rng: np.random.Generator) -> FixData | None:
+    """Surface GNSS at the first and last ping and USBL every `usbl_interval_s`, each the true
+    position plus N(0, sigma) per axis, a share of the USBL fixes far off (outliers, which
+    keep their stated sigma); None when there are none."""
+    t_gnss = ping_time_s[[0, -1]] if cfg.gnss else np.zeros(0)
+    t_usbl = (np.arange(ping_time_s[0] + cfg.usbl_interval_s, ping_time_s[-1], cfg.usbl_interval_s)
+              if cfg.usbl_interval_s > 0 else np.zeros(0))
+    t = np.concatenate([t_gnss, t_usbl])
+    if not len(t):
+        return None
+    sigma = np.concatenate([np.full(len(t_gnss), cfg.gnss_sigma_m), np.full(len(t_usbl), cfg.usbl_sigma_m)])
+    xy = motion.position(t)[:, :2] + sigma[:, None] * rng.standard_normal((len(t), 2))
+    outlier = np.r_[np.zeros(len(t_gnss), bool), rng.random(len(t_usbl)) < cfg.usbl_outlier_prob]
+    angle = rng.uniform(0, 2 * np.pi, len(t))
+    size = cfg.usbl_outlier_m * rng.uniform(0.5, 1.5, len(t))
+    xy[outlier] += (size[:, None] * np.column_stack([np.cos(angle), np.sin(angle)]))[outlier]
+    order = np.argsort(t, kind="stable")
+    return FixData(t_s=t[order], xy_m=xy[order], sigma_m=sigma[order])
 
 
 def simulate_depth(cfg: SensorsConfig, motion: Motion, rng: np.random.Generator) -> DepthData:

@@ -10,7 +10,8 @@ import numpy as np
 from bathyslam.config import SimulationConfig
 from bathyslam.errors import ConfigError
 from bathyslam.sim.mbes import simulate_pings
-from bathyslam.sim.sensors import simulate_depth, simulate_dvl, simulate_imu
+from bathyslam.sim.sensors import (simulate_depth, simulate_dvl, simulate_fixes, simulate_imu,
+                                   simulate_ins)
 from bathyslam.sim.terrain import Terrain, make_terrain
 from bathyslam.sim.trajectory import Motion, route_bounds, simulate_motion
 from bathyslam.survey import Survey
@@ -40,8 +41,9 @@ def scaled(cfg: SimulationConfig) -> SimulationConfig:
 def simulate(cfg: SimulationConfig, seed: int, name: str = "synthetic") -> SimulationResult:
     """Simulate a full survey with ground truth; the same (cfg, seed) gives the same arrays."""
     cfg = scaled(cfg)
-    rng_terrain, rng_motion, rng_mbes, rng_imu, rng_dvl, rng_depth = (
-        np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(6))
+    # streams by index: a new one appended leaves the earlier ones (and their surveys) as they were
+    rng_terrain, rng_motion, rng_mbes, rng_imu, rng_dvl, rng_depth, rng_ins, rng_fixes = (
+        np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(8))
     terrain = make_terrain(cfg.terrain, route_bounds(cfg.trajectory), rng_terrain)
     motion = simulate_motion(cfg.trajectory, terrain.height, rng_motion, cfg.sensors.imu_rate_hz)
     ping_time_s = np.arange(int(motion.t_end_s * cfg.mbes.ping_rate_hz)) / cfg.mbes.ping_rate_hz
@@ -54,6 +56,9 @@ def simulate(cfg: SimulationConfig, seed: int, name: str = "synthetic") -> Simul
         imu=simulate_imu(cfg.sensors, motion, rng_imu),
         dvl=simulate_dvl(cfg.sensors, motion, rng_dvl),
         depth=simulate_depth(cfg.sensors, motion, rng_depth),
+        attitude=(simulate_ins(cfg.sensors, motion, rng_ins) if cfg.sensors.heading_source == "ins"
+                  else None),
+        fixes=simulate_fixes(cfg.fixes, motion, ping_time_s, rng_fixes),
         true_poses=motion.poses(ping_time_s),
         meta={"name": name, "source": "bathyslam simulator", "seed": seed,
               "simulation": cfg.model_dump(mode="json"), "mbes_stats": stats},
