@@ -52,7 +52,8 @@ def main() -> None:
         bad = false_loops(truth[pings, :2, 3], round(0.2 * len(loops)), r.d, cov,
                           np.random.default_rng(0))
         injected = optimise(prep.dr.poses[pings], list(result.odometry), [*loops, *bad], cfg.graph,
-                            absolute=result.absolute, scale=result.scale)
+                            absolute=result.absolute, batch=result.batch,
+                            start=result.start, fixes=result.fixes)
         poses = correct_poses(prep.dr.poses, prep.dr.distance_m, pings, injected.poses)
         a_bad = ate(poses, truth)["ate_rmse_m"]
         rows.append(f"| {name} | {rep.loops_proposed} / {rep.verified} / {rep.loops_kept} | "
