@@ -244,7 +244,8 @@ class FixesConfig(StrictModel):
     """Absolute position fixes the simulated survey carries (`Survey.fixes`)."""
 
     gnss: bool = Field(False, description="surface GNSS fixes at the start and the end of the dive")
-    gnss_sigma_m: float = Field(2.0, gt=0, description="their error, 1 sigma per horizontal axis")
+    gnss_sigma_m: float = Field(1.0, gt=0, description="their error, 1 sigma per horizontal axis "
+                                "(a standard receiver: about 2.5 m horizontal at 95 %)")
     usbl_interval_s: float = Field(0.0, ge=0, description="a USBL fix every this many seconds "
                                    "(0: none)")
     usbl_sigma_m: float = Field(3.0, gt=0, description="USBL error, 1 sigma per horizontal axis")
