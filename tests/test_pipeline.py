@@ -95,6 +95,9 @@ def test_loops_fix_the_trajectory_and_the_map(small_run):
     assert r.log.stages["verification"]["accepted"] >= 40
     assert ev["loops"]["verified"]["error_over_0p1d"] == 0
     assert ev["optimised"]["ate_rmse_m"] <= 0.1 * ev["dr"]["ate_rmse_m"]
+    # the jumps are no DVL error: a calibration fitted to them (an 18 % scale, 31 m ATE)
+    # lies far outside its prior and is disowned
+    assert r.log.stages["graph"]["calibration"]["disowned"]
     mp = r.log.stages["mapping"]
     assert mp["after"]["consistency_mean_m"] <= 0.5 * mp["before"]["consistency_mean_m"]
 
