@@ -4,7 +4,7 @@ GNSS at the start and the end).
 
     .venv/bin/python benchmarks/bench_error_models.py [--families gyro ...] [--levels mild]
         [--fixes none gnss usbl] [--configs synthetic antarctica] [--seed 7]
-        [--set graph.heading_model=relative ...] [--label NAME]
+        [--set graph.heading_model=none ...] [--label NAME]
 
 Each case simulates the demo survey (`configs/synthetic.yaml`'s, seed 7 unless --seed) with
 `simulation.sensors.family` and `level` set, and fixes: none, surface GNSS at the start and
@@ -79,15 +79,12 @@ def measure(config: str, family: str, level: str, fixes: str, seed: int, extra: 
             "consistency_dr": rep.consistency_m.dr, "consistency": rep.consistency_m.optimised,
             "kept": rep.loops_kept, "precision": rep.kept_truth.precision if rep.kept_truth else None,
             "heading": graph.get("heading"), "calibration": graph.get("calibration"),
-            "fixes_factors": graph.get("fixes"), "north_turn_deg": graph.get("north_turn_deg"),
-            "odometry_scale_error": graph.get("odometry_scale_error"), "wall_s": round(time.perf_counter() - t0, 1)}
+            "fixes_factors": graph.get("fixes"), "wall_s": round(time.perf_counter() - t0, 1)}
 
 
 def row(r: dict) -> str:
     ratio = r["ate"] / r["ate_dr"]
-    heading = r.get("heading") or ({"model": f"turn {r['north_turn_deg']:+.2f} deg"}
-                                   if r.get("north_turn_deg") is not None else {})
-    cal = r.get("calibration") or {"scale": r.get("odometry_scale_error")}
+    heading, cal = r.get("heading") or {}, r.get("calibration") or {}
     return (f"| {r['config']} | {r['family']} | {r['level']} | {r['fixes']} | {r['ate_dr']:.2f} | "
             f"{r['ate']:.2f} | **{ratio:.2f}** | {r['consistency_dr']:.3f} -> {r['consistency']:.3f} | "
             f"{r['kept']} | {heading.get('model', '-')} | {_pct(cal.get('scale'))} | "
