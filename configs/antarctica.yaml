@@ -7,6 +7,7 @@ seed: 0
 dataset:
   format: auvlib
   path: null                # FILL IN: path to antarctica_2019.cereal
+  fixes: null               # optional: GNSS / USBL fixes CSV (time, lat,lon or x,y, sigma_m)
 submaps:
   keyframe_spacing_m: 50.0
   crop_half_size_m: 100.0   # d = 100 m for the deep sea

@@ -7,6 +7,7 @@ seed: 0
 dataset:
   format: seaward
   path: null                # FILL IN: folder holding odom.csv and pcds/
+  fixes: null               # optional: GNSS / USBL fixes CSV (time, lat,lon or x,y, sigma_m)
 submaps:
   keyframe_spacing_m: 5.0
   crop_half_size_m: 10.0    # d = 10 m for rivers and lakes

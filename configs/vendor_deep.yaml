@@ -9,6 +9,7 @@ seed: 0
 dataset:
   format: auto
   path: null                # FILL IN: the survey file
+  fixes: null               # optional: GNSS / USBL fixes CSV (time, lat,lon or x,y, sigma_m)
   crs: auto
 submaps:
   keyframe_spacing_m: 50.0
