@@ -161,7 +161,8 @@ def test_simulate_as_cereal_and_run_the_antarctica_config(tmp_path):
     cfg = tiny_yaml(tmp_path, preset="deep")
     text = cfg.read_text().replace("preset: shallow", "preset: deep")
     cfg.write_text(text)
-    out = bathyslam("simulate", str(cfg), "-o", str(tmp_path / "sim"), "--format", "auvlib")
+    out = bathyslam("simulate", str(cfg), "-o", str(tmp_path / "sim"), "--format", "auvlib",
+                    "--set", "simulation.fixes.gnss=true")
     assert out.returncode == 0, out.stderr
     cereal = tmp_path / "sim" / "tiny.cereal"
     info = json.loads(bathyslam("info", str(cereal), "--json").stdout)
@@ -169,9 +170,14 @@ def test_simulate_as_cereal_and_run_the_antarctica_config(tmp_path):
     assert info["start_time_s"] > 1.5e9  # POSIX time stamps, as in real files
     run = bathyslam("run", str(ROOT / "configs/antarctica.yaml"), "-o", str(tmp_path / "run"),
                     "--no-viz", "--set", f"dataset.path={cereal}",
-                    "--set", f"dataset.truth={tmp_path / 'sim' / 'truth'}")
+                    "--set", f"dataset.truth={tmp_path / 'sim' / 'truth'}",
+                    "--set", f"dataset.fixes={tmp_path / 'sim' / 'fixes.csv'}")
     assert run.returncode == 0, run.stderr
     report = json.loads((tmp_path / "run" / "report.json").read_text())
+    # the surface GNSS fixes at both ends, on the file's clock: the end one pulls the track in
+    start, end = report["stages"]["graph"]["fixes"]
+    assert start["keyframe"] == 0 and end["residual_m"] < end["residual_dr_m"]
+    assert all(f["kept"] and f["residual_m"] < 4 * f["sigma_m"] for f in (start, end))
     nav = report["evaluation"]["navigation"]
     assert report["stages"]["navigation"]["mode"] == "provided" and report["survey"]["ground_truth"]
     # the file's navigation is the simulator's dead reckoning: it drifted from the truth
