@@ -69,6 +69,18 @@ class Georef:
             np.asarray(x) + self.origin_m[0], np.asarray(y) + self.origin_m[1])
         return np.asarray(lat), np.asarray(lon)
 
+    def grid_factors(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Grid convergence (deg; a grid bearing is the true bearing minus it) and point
+        scale (projected metres per metre on the ellipsoid) at local positions, from PROJ.
+
+        A vendor heading is a true heading and a beam's offset a length on the ground: on a
+        UTM grid 3 km from nadir they would land 20 m off (0.4 deg) and 4 m off (scale 1.0014)
+        without these."""
+        lat, lon = self.to_wgs84(x, y)
+        f = _proj(self.crs).get_factors(np.atleast_1d(lon), np.atleast_1d(lat))
+        return (np.asarray(f.meridian_convergence, dtype=np.float64).reshape(np.shape(lat)),
+                np.sqrt(np.asarray(f.areal_scale, dtype=np.float64)).reshape(np.shape(lat)))
+
     def meta(self, first_xy: tuple[float, float]) -> dict:
         """The survey-meta entries: CRS, origin, and the WGS84 position of `first_xy` (local)."""
         lat, lon = self.to_wgs84(float(first_xy[0]), float(first_xy[1]))
@@ -80,6 +92,14 @@ def reproject(x: np.ndarray, y: np.ndarray, src: str, dst: str) -> tuple[np.ndar
     """Projected coordinates from one CRS to another."""
     a, b = _transformer(src, dst).transform(x, y)
     return np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+
+
+@functools.lru_cache(maxsize=16)
+def _proj(crs: str):
+    """A (cached) pyproj projection, for its scale and convergence factors."""
+    from pyproj import Proj
+
+    return Proj(crs)
 
 
 @functools.lru_cache(maxsize=16)

@@ -80,22 +80,24 @@ def _posix(iso: str) -> float:
 
 def write_gsf(path: str | Path, survey: Survey, poses: np.ndarray, georef) -> Path:
     """Write `survey` georeferenced by `poses` (local frame of `georef`) as GSF swath pings:
-    levelled along/across/depth (below z = 0) around each ping, its position and heading."""
+    levelled along/across/depth (below z = 0) around each ping, its position and true heading
+    (the grid's convergence and scale undone, as a vendor file holds them)."""
     gsfu = require("GSFU.gsfu", "writing GSF")
     world = survey.world_soundings(poses)
     lat, lon = georef.to_wgs84(poses[:, 0, 3], poses[:, 1, 3])
     yaw = np.arctan2(poses[:, 1, 0], poses[:, 0, 0])
+    convergence, scale = georef.grid_factors(poses[:, 0, 3], poses[:, 1, 3])
     path = Path(path)
     writer = gsfu.gsf(str(path))
     writer.write_header()
     for k in range(survey.n_pings):
         w = world[survey.ping_offsets[k]:survey.ping_offsets[k + 1]]
         dx, dy = w[:, 0] - poses[k, 0, 3], w[:, 1] - poses[k, 1, 3]
-        c, s = np.cos(yaw[k]), np.sin(yaw[k])
+        c, s = np.cos(yaw[k]) / scale[k], np.sin(yaw[k]) / scale[k]
         ping = gsfu.new_swath_bathymetry_ping()
         ping.update(PingTime=float(survey.ping_time_s[k]), Latitude_deg=float(lat[k]),
                     Longitude_deg=float(lon[k]), NumberBeams=len(w),
-                    Heading_deg=float(np.degrees(np.pi / 2 - yaw[k]) % 360.0))
+                    Heading_deg=float((np.degrees(np.pi / 2 - yaw[k]) + convergence[k]) % 360.0))
         ping["Beams"] = {"Depth_m": -w[:, 2], "AlongTrack_m": c * dx + s * dy,
                          "AcrossTrack_m": s * dx - c * dy}
         writer.write_swath_bathymetry_ping(ping)

@@ -5,7 +5,10 @@ across-track (starboard) and depth (down) in a level frame aligned with the head
 to a reference point whose position comes in geographic fixes. So a ping's pose is level
 (roll = pitch = 0) with the ENU yaw of its heading, at its reference point's projected
 position interpolated by time; its soundings go into the vehicle frame as (along, -across,
--depth). A flat seabed stays flat however the vessel rolled. Raw sonar data (XTF's R2Sonic
+-depth). A flat seabed stays flat however the vessel rolled. The heading is true, the
+offsets are lengths on the ground: on the projected grid the yaw is the grid bearing (true
+heading less the grid convergence) and plan offsets are scaled by the grid's point scale, so
+the soundings land where a geodesic from the ping's own fix puts them. Raw sonar data (XTF's R2Sonic
 packets) give the soundings in the sonar's own frame instead, with the ping's roll and pitch
 (roll positive port up, pitch positive bow up, as the files state them) put into its pose.
 """
@@ -44,11 +47,45 @@ class Swaths:
     pitch_deg: np.ndarray | None = None
 
 
+@dataclass(frozen=True)
+class Selection:
+    """Which swath pings and soundings a survey keeps, in the survey's order: pings sorted by
+    time, those outside the position records dropped, pings of one time stamp (dual heads)
+    merged, soundings that are not finite dropped."""
+
+    ping: np.ndarray  # (P,) swath ping of each survey ping (the first of a merged time)
+    counts: np.ndarray  # (P,) soundings of each survey ping
+    source: np.ndarray  # (N,) swath sounding of each survey sounding
+    outside: int  # pings dropped outside the position records
+    non_finite: int  # soundings dropped
+
+    @classmethod
+    def of(cls, sw: Swaths, fix_time_s: np.ndarray, path) -> Selection:
+        order = np.argsort(sw.time_s, kind="stable")
+        if np.any(np.diff(order) < 0):
+            log.warning("%s: pings are not in time order; sorted them", path)
+        t = sw.time_s[order]
+        inside = (t >= fix_time_s[0] - FIX_SLACK_S) & (t <= fix_time_s[-1] + FIX_SLACK_S)
+        if not inside.any():
+            raise SurveyFormatError(f"{path}: no ping lies within the position records' time span")
+        order, t = order[inside], t[inside]
+        counts = np.diff(sw.offsets)[order]
+        source = sounding_index(sw.offsets[order], counts)
+        first = np.r_[True, np.diff(t) > 0]
+        group = np.cumsum(first) - 1  # survey ping of each kept swath ping
+        finite = np.isfinite(sw.along_m[source]) & np.isfinite(sw.across_m[source]) \
+            & np.isfinite(sw.depth_m[source])
+        ping_of = np.repeat(group, counts)[finite]
+        return cls(ping=order[first], counts=np.bincount(ping_of, minlength=int(first.sum())),
+                   source=source[finite], outside=int((~inside).sum()),
+                   non_finite=int((~finite).sum()))
+
+
 def swaths_to_survey(sw: Swaths, *, path, source: str, crs: str = "auto",
                      dropped: dict | None = None) -> Survey:
-    """Georeference the swaths: sort pings by time, merge pings of one time (dual heads),
-    interpolate each ping's position, project to the CRS and move to the local frame."""
-    dropped = dict(dropped or {})
+    """Georeference the swaths (`Selection` of the pings), interpolate each ping's position,
+    project it, turn its true heading into a grid bearing and its soundings' plan offsets
+    into grid metres (`Georef.grid_factors`), and move to the local frame."""
     if len(sw.time_s) == 0:
         raise SurveyFormatError(f"{path}: no depth pings")
     if len(sw.fix_time_s) == 0:
@@ -60,48 +97,50 @@ def swaths_to_survey(sw: Swaths, *, path, source: str, crs: str = "auto",
         raise SurveyFormatError(f"{path}: no finite position record")
     georef = Georef.for_fixes(flat, flon, crs)
     fx, fy = georef.project(flat, flon)
-
-    order = np.argsort(sw.time_s, kind="stable")
-    if np.any(np.diff(order) < 0):
-        log.warning("%s: pings are not in time order; sorted them", path)
-    counts = np.diff(sw.offsets)[order]
-    beam = sounding_index(sw.offsets[order], counts)
-    t = sw.time_s[order]
-    inside = (t >= ft[0] - FIX_SLACK_S) & (t <= ft[-1] + FIX_SLACK_S)
-    dropped["outside_position_records"] = int((~inside).sum())
-    keep_beam = np.repeat(inside, counts)
-    beam, counts, order, t = beam[keep_beam], counts[inside], order[inside], t[inside]
-    if not len(t):
-        raise SurveyFormatError(f"{path}: no ping lies within the position records' time span")
-    first = np.r_[True, np.diff(t) > 0]  # merge pings of one time stamp (e.g. two heads)
-    group = np.cumsum(first) - 1
-    counts = np.bincount(group, weights=counts).astype(np.int64)
-    t, order = t[first], order[first]
-
-    xyz = np.column_stack([sw.along_m[beam], -sw.across_m[beam], -sw.depth_m[beam]])
-    finite = np.isfinite(xyz).all(axis=1)
-    dropped["non_finite_soundings"] = int((~finite).sum())
-    ping_of = np.repeat(np.arange(len(t)), counts)[finite]
-    counts = np.bincount(ping_of, minlength=len(t))
+    sel = Selection.of(sw, ft, path)
+    t, ping = sw.time_s[sel.ping], sel.ping
     x, y = _interp(t, ft, fx), _interp(t, ft, fy)
+    convergence, scale = georef.grid_factors(x, y)
+    xyz = np.column_stack([sw.along_m[sel.source], -sw.across_m[sel.source],
+                           -sw.depth_m[sel.source]])
     zero = np.zeros(len(t))
-    roll = zero if sw.roll_deg is None else np.radians(sw.roll_deg[order])
-    pitch = zero if sw.pitch_deg is None else -np.radians(sw.pitch_deg[order])  # y is port
-    R = euler_to_matrix(roll, pitch, np.radians(90.0 - sw.heading_deg[order]))
-    poses = make_poses(R, np.column_stack([x, y, sw.ref_up_m[order]]))
+    roll = zero if sw.roll_deg is None else np.radians(sw.roll_deg[ping])
+    pitch = zero if sw.pitch_deg is None else -np.radians(sw.pitch_deg[ping])  # y is port
+    xyz = _grid_scaled(xyz, euler_to_matrix(roll, pitch, zero), scale, sel.counts)
+    R = euler_to_matrix(roll, pitch, np.radians(90.0 - (sw.heading_deg[ping] - convergence)))
+    poses = make_poses(R, np.column_stack([x, y, sw.ref_up_m[ping]]))
+    dropped = {**(dropped or {}), "outside_position_records": sel.outside,
+               "non_finite_soundings": sel.non_finite}
     meta = {"source": source, "dropped": dropped, "levelled_soundings": sw.roll_deg is None,
+            "grid_convergence_deg": [float(convergence.min()), float(convergence.max())],
+            "grid_scale": [float(scale.min()), float(scale.max())],
             **georef.meta((float(x[0]), float(y[0])))}
-    return Survey(ping_time_s=t, soundings=xyz[finite],
-                  ping_offsets=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+    return Survey(ping_time_s=t, soundings=xyz,
+                  ping_offsets=np.concatenate([[0], np.cumsum(sel.counts)]).astype(np.int64),
                   provided_poses=poses, meta=meta)
 
 
+def _grid_scaled(xyz: np.ndarray, level: np.ndarray, scale: np.ndarray,
+                 counts: np.ndarray) -> np.ndarray:
+    """Vehicle-frame soundings whose level plan offsets are scaled by their ping's grid scale
+    (level^T diag(k, k, 1) level per ping: for levelled soundings, x and y times k)."""
+    S = np.einsum("pji,pj,pjk->pik", level, np.column_stack([scale, scale, np.ones_like(scale)]),
+                  level)
+    return np.einsum("nij,nj->ni", np.repeat(S, counts, axis=0), xyz)
+
+
+VELOCITY_BASELINE_S = 1.0  # extrapolation's velocity spans at least this: burst fixes 0.4 ms apart
+
+
 def _interp(t: np.ndarray, ft: np.ndarray, fv: np.ndarray) -> np.ndarray:
-    """Linear in time between fixes, and extrapolated with the first / last fixes' velocity
-    for pings just outside them (within FIX_SLACK_S)."""
+    """Linear in time between fixes, and extrapolated for pings just outside them (within
+    FIX_SLACK_S) with the velocity over the first / last `VELOCITY_BASELINE_S` of fixes."""
     out = np.interp(t, ft, fv)
     if len(ft) > 1:
-        for end, (a, b) in ((t < ft[0], (0, 1)), (t > ft[-1], (-2, -1))):
-            rate = (fv[b] - fv[a]) / max(ft[b] - ft[a], 1e-9)
-            out[end] = fv[b if b == -1 else a] + rate * (t[end] - ft[b if b == -1 else a])
+        a = min(int(np.searchsorted(ft, ft[0] + VELOCITY_BASELINE_S)), len(ft) - 1)
+        b = max(int(np.searchsorted(ft, ft[-1] - VELOCITY_BASELINE_S, side="right")) - 1, 0)
+        for end, (i, j, at) in ((t < ft[0], (0, a, 0)), (t > ft[-1], (b, -1, -1))):
+            span = ft[j] - ft[i]
+            rate = (fv[j] - fv[i]) / span if span > 0 else 0.0
+            out[end] = fv[at] + rate * (t[end] - ft[at])
     return out

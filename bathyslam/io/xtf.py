@@ -6,7 +6,8 @@ the array (A0 equi-angle or A2 stepped; negative to port, radians), with the sou
 the array's mount tilt in its header (H0). The soundings are placed in the sonar frame
 (range r at angle a: across r sin a to starboard, depth r cos a) and the ping takes the roll,
 pitch and heading of the attitude records and the position of the navigation records, both
-interpolated to its time. pyxtf has no decoder for packet 65 (it returns the raw bytes).
+interpolated to its time. The navigation's sub-second field counts 0.1 ms (9080 beside the
+attitude's 908 ms), whatever its name says. pyxtf has no decoder for packet 65 (it returns the raw bytes).
 """
 
 from __future__ import annotations
@@ -47,7 +48,7 @@ def read_xtf(path: str | Path, crs: str = "auto") -> Survey:
     att = kinds.get(int(pyxtf.XTFHeaderType.attitude), [])
     if not att:
         raise SurveyFormatError(f"{path}: no attitude records; the pings cannot be levelled")
-    nav_t = np.array([_posix(n, n.Microsecond * 1e-6) for n in nav])
+    nav_t = np.array([_posix(n, n.Microsecond * 1e-4) for n in nav])  # 0.1 ms units, not us
     att_t = np.array([_posix(a, a.Millisecond * 1e-3) for a in att])
     t = np.array([p[0] for p in pings])
     order = np.argsort(att_t, kind="stable")
