@@ -223,6 +223,8 @@ def _with_status(cfg, run_dir: Path, work, again: list[str]):
             def notify(stage: str, entry: dict | None) -> None:
                 if entry is None:
                     status.update(f"{stage} ...")
+                elif "said" in entry:
+                    console.log(entry["said"], markup=False, highlight=False)
                 else:
                     console.log(f"{stage} done in {entry['seconds']:.1f} s")
 
@@ -251,7 +253,7 @@ def _print_run(cfg, report: dict, run_dir: Path) -> None:
     console.print(table)
     console.print(_results_table(cfg, rep))
     if rep.no_loops_because:
-        console.print(f"[yellow]no loops searched[/]: {rep.no_loops_because}")
+        console.print(f"[yellow]no loops[/]: {rep.no_loops_because}")
     console.print(f"outputs in {run_dir}")
 
 
@@ -314,16 +316,20 @@ def export(run_dir: Path = typer.Argument(..., metavar="RUN_DIR",
                                           help="a folder written by `run`, e.g. runs/demo"),
            crs: Optional[str] = typer.Option(None, "--crs",
                                              help="reproject into this CRS, e.g. EPSG:32631 (for "
-                                                  "a run without a CRS: the one it is in)")
+                                                  "a run without a CRS: the one it is in); "
+                                                  "EPSG:4326 writes a geographic grid"),
+           cell: Optional[float] = typer.Option(None, "--cell", min=1e-3,
+                                                help="grid cell in metres on the ground (default: "
+                                                     "the run's)")
            ) -> None:
     """Write a run's georeferenced products again (map_before.tif, map_after.tif,
-    soundings_after.laz) from its PLY maps, in its CRS or another.
+    soundings_after.laz) from its PLY maps, in its CRS or another, at its cell or another.
 
-    Example: python -m bathyslam export runs/demo --crs EPSG:25831"""
+    Example: python -m bathyslam export runs/demo --crs EPSG:4326 --cell 2"""
     from bathyslam.products import export_run
 
     with console.status(f"exporting {run_dir} ..."):
-        out = export_run(run_dir, crs)
+        out = export_run(run_dir, crs, cell)
     console.print(f"wrote {', '.join(out['files'])} in {out['crs'] or 'the local frame (no CRS)'}"
                   f" at {out['grid_cell_m']:g} m cells into {run_dir}")
 
@@ -397,12 +403,23 @@ def dump_config_cmd(config: Path = typer.Argument(..., metavar="CONFIG",
                                                   help="config to resolve, e.g. configs/antarctica.yaml"),
                     overrides: Optional[List[str]] = SetOption) -> None:
     """Print the effective config with every default and preset value filled in: every key
-    `--set` accepts.
+    `--set` accepts; "auto" scales and format as they are for the survey it names (read for
+    them), or left "auto" when it names none.
 
     Example: python -m bathyslam dump-config configs/synthetic.yaml --set seed=3"""
     from bathyslam.config import dump_config
 
-    console.print(dump_config(_load(config, overrides)), markup=False, highlight=False)
+    cfg = _load(config, overrides)
+    named = cfg.dataset.format == "synthetic" or cfg.dataset.path is not None
+    if named and (not cfg.scales_resolved or cfg.dataset.format == "auto"):
+        from bathyslam.io import open_survey
+        from bathyslam.scales import for_survey
+
+        with err_console.status("reading the survey for the values in effect ..."):
+            cfg, line = for_survey(cfg, open_survey(cfg))
+        if line:
+            err_console.print(line, markup=False, highlight=False)
+    console.print(dump_config(cfg), markup=False, highlight=False)
 
 
 class _OneLineFormatter(logging.Formatter):

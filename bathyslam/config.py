@@ -38,6 +38,19 @@ def _cap(value: Any) -> int | str:
 
 
 Cap = Annotated[int | Literal["auto"], PlainValidator(_cap)]  # a per-keyframe cap
+
+
+def _length(value: Any) -> float | str:
+    """A length the survey can set: "auto" or a finite number of metres > 0."""
+    if value == "auto":
+        return value
+    if isinstance(value, (int, float)) and not isinstance(value, bool) \
+            and math.isfinite(value) and value > 0:
+        return float(value)
+    raise ValueError("expected auto or a finite number of metres > 0")
+
+
+Length = Annotated[float | Literal["auto"], PlainValidator(_length)]  # "auto": scales.py
 MAX_WORKERS = 1024
 
 
@@ -319,11 +332,13 @@ class NavigationConfig(StrictModel):
 class SubmapConfig(StrictModel):
     """Keyframes and their submaps (paper III-B)."""
 
-    keyframe_spacing_m: float = Field(gt=0, description="travel between keyframes")
+    keyframe_spacing_m: Length = Field("auto", description="travel between keyframes (auto: d / 2)")
     half_window_pings: int = Field(250, ge=0, description="+-n pings accumulated (ref. 250)")
     crop: Literal["square", "cylinder"] = "square"
     crop_frame: Literal["world", "vehicle"] = "world"
-    crop_half_size_m: float = Field(gt=0, description="d: 100 m deep sea, 10 m rivers/lakes")
+    crop_half_size_m: Length = Field(
+        "auto", description="d: 100 m deep sea, 10 m rivers/lakes (auto: from the survey's depth "
+        "and swath width, scales.py)")
     n_points: int = Field(8192, ge=16, description="points sampled per submap (ref. 8192)")
     min_points: int = Field(1024, ge=16, description="keyframes with fewer cropped points are skipped")
 
@@ -502,8 +517,12 @@ class MappingConfig(StrictModel):
     line_turn_deg: float = Field(20.0, gt=0, description="heading change that ends a survey line")
     line_window_frac: float = Field(0.2, gt=0, description="track either side for that change / d")
     min_line_frac: float = Field(1.0, ge=0, description="shortest survey line kept / d")
-    grid_cell_m: float | None = Field(None, gt=0, description="cell of the GeoTIFF depth grids "
-                                      "(default: cell_frac * d)")
+    grid_cell_m: Length = Field("auto", description="cell of the GeoTIFF / BAG depth grids (auto: "
+                                "NOAA's resolution for the depth, coarsened until the soundings "
+                                "fill it, scales.py)")
+    vertical: Literal["depth", "elevation"] = Field(
+        "depth", description="z of the grids and the LAZ: depth (positive down) or elevation "
+        "(positive up), from the survey's vertical reference")
     write_ply: bool = Field(True, description="write map_before.ply and map_after.ply")
     write_laz: bool = Field(True, description="write soundings_after.laz")
     recording_points: int = Field(1_000_000, ge=1000, description="points per map in recording.rrd")
@@ -532,7 +551,7 @@ class BathySlamConfig(StrictModel):
     dataset: DatasetConfig = DatasetConfig()
     simulation: SimulationConfig | None = None
     navigation: NavigationConfig = NavigationConfig()
-    submaps: SubmapConfig
+    submaps: SubmapConfig = SubmapConfig()
     pcss: PcssConfig = PcssConfig()
     verification: VerificationConfig = VerificationConfig()
     graph: GraphConfig = GraphConfig()
@@ -544,11 +563,18 @@ class BathySlamConfig(StrictModel):
 
     @model_validator(mode="after")
     def _check_dataset(self) -> BathySlamConfig:
-        if self.dataset.format == "auto" and self.dataset.path is None:
-            self.dataset.format = "synthetic"
+        if self.dataset.format == "auto" and self.dataset.path is None and (
+                "dataset" not in self.model_fields_set or self.simulation is not None):
+            self.dataset.format = "synthetic"  # no dataset named at all: the built-in survey
         if self.dataset.format == "synthetic" and self.simulation is None:
             self.simulation = SimulationConfig()
         return self
+
+    @property
+    def scales_resolved(self) -> bool:
+        """Whether d, the keyframe spacing and the grid cell are numbers (`scales.for_survey`)."""
+        return "auto" not in (self.submaps.crop_half_size_m, self.submaps.keyframe_spacing_m,
+                              self.mapping.grid_cell_m)
 
     @property
     def name(self) -> str:
@@ -713,8 +739,11 @@ def load_config(path: str | Path, overrides: Sequence[str] = ()) -> BathySlamCon
 def dump_config(config: BathySlamConfig) -> str:
     """The effective config as YAML (what a run used, every default filled in), and in a
     closing comment the numbers its "auto" caps stand for."""
+    text = yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False)
+    if "auto" in (config.submaps.crop_half_size_m, config.submaps.keyframe_spacing_m):
+        return text + "# auto scales are set from the survey when it is read (scales.py)\n"
     top_k, per_query = search_caps(config)
-    return (yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False)
+    return (text
             + f"# caps per keyframe ({keyframes_per_pass(config.submaps)} keyframes a pass): "
             f"pcss.retrieval_top_k {config.pcss.retrieval_top_k} = {top_k}, "
             f"verification.max_per_query {config.verification.max_per_query} = {per_query}"

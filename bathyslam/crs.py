@@ -22,8 +22,9 @@ def utm_epsg(lat_deg: float, lon_deg: float) -> int:
     return (32600 if lat_deg >= 0 else 32700) + zone
 
 
-def parse_crs(crs: str) -> str:
-    """'EPSG:32631' from 'EPSG:32631', 'epsg:32631' or '32631'; raises one line otherwise."""
+def parse_crs(crs: str, *, projected: bool = True, what: str = "dataset.crs") -> str:
+    """'EPSG:32631' from 'EPSG:32631', 'epsg:32631' or '32631'; raises one line otherwise, and
+    for a geographic CRS where a `projected` (metric) one is needed."""
     from pyproj import CRS
     from pyproj.exceptions import CRSError
 
@@ -31,12 +32,12 @@ def parse_crs(crs: str) -> str:
     try:
         parsed = CRS.from_user_input(int(text) if text.isdigit() else text)
     except CRSError:
-        raise BathyslamError(f"dataset.crs: {crs!r} is not a CRS pyproj knows") from None
+        raise BathyslamError(f"{what}: {crs!r} is not a CRS pyproj knows") from None
     code = parsed.to_epsg()
     if code is None:
-        raise BathyslamError(f"dataset.crs: {crs!r} has no EPSG code")
-    if parsed.is_geographic:
-        raise BathyslamError(f"dataset.crs: {crs!r} is geographic; give a projected (metric) CRS")
+        raise BathyslamError(f"{what}: {crs!r} has no EPSG code")
+    if projected and parsed.is_geographic:
+        raise BathyslamError(f"{what}: {crs!r} is geographic; give a projected (metric) CRS")
     return f"EPSG:{code}"
 
 

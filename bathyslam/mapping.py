@@ -190,16 +190,21 @@ def plot_maps(grids: MapGrids, c_before: Consistency, c_after: Consistency, path
 @dataclass(frozen=True)
 class SoundingFields:
     """What each sounding carries into the PLY and LAZ maps: its ping, survey line (-1: in a
-    turn) and ping time; made once for every map of a run (each is as long as the survey)."""
+    turn), ping time and line file; made once for every map of a run (each is as long as
+    the survey)."""
 
     ping: np.ndarray  # (N,) uint32
     line: np.ndarray  # (N,) int32
     time_s: np.ndarray  # (N,) float64
+    file: np.ndarray  # (N,) int32, index into the survey's meta["files"] (0: one file)
 
     @classmethod
     def of(cls, survey: Survey, lines: np.ndarray) -> "SoundingFields":
         ping = survey.ping_index()
-        return cls(ping.astype(np.uint32), lines[ping].astype(np.int32), survey.ping_time_s[ping])
+        file = np.zeros(len(ping), np.int32) if survey.ping_file is None \
+            else survey.ping_file[ping].astype(np.int32)
+        return cls(ping.astype(np.uint32), lines[ping].astype(np.int32), survey.ping_time_s[ping],
+                   file)
 
 
 def write_map_ply(path: Path, survey: Survey, world: np.ndarray, fields: SoundingFields) -> Path:
@@ -209,4 +214,4 @@ def write_map_ply(path: Path, survey: Survey, world: np.ndarray, fields: Soundin
     comments = (f"crs {survey.meta.get('crs') or 'none (local frame)'}",
                 f"origin_m {e:.3f} {n:.3f} (add to x, y for the CRS coordinates)")
     return write_ply(path, world, comments, ping=fields.ping, line=fields.line,
-                     time=fields.time_s)
+                     time=fields.time_s, file=fields.file)

@@ -36,12 +36,15 @@ from bathyslam.loops import LoopRecord, counts, rejection_reasons
 from bathyslam.mapping import (Consistency, MapGrids, SoundingFields, consistency, correct_poses,
                                map_grids, plot_maps, survey_lines, write_map_ply)
 from bathyslam.navigation import DeadReckoning, dead_reckon
-from bathyslam.products import products_entry, write_products
+from bathyslam.pcss.detector import recent_gap_pings
+from bathyslam.products import products_entry, vertical_of, write_products
 from bathyslam.report import RunReport
 from bathyslam.run_folder import PlainFolder, RunFolder
+from bathyslam.scales import for_survey
 from bathyslam.submaps import Keyframe, build_keyframes
 from bathyslam.summary import survey_summary
 from bathyslam.survey import Survey
+from bathyslam.track import write_track
 from bathyslam.trajectory_io import write_tum
 
 log = logging.getLogger(__name__)
@@ -76,6 +79,10 @@ class StageLog:
         entry["seconds"] = round(time.perf_counter() - start, 3)
         entry["status"] = "done"
         self.notify(name, entry)
+
+    def say(self, line: str) -> None:
+        """A line for whoever watches the run (the CLI prints it), e.g. the scales chosen."""
+        self.notify(line, {"said": line})
 
     def record(self, name: str, seconds: float, **facts: Any) -> None:
         """A stage timed elsewhere (the SLAM core interleaves detection, verification, graph)."""
@@ -135,6 +142,39 @@ def _warn_past_gate(loops: list[LoopRecord], cfg: BathySlamConfig) -> None:
                 "understated (navigation.provided_sigma_frac, or the DR noise settings)",
                 len(loops), sigmas, cfg.pcss.gate_sigmas, kept)
 
+def _mappable(survey: Survey) -> Survey:
+    """The survey, unless none of its pings has a sounding (one line)."""
+    if survey.n_soundings == 0 and survey.n_pings >= 2:
+        raise BathyslamError(f"{survey.meta.get('source', 'the survey')}: none of its "
+                             f"{survey.n_pings} pings has a sounding; nothing to map")
+    return survey
+
+
+def _why_no_loops(prep: Prepared, loops: list[LoopRecord], cfg: BathySlamConfig) -> str:
+    """One line: why a survey with keyframes closed no loop (too short for the recent window,
+    no revisit within the gate, no pair PCSS recognises, or none verified); a `loops` run
+    (no verification) asks it only when nothing was proposed."""
+    n = counts(loops)
+    pings = prep.pings
+    gap = recent_gap_pings(cfg.pcss, cfg.submaps.half_window_pings)
+    if not loops and pings[-1] - pings[0] < gap:
+        return (f"{len(pings)} keyframes over {pings[-1] - pings[0] + 1} pings: too short, a "
+                f"keyframe is scored only against those {gap} pings or more before it "
+                f"(pcss.exclude_recent_pings, submaps of +-{cfg.submaps.half_window_pings} "
+                "pings)")
+    if not loops:
+        return (f"{len(pings)} keyframes over {prep.dr.distance_m[-1]:.0f} m of track: no revisit "
+                "(no earlier keyframe comes back within the navigation gate)")
+    proposed = len(loops) - n["no loop"]
+    if not proposed:
+        best = max(r.similarity.gamma for r in loops)
+        return (f"{len(loops)} pairs scored, none above Gamma {cfg.pcss.score_threshold:g} "
+                f"(best {best:.2f}): the revisits do not look alike to PCSS")
+    reasons = ", ".join(f"{k} {v}" for k, v in rejection_reasons(loops).items())
+    return (f"{proposed} loops proposed: {n['rejected']} rejected by verification ({reasons}), "
+            f"{n['not verified']} not verified (past verification.max_per_query)")
+
+
 class Run:
     """One run into one folder: the stages, the report, and (with truth) the evaluator.
     `folder` is an open `RunFolder` (the CLI's runs) or a path written in place."""
@@ -158,14 +198,15 @@ class Run:
     def d(self) -> float:
         return self.config.submaps.crop_half_size_m
 
-    def prepare(self) -> Prepared:
-        """Stages survey, navigation and submaps."""
-        cfg = self.config
+    def prepare(self, survey: Survey | None = None) -> Prepared:
+        """Stages survey (`survey` if it was read already), navigation and submaps; the
+        config's "auto" scales are set from the survey first (`scales.for_survey`)."""
         with self.log.stage("survey") as entry:
-            data = open_survey(cfg)
-            if data.n_soundings == 0 and data.n_pings >= 2:
-                raise BathyslamError(f"{data.meta.get('source', 'the survey')}: none of its "
-                                     f"{data.n_pings} pings has a sounding; nothing to map")
+            data = _mappable(open_survey(self.config)) if survey is None else survey
+            self.config, line = for_survey(self.config, data)
+            if line:
+                self.log.say(line)
+            cfg = self.config
             self.report["survey"] = survey_summary(data, threads=local_workers(cfg.compute))
             entry.update(pings=data.n_pings, soundings=data.n_soundings)
             if data.true_poses is not None:
@@ -227,6 +268,9 @@ class Run:
                         windows=result.windows,
                         place_proposals=sum(r.place_score is not None for r in loops),
                         place_past_gate=sum(r.past_gate for r in loops))
+        closed = n["accepted"] + n["dropped"] if core.verifier is not None else 0
+        if n_kf >= 2 and closed == 0 and (core.verifier is not None or n["no loop"] == len(loops)):
+            self.report["no_loops_because"] = _why_no_loops(prep, loops, cfg)
         verified = [r for r in loops if r.verification is not None]
         if core.verifier is not None:  # verification on
             self.log.record("verification", s["verification"], max_per_query=per_query,
@@ -272,14 +316,16 @@ class Run:
         cfg, data, dr = self.config.mapping, prep.survey, prep.dr
         with ThreadPoolExecutor(2) as side:
             with self.log.stage("mapping") as entry:
-                cell = cfg.cell_frac * self.d
+                cell = cfg.cell_frac * self.d  # the consistency grid's
                 lines = survey_lines(dr.poses, dr.distance_m, cfg, self.d) \
                     if data.ping_file is None else data.ping_file  # line files: one line each
                 fields = SoundingFields.of(data, lines)  # once for both maps: 0.3 GiB at 100 %
-                files = [side.submit(self._write_map, "before", data, prep.world_dr, fields, cell)]
+                files = [side.submit(self._write_map, "before", data, prep.world_dr, fields)]
                 write_tum(self.folder.path("trajectory_optimized.tum"), data.ping_time_s, poses)
+                files.append(side.submit(write_track, self.folder.path, data, dr.poses, poses,
+                                         lines))
                 world = data.world_soundings(poses, threads=local_workers(self.config.compute))
-                files.append(side.submit(self._write_map, "after", data, world, fields, cell,
+                files.append(side.submit(self._write_map, "after", data, world, fields,
                                          laz=cfg.write_laz))
                 before = consistency(prep.world_dr, lines, data.ping_offsets, cell)
                 after = consistency(world, lines, data.ping_offsets, cell)
@@ -294,17 +340,19 @@ class Run:
             start = time.perf_counter()
             written = [name for f in files for name in f.result()]
             entry["seconds"] = round(entry["seconds"] + time.perf_counter() - start, 3)
-            entry["products"] = products_entry(data, cfg.grid_cell_m or cell, written)
+            entry["products"] = products_entry(data, cfg.grid_cell_m,
+                                               vertical_of(data, cfg.vertical), written)
         return mapped
 
-    def _write_map(self, name: str, data: Survey, world: np.ndarray, fields: SoundingFields,
-                   cell: float, *, laz: bool = False) -> list[str]:
+    def _write_map(self, name: str, data: Survey, world: np.ndarray, fields: SoundingFields, *,
+                   laz: bool = False) -> list[str]:
         """One map's map_<name>.ply (with `write_ply`), GeoTIFF and (with `laz`) LAZ."""
         cfg = self.config.mapping
         if cfg.write_ply:
             write_map_ply(self.folder.path(f"map_{name}.ply"), data, world, fields)
         return write_products(self.folder.path, data, name, world, fields,
-                              grid_cell_m=cfg.grid_cell_m or cell, laz=laz)
+                              grid_cell_m=cfg.grid_cell_m, vertical=vertical_of(data, cfg.vertical),
+                              laz=laz)
 
     def evaluation(self, prep: Prepared, result: SlamResult, pool: Executor,
                    poses: np.ndarray | None = None) -> LoopTruth | None:
@@ -382,10 +430,14 @@ def run(config: BathySlamConfig, run_dir: Path, visualise: bool = True,
     on SIGINT, with what was finished."""
     last = STAGES.index(stop_after) if stop_after else len(STAGES) - 1
     close = last >= STAGES.index("graph")
+    survey = _mappable(open_survey(config))  # first: config.yaml holds the scales in effect
+    config, line = for_survey(config, survey)
     with RunFolder(Path(run_dir), config_text=dump_config(config), resume=resume) as folder:
         r = Run(config, folder, notify)
+        if line:
+            r.log.say(line)
         try:
-            prep = r.prepare()
+            prep = r.prepare(survey)
             with executor(config.compute) as pool:
                 result = r.slam(prep, pool, close_loops=close)
                 poses = r.corrected(prep, result) if close else None

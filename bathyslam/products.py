@@ -9,12 +9,16 @@ auto`) gets products in its own frame and no CRS.
 from __future__ import annotations
 
 import json
+import os
+import shutil
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Iterator
 
 import numpy as np
 
+from bathyslam.clock import adjusted_gps_time
 from bathyslam.errors import BathyslamError
 from bathyslam.outputs import atomic_path
 from bathyslam.run_folder import FolderLock, record_files, require_complete
@@ -23,151 +27,265 @@ if TYPE_CHECKING:
     from bathyslam.mapping import SoundingFields
 
 NODATA = -9999.0
+BATHYMETRY_CLASS = 40  # ASPRS LAS 1.4 (R15): bathymetry
 MAX_CELLS = 200_000_000  # 2.4 GB of float32 bands: a grid this large means an outlier
 CHUNK = 1 << 21  # soundings handled at a time where a whole survey's temporaries would not fit
 
 
 @dataclass(frozen=True)
+class Vertical:
+    """How z is written: as depth (positive down) or elevation (positive up), and what it is
+    measured from (the survey's `vertical_reference`: the readers say, e.g. the water line)."""
+
+    convention: str = "depth"  # "depth" | "elevation"
+    reference: str = "unknown"
+
+    def z(self, world_z: np.ndarray) -> np.ndarray:
+        """z in this convention of local-frame (up) heights."""
+        return -world_z if self.convention == "depth" else world_z
+
+    def crs(self, horizontal: str):
+        """The horizontal CRS compounded with this z: a vertical CRS whose datum is the
+        reference and whose axis points down (depth) or up (elevation); for the LAS WKT."""
+        from pyproj import CRS
+        from pyproj.crs import CompoundCRS
+
+        down = self.convention == "depth"
+        vertical = CRS.from_json_dict({
+            "type": "VerticalCRS", "name": f"{self.convention} re {self.reference}",
+            "datum": {"type": "VerticalReferenceFrame", "name": self.reference},
+            "coordinate_system": {"subtype": "vertical", "axis": [{
+                "name": "Depth" if down else "Gravity-related height",
+                "abbreviation": "D" if down else "H", "direction": "down" if down else "up",
+                "unit": "metre"}]}})
+        base = CRS.from_user_input(horizontal)
+        return CompoundCRS(name=f"{base.name} + {vertical.name}", components=[base, vertical])
+
+    @property
+    def label(self) -> str:
+        sense = "positive down" if self.convention == "depth" else "positive up"
+        return f"{self.convention} (m, {sense}, re {self.reference})"
+
+
+@dataclass(frozen=True)
 class DepthGrid:
-    """Per cell: mean depth (positive down), its standard deviation and the sounding count;
-    row 0 is the northern edge, as GeoTIFF stores it."""
+    """Per cell: mean height (z up, as the soundings), its standard deviation and the
+    sounding count; row 0 is the northern edge, as GeoTIFF stores it. Coordinates are the
+    CRS's (metres, or degrees for a geographic one)."""
 
     mean: np.ndarray
     std: np.ndarray
     count: np.ndarray
-    west_m: float  # projected easting of the western edge
-    north_m: float  # projected northing of the northern edge
-    cell_m: float
+    west: float  # x of the western edge
+    north: float  # y of the northern edge
+    cell: tuple[float, float]  # (x, y) size of a cell
+
+    def filled(self) -> float:
+        """Share of the cells with a sounding, of those inside the soundings' convex hull:
+        how much of the surveyed area the grid covers (a dotted grid is far below 1)."""
+        from matplotlib.path import Path as Polygon
+        from scipy.spatial import ConvexHull, QhullError
+
+        rows, cols = np.nonzero(self.count > 0)
+        if len(rows) < 3:
+            return 1.0 if len(rows) else 0.0
+        corners = np.concatenate([np.column_stack([cols + a, rows + b])
+                                  for a in (0, 1) for b in (0, 1)]).astype(np.float64)
+        try:
+            hull = Polygon(corners[ConvexHull(corners).vertices])
+        except QhullError:  # all in a line: every cell on it counts
+            return 1.0
+        r, c = np.mgrid[0:self.count.shape[0], 0:self.count.shape[1]]
+        inside = hull.contains_points(np.column_stack([c.ravel() + 0.5, r.ravel() + 0.5]))
+        return float((self.count.ravel()[inside] > 0).mean()) if inside.any() else 1.0
 
 
-def grid_depth(world: np.ndarray, cell_m: float, origin_m: tuple[float, float]) -> DepthGrid:
-    """Grid local-frame soundings on cells aligned to multiples of `cell_m` in the CRS, in
-    chunks of soundings (two passes: the means, then the spread about them)."""
+def grid_depth(world: np.ndarray, cell: float | tuple[float, float],
+               origin: tuple[float, float]) -> DepthGrid:
+    """Grid local-frame soundings on cells aligned to multiples of the cell in the CRS (a
+    cell's (x, y) size, or one size for square cells), in chunks of soundings (two passes:
+    the means, then the spread about them)."""
+    cx, cy = (cell, cell) if np.isscalar(cell) else cell
     x, y = world[:, 0], world[:, 1]
-    west = np.floor((x.min() + origin_m[0]) / cell_m) * cell_m
-    south = np.floor((y.min() + origin_m[1]) / cell_m) * cell_m
-    cols = int((x.max() + origin_m[0] - west) // cell_m) + 1
-    rows = int((y.max() + origin_m[1] - south) // cell_m) + 1
+    west = np.floor((x.min() + origin[0]) / cx) * cx
+    south = np.floor((y.min() + origin[1]) / cy) * cy
+    cols = int((x.max() + origin[0] - west) // cx) + 1
+    rows = int((y.max() + origin[1] - south) // cy) + 1
     if rows * cols > MAX_CELLS:
-        raise BathyslamError(f"depth grid of {rows:,} x {cols:,} cells at {cell_m:g} m: the "
+        raise BathyslamError(f"depth grid of {rows:,} x {cols:,} cells at {cx:g} x {cy:g}: the "
                              "soundings span an implausible area (an outlier?); raise "
                              "mapping.grid_cell_m")
 
-    def chunks() -> Iterator[tuple[np.ndarray, np.ndarray]]:  # (flat cell, depth) per chunk
+    def chunks() -> Iterator[tuple[np.ndarray, np.ndarray]]:  # (flat cell, height) per chunk
         for lo in range(0, len(world), CHUNK):
             part = world[lo:lo + CHUNK]
-            from_south = (part[:, 1] + origin_m[1] - south) // cell_m
+            from_south = (part[:, 1] + origin[1] - south) // cy
             i = rows - 1 - from_south.astype(np.int64)  # row 0 is the northern edge
-            j = ((part[:, 0] + origin_m[0] - west) // cell_m).astype(np.int64)
-            yield i * cols + j, -part[:, 2]
+            j = ((part[:, 0] + origin[0] - west) // cx).astype(np.int64)
+            yield i * cols + j, part[:, 2]
 
     size = rows * cols
     count, total = np.zeros(size), np.zeros(size)
-    for flat, depth in chunks():
+    for flat, z in chunks():
         count += np.bincount(flat, minlength=size)
-        total += np.bincount(flat, weights=depth, minlength=size)
+        total += np.bincount(flat, weights=z, minlength=size)
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = total / count
         squares = np.zeros(size)
-        for flat, depth in chunks():
-            squares += np.bincount(flat, weights=(depth - mean[flat]) ** 2, minlength=size)
+        for flat, z in chunks():
+            squares += np.bincount(flat, weights=(z - mean[flat]) ** 2, minlength=size)
         var = squares / count
     empty = count == 0
-    mean[empty], var[empty] = NODATA, NODATA
-    std = np.where(empty, NODATA, np.sqrt(np.maximum(var, 0)))
+    std = np.sqrt(np.maximum(var, 0))
+    mean[empty], std[empty] = np.nan, np.nan
     shape = (rows, cols)
-    return DepthGrid(mean.reshape(shape).astype(np.float32), std.reshape(shape).astype(np.float32),
-                     count.reshape(shape).astype(np.float32), float(west),
-                     float(south + rows * cell_m), float(cell_m))
+    return DepthGrid(mean.reshape(shape), std.reshape(shape), count.reshape(shape).astype(np.float32),
+                     float(west), float(south + rows * cy), (float(cx), float(cy)))
 
 
-def write_geotiff(path: Path, grid: DepthGrid, crs: str | None) -> Path:
-    """Three float32 bands (mean depth, std, count; nodata -9999), deflate-compressed, tiled."""
+def write_geotiff(path: Path, grid: DepthGrid, crs: str | None, vertical: Vertical) -> Path:
+    """A Cloud-Optimized GeoTIFF (GDAL's COG driver: tiled, deflate, overviews) of three
+    float32 bands, each described with its unit: the depth or elevation (`vertical`), its
+    standard deviation (not yet a TPU: the spread of the cell's soundings) and the count."""
     import rasterio
+    from rasterio._err import CPLE_BaseError
+    from rasterio.errors import RasterioError
     from rasterio.transform import from_origin
 
     rows, cols = grid.mean.shape
-    profile = dict(driver="GTiff", height=rows, width=cols, count=3, dtype="float32",
-                   nodata=NODATA, crs=crs, compress="deflate", tiled=cols >= 256 and rows >= 256,
-                   transform=from_origin(grid.west_m, grid.north_m, grid.cell_m, grid.cell_m))
+    profile = dict(driver="COG", height=rows, width=cols, count=3, dtype="float32",
+                   nodata=NODATA, crs=crs, compress="deflate", overview_resampling="average",
+                   blocksize=256,
+                   transform=from_origin(grid.west, grid.north, *grid.cell))
+    bands = ((vertical.label, vertical.z(grid.mean), "metre"),
+             ("standard deviation of the cell's soundings (m; not an uncertainty model)",
+              grid.std, "metre"), ("soundings per cell", grid.count, ""))
     with atomic_path(path) as tmp:
-        with rasterio.open(tmp, "w", **profile) as dst:
-            for band, (name, data) in enumerate((("mean depth (m, positive down)", grid.mean),
-                                                 ("depth standard deviation (m)", grid.std),
-                                                 ("soundings per cell", grid.count)), start=1):
-                dst.write(data, band)
-                dst.set_band_description(band, name)
-            dst.update_tags(units="m", depth="positive down", software="bathyslam")
+        try:
+            with rasterio.open(tmp, "w", **profile) as dst:
+                for band, (name, data, unit) in enumerate(bands, start=1):
+                    dst.write(np.where(np.isfinite(data) & (grid.count > 0), data, NODATA)
+                              .astype(np.float32), band)
+                    dst.set_band_description(band, name)
+                    dst.set_band_unit(band, unit)
+                dst.update_tags(vertical=vertical.convention,
+                                vertical_reference=vertical.reference, software="bathyslam")
+            # GDAL only warns when a write fails (a full disk, a file size limit), which would
+            # leave a truncated file behind a clean exit: read every band back
+            with rasterio.open(tmp) as src:
+                for band in range(1, src.count + 1):
+                    src.read(band)
+        except (RasterioError, CPLE_BaseError) as err:
+            raise BathyslamError(f"{path}: could not be written whole (full disk or file size "
+                                 f"limit?): {' '.join(str(err).split())[:200]}") from None
     return path
 
 
-def write_laz(path: Path, world: np.ndarray, *, origin_m: tuple[float, float], crs: str | None,
-              ping: np.ndarray, line: np.ndarray, time_s: np.ndarray) -> Path:
-    """LAS 1.4 point format 6, LAZ-compressed: millimetre coordinates in the CRS, GPS time
-    (adjusted standard GPS time when the pings carry POSIX stamps), the survey line as point
-    source (0 = in a turn) and the ping index as an extra dimension."""
+def write_laz(path: Path, world: np.ndarray, *, origin: tuple[float, float], crs: str | None,
+              vertical: Vertical, fields: SoundingFields) -> Path:
+    """LAS 1.4 point format 6, LAZ-compressed: coordinates in the CRS (millimetres, or 1e-8
+    degree for a geographic one), z in the `vertical` convention, class 40 (bathymetry), GPS
+    time (adjusted standard GPS time, with the date's leap seconds, when the pings carry
+    POSIX stamps), the survey line as point source (0 = in a turn), and the ping and the
+    line file as extra dimensions."""
     import laspy
 
+    geographic = crs is not None and _is_geographic(crs)
     header = laspy.LasHeader(point_format=6, version="1.4")
-    header.add_extra_dim(laspy.ExtraBytesParams(name="ping", type=np.uint32,
-                                                description="ping index"))
-    header.scales = np.array([0.001, 0.001, 0.001])
-    header.offsets = np.array([origin_m[0], origin_m[1], 0.0])
+    header.add_extra_dims([
+        laspy.ExtraBytesParams(name="ping", type=np.uint32, description="ping index"),
+        laspy.ExtraBytesParams(name="file", type=np.uint16,
+                               description="line file (report survey.files)")])
+    xy_scale = 1e-8 if geographic else 0.001
+    header.scales = np.array([xy_scale, xy_scale, 0.001])
+    first = world[0, :2] if len(world) else np.zeros(2)
+    header.offsets = np.array([np.floor(origin[0] + first[0]), np.floor(origin[1] + first[1]), 0.0])
+    header.system_identifier = "bathyslam"
     if crs is not None:
-        from pyproj import CRS
-
-        header.add_crs(CRS.from_user_input(crs))
-    posix = len(time_s) and time_s.min() > 1e8
-    if posix:  # GPS epoch 1980-01-06, 18 leap seconds since, minus 1e9 (adjusted standard)
+        header.add_crs(vertical.crs(crs))
+    posix = len(fields.time_s) and fields.time_s.min() > 1e8
+    if posix:
         header.global_encoding.gps_time_type = laspy.header.GpsTimeType.STANDARD
-    with atomic_path(path) as tmp, laspy.open(str(tmp), mode="w", header=header) as writer:
-        for lo in range(0, len(world), CHUNK):  # in chunks: the whole survey at once took 1.8 GB
-            hi = min(lo + CHUNK, len(world))
-            points = laspy.ScaleAwarePointRecord.zeros(hi - lo, header=header)
-            points.x, points.y = world[lo:hi, 0] + origin_m[0], world[lo:hi, 1] + origin_m[1]
-            points.z = world[lo:hi, 2]
-            t = time_s[lo:hi]
-            points.gps_time = t - 315_964_800.0 + 18.0 - 1e9 if posix else t
-            points.point_source_id = np.clip(line[lo:hi] + 1, 0, 65535).astype(np.uint16)
-            points.ping = ping[lo:hi].astype(np.uint32)
-            writer.write_points(points)
+    try:
+        with atomic_path(path) as tmp, laspy.open(str(tmp), mode="w", header=header) as writer:
+            _write_points(writer, header, world, origin, vertical, fields, posix)
+    except OSError:
+        raise
+    except Exception as err:  # lazrs raises its own error type on a failed write
+        raise BathyslamError(f"{path}: could not be written ({type(err).__name__}: "
+                             f"{' '.join(str(err).split())[:200]})") from None
     return path
+
+
+def _write_points(writer, header, world: np.ndarray, origin: tuple[float, float],
+                  vertical: Vertical, fields: SoundingFields, posix: bool) -> None:
+    import laspy
+
+    for lo in range(0, len(world), CHUNK):  # in chunks: the whole survey at once took 1.8 GB
+        hi = min(lo + CHUNK, len(world))
+        points = laspy.ScaleAwarePointRecord.zeros(hi - lo, header=header)
+        points.x, points.y = world[lo:hi, 0] + origin[0], world[lo:hi, 1] + origin[1]
+        points.z = vertical.z(world[lo:hi, 2])
+        points.classification = np.full(hi - lo, BATHYMETRY_CLASS, np.uint8)
+        t = fields.time_s[lo:hi]
+        points.gps_time = adjusted_gps_time(t) if posix else t
+        points.point_source_id = np.clip(fields.line[lo:hi] + 1, 0, 65535).astype(np.uint16)
+        points.ping = fields.ping[lo:hi]
+        points.file = np.clip(fields.file[lo:hi], 0, 65535).astype(np.uint16)
+        writer.write_points(points)
+
+
+def _is_geographic(crs: str) -> bool:
+    from pyproj import CRS
+
+    return CRS.from_user_input(crs).is_geographic
+
+
+def vertical_of(survey, convention: str) -> Vertical:
+    """The vertical convention a run's products use, with the survey's vertical reference."""
+    return Vertical(convention, str(survey.meta.get("vertical_reference", "unknown")))
 
 
 def write_products(path_of: Callable[[str], Path], survey, name: str, world: np.ndarray,
-                   fields: SoundingFields, *, grid_cell_m: float, laz: bool = False) -> list[str]:
+                   fields: SoundingFields, *, grid_cell_m: float, vertical: Vertical,
+                   laz: bool = False) -> list[str]:
     """map_<name>.tif and (with `laz`) soundings_<name>.laz of one map of a run, each at
     `path_of(file)`, the soundings' fields in the LAZ; returns the files written."""
     crs, origin = survey.meta.get("crs"), tuple(survey.meta.get("origin_m", (0.0, 0.0)))
     files = [f"map_{name}.tif"]
-    write_geotiff(path_of(files[0]), grid_depth(world, grid_cell_m, origin), crs)
+    write_geotiff(path_of(files[0]), grid_depth(world, grid_cell_m, origin), crs, vertical)
     if laz:
         files.append(f"soundings_{name}.laz")
-        write_laz(path_of(files[1]), world, origin_m=origin, crs=crs, ping=fields.ping,
-                  line=fields.line, time_s=fields.time_s)
+        write_laz(path_of(files[1]), world, origin=origin, crs=crs, vertical=vertical,
+                  fields=fields)
     return files
 
 
-def products_entry(survey, grid_cell_m: float, files: list[str]) -> dict:
-    """report.json's account of the products: which files, in which CRS, at what cell size."""
+def products_entry(survey, grid_cell_m: float, vertical: Vertical, files: list[str]) -> dict:
+    """report.json's account of the products: which files, in which CRS, at what cell size,
+    with z in which convention from which reference."""
     return {"crs": survey.meta.get("crs"), "origin_m": list(survey.meta.get("origin_m", (0.0, 0.0))),
-            "grid_cell_m": grid_cell_m, "files": files}
+            "grid_cell_m": grid_cell_m, "vertical": vertical.convention,
+            "vertical_reference": vertical.reference, "files": files}
 
 
-def export_run(run_dir: Path, crs: str | None = None) -> dict:
+def export_run(run_dir: Path, crs: str | None = None, cell_m: float | None = None) -> dict:
     """Write a run's GeoTIFFs and LAZ again from its PLY maps and report.json, in its CRS or
-    reprojected to `crs` (for a run without a CRS, `crs` names the one its coordinates are in)."""
+    reprojected to `crs` (projected, or geographic: cells of `cell_m` on the ground in
+    degrees), at its cell or `cell_m`. Every file is written first and all are swapped in
+    together: a failure leaves the run's products as they were."""
     run_dir = Path(run_dir)
     require_complete(run_dir)
     with FolderLock(run_dir):
-        out = _export(run_dir, crs)
+        out = _export(run_dir, crs, cell_m)
         record_files(run_dir, out["files"])
     return out
 
 
-def _export(run_dir: Path, crs: str | None) -> dict:
+def _export(run_dir: Path, crs: str | None, cell_m: float | None) -> dict:
     from bathyslam.crs import parse_crs, reproject
     from bathyslam.io.ply import read_ply
+    from bathyslam.mapping import SoundingFields
 
     try:
         report = json.loads((run_dir / "report.json").read_text())
@@ -176,29 +294,60 @@ def _export(run_dir: Path, crs: str | None) -> dict:
         raise BathyslamError(f"{run_dir}: not a finished bathyslam run (no report.json with "
                              "mapping products)") from None
     src, origin = products["crs"], tuple(products["origin_m"])
-    dst = parse_crs(crs) if crs else src
+    vertical = Vertical(products.get("vertical", "depth"),
+                        products.get("vertical_reference", "unknown"))
+    # a run in its own frame has metres: --crs can only name a projected CRS for them
+    dst = parse_crs(crs, projected=src is None, what="--crs") if crs else src
     maps = {}
     for name in ("map_before", "map_after"):
         if not (run_dir / f"{name}.ply").exists():
             raise BathyslamError(f"{run_dir / (name + '.ply')}: missing (the run had "
                                  "mapping.write_ply: false)")
-        v = read_ply(run_dir / f"{name}.ply")
-        maps[name] = v
+        maps[name] = read_ply(run_dir / f"{name}.ply")
     first = maps["map_after"]
+    cell = cell_m or products["grid_cell_m"]
+    grid_cell: float | tuple[float, float] = cell
     if src is not None and dst != src:
         for v in maps.values():
             v["x"], v["y"] = reproject(v["x"] + origin[0], v["y"] + origin[1], src, dst)
-        origin = (float(np.round(first["x"][0])), float(np.round(first["y"][0])))
-        for v in maps.values():
-            v["x"], v["y"] = v["x"] - origin[0], v["y"] - origin[1]
-    cell = products["grid_cell_m"]
-    out = {"crs": dst, "origin_m": list(origin), "grid_cell_m": cell, "files": []}
-    for name, v in maps.items():
-        world = np.column_stack([v["x"], v["y"], v["z"]])
-        write_geotiff(run_dir / f"{name}.tif", grid_depth(world, cell, origin), dst)
-        out["files"].append(f"{name}.tif")
-    world = np.column_stack([first["x"], first["y"], first["z"]])
-    write_laz(run_dir / "soundings_after.laz", world, origin_m=origin, crs=dst, ping=first["ping"],
-              line=first["line"], time_s=first["time"])
-    out["files"].append("soundings_after.laz")
+        if _is_geographic(dst):
+            origin = (0.0, 0.0)
+            grid_cell = _degrees_of(cell, float(np.median(first["y"])))
+        else:
+            origin = (float(np.round(first["x"][0])), float(np.round(first["y"][0])))
+            for v in maps.values():
+                v["x"], v["y"] = v["x"] - origin[0], v["y"] - origin[1]
+    out = {"crs": dst, "origin_m": list(origin), "grid_cell_m": cell,
+           "grid_cell": list(np.broadcast_to(grid_cell, 2).astype(float)),
+           "vertical": vertical.convention, "files": []}
+    staging = Path(tempfile.mkdtemp(prefix=".export-", dir=run_dir))
+    try:  # every file into a staging folder first, all moved in once each is whole
+        def staged(name: str) -> Path:
+            out["files"].append(name)
+            return staging / name
+
+        for name, v in maps.items():
+            world = np.column_stack([v["x"], v["y"], v["z"]])
+            write_geotiff(staged(f"{name}.tif"), grid_depth(world, grid_cell, origin), dst,
+                          vertical)
+        fields = SoundingFields(ping=first["ping"], line=first["line"], time_s=first["time"],
+                                file=first["file"] if "file" in first else
+                                np.zeros(len(first["x"]), np.int32))
+        write_laz(staged("soundings_after.laz"), np.column_stack([first["x"], first["y"],
+                                                                  first["z"]]),
+                  origin=origin, crs=dst, vertical=vertical, fields=fields)
+        for name in out["files"]:
+            os.replace(staging / name, run_dir / name)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
     return out
+
+
+def _degrees_of(cell_m: float, lat_deg: float) -> tuple[float, float]:
+    """(longitude, latitude) degrees spanning `cell_m` on the WGS84 ellipsoid at a latitude."""
+    from pyproj import Geod
+
+    geod = Geod(ellps="WGS84")
+    east, _, _ = geod.fwd(0.0, lat_deg, 90.0, cell_m)
+    _, north, _ = geod.fwd(0.0, lat_deg, 0.0, cell_m)
+    return float(east), float(north - lat_deg)

@@ -93,7 +93,8 @@ class RunReport:
             verified=ver.get("verified"), accepted=ver.get("accepted"),
             loop_factors=graph.get("loop_factors"), loops_kept=graph.get("loops_kept"),
             consistency_m=both(mp.get("before", {}), mp.get("after", {}), "consistency_mean_m"),
-            no_loops_because=st.get("submaps", {}).get("no_loops_because"),
+            no_loops_because=st.get("submaps", {}).get("no_loops_because")
+            or report.get("no_loops_because"),
             max_drift_pct=ev.get("navigation", {}).get("max_drift_pct"),
             paper_ap=ev.get("paper_protocol", {}).get("ap"),
             position_free_ap=ev.get("position_free_protocol", {}).get("ap"),

@@ -77,7 +77,7 @@ def test_run_writes_every_output_and_evaluate_reproduces_it(tmp_path):
     out = bathyslam("run", str(cfg), "-o", str(run), "--view", env=env)
     assert out.returncode == 0, out.stderr
     names, vertices = read_ply(run / "map_after.ply")  # binary PLY written with numpy
-    assert names == ["x", "y", "z", "ping", "line", "time"]
+    assert names == ["x", "y", "z", "ping", "line", "time", "file"]
     assert np.all(np.diff(vertices["ping"].astype(np.int64)) >= 0)
     report = json.loads((run / "report.json").read_text())
     assert all(report["stages"][s]["status"] == "done" for s in
@@ -86,7 +86,8 @@ def test_run_writes_every_output_and_evaluate_reproduces_it(tmp_path):
     assert report["skipped_stages"] == []
     for name in ("config.yaml", "trajectory_dr.tum", "trajectory_optimized.tum",
                  "trajectory_truth.tum", "loops.csv", "map_before.ply", "map_after.ply",
-                 "graph.g2o", "recording.rrd", "map_before_after.png", "pr_curve.png"):
+                 "graph.g2o", "recording.rrd", "map_before_after.png", "pr_curve.png",
+                 "navigation_after.csv"):
         assert (run / name).stat().st_size > 0, name
     assert "ATE RMSE" in out.stdout and "map consistency error" in out.stdout
     assert "cli.py" not in out.stdout and "done in" in out.stdout  # no source-path column
@@ -252,7 +253,7 @@ def test_a_survey_without_keyframes_still_writes_its_products(tmp_path, case):
     assert out.returncode == 0, out.stderr
     report = json.loads((tmp_path / "run" / "report.json").read_text())
     assert report["stages"]["submaps"]["keyframes"] < 2
-    assert "no loops searched" in out.stdout
+    assert "no loops" in out.stdout
     t_dr, dr = read_tum(tmp_path / "run" / "trajectory_dr.tum")
     t_opt, opt = read_tum(tmp_path / "run" / "trajectory_optimized.tum")
     assert len(t_dr) == n and np.allclose(dr, opt)  # nothing to correct: the DR trajectory

@@ -62,7 +62,7 @@ BOMB = "a: &a [x, x, x, x, x, x, x, x, x]\n" + "".join(
 
 @pytest.mark.parametrize("override, fragment", [
     ("pcss.score_threshold=.nan", "pcss.score_threshold: Input should be a finite number"),
-    ("submaps.crop_half_size_m=.inf", "submaps.crop_half_size_m: Input should be a finite number"),
+    ("submaps.crop_half_size_m=.inf", "submaps.crop_half_size_m: Value error, expected auto or a finite number of metres > 0 (got inf)"),
     ("simulation.terrain.depth_limits_m=[-10, -100]", "range must be [low, high]"),
     ("verification.correspondence_schedule=[-1]", "correspondence_schedule.0: Input should be greater"),
     ("verification.voxel_schedule=[0.02]", "need one entry per ICP round each (lengths 2, 1, 2)"),

@@ -84,7 +84,7 @@ def test_a_rolled_sonar_sees_a_flat_bed_flat():
                 heading_deg=np.array([37.0]), ref_up_m=np.zeros(1), fix_time_s=np.array([0.0]),
                 fix_lat_deg=np.array([51.0]), fix_lon_deg=np.array([3.0]),
                 roll_deg=np.array([10.0]), pitch_deg=np.array([0.0]))
-    s = swaths_to_survey(sw, path="rolled", source="test")
+    s = swaths_to_survey(sw, path="rolled", source="test", vertical_reference="test")
     assert np.allclose(s.world_soundings(s.provided_poses)[:, 2], -20.0)
 
 
@@ -98,7 +98,7 @@ def test_levelled_soundings_stay_flat_whatever_the_heading():
                 along_m=np.zeros(n * beams), across_m=across, depth_m=np.full(n * beams, 20.5),
                 heading_deg=heading, ref_up_m=np.full(n, 0.5), fix_time_s=np.arange(n, dtype=float),
                 fix_lat_deg=np.full(n, 51.0), fix_lon_deg=np.full(n, 3.0))
-    s = swaths_to_survey(sw, path="flat", source="test")
+    s = swaths_to_survey(sw, path="flat", source="test", vertical_reference="test")
     world = s.world_soundings(s.provided_poses)
     assert np.allclose(world[:, 2], -20.0)
     east_of_track = world[beams - 1, 0] - s.provided_poses[0, 0, 3]  # heading north: starboard = east
@@ -134,7 +134,7 @@ def test_run_on_a_real_file_writes_georeferenced_products(tmp_path, name, config
             depth = src.read(1, masked=True)
             assert want["depth"][0] - 1 <= depth.min() and depth.max() <= want["depth"][1] + 1
     las = laspy.read(tmp_path / "run" / "soundings_after.laz")
-    assert las.header.parse_crs().to_epsg() == want["epsg"]
+    assert las.header.parse_crs().sub_crs_list[0].to_epsg() == want["epsg"]
     assert las.header.point_count == want["soundings"]
     ply = (tmp_path / "run" / "map_after.ply").read_bytes()[:400]
     assert f"comment crs EPSG:{want['epsg']}".encode() in ply
@@ -202,7 +202,7 @@ def test_a_simulated_survey_round_trips_through_gsf_line_files(tmp_path):
     assert report["evaluation"]["dr"]["ate_rmse_m"] < 2.0  # the truth lines up
     las = laspy.read(run / "soundings_after.laz")
     assert set(np.unique(las.point_source_id)) == {1, 2}
-    assert las.header.parse_crs().to_epsg() == 32631
+    assert las.header.parse_crs().sub_crs_list[0].to_epsg() == 32631
     # `export` writes the products again, here reprojected to web Mercator
     import rasterio
     from pyproj import Transformer
@@ -215,7 +215,7 @@ def test_a_simulated_survey_round_trips_through_gsf_line_files(tmp_path):
         b = src.bounds
         assert src.crs.to_epsg() == 3857 and b.left - 300 < x < b.right + 300
         assert b.bottom - 300 < y < b.top + 300
-    assert laspy.read(run / "soundings_after.laz").header.parse_crs().to_epsg() == 3857
+    assert laspy.read(run / "soundings_after.laz").header.parse_crs().sub_crs_list[0].to_epsg() == 3857
 
 
 def test_gsf_keeps_the_soundings_where_the_navigation_put_them(tmp_path, tiny_clean):

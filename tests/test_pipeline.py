@@ -120,7 +120,7 @@ def test_the_recording_is_made_while_the_map_files_are_written(small_run):
     assert np.array_equal(mapped.world, small_run.mapped.world)
     assert entry["seconds"] <= took - 1.4
     assert set(entry["products"]["files"]) == {"map_before.tif", "map_after.tif",
-                                               "soundings_after.laz"}
+                                               "soundings_after.laz", "navigation_after.csv"}
     assert all(r.folder.path(f).stat().st_size > 0 for f in entry["products"]["files"])
 
 

@@ -202,7 +202,8 @@ def _to_survey(path: Path, stamps, attitude, positions, world, offsets) -> Surve
     world_to_vehicle_inplace(ordered, poses, new_offsets)
     return Survey(ping_time_s=stamps / 1000.0, soundings=ordered, ping_offsets=new_offsets,
                   provided_poses=poses,
-                  meta={"name": path.stem, "source": f"auvlib {path.name}", "dropped": dropped})
+                  meta={"name": path.stem, "source": f"auvlib {path.name}", "dropped": dropped,
+                        "vertical_reference": "the .cereal's z (the vehicle's depth: sea surface)"})
 
 
 def write_auvlib(path: str | Path, t_s: np.ndarray, poses: np.ndarray, world: np.ndarray,

@@ -20,6 +20,9 @@ from bathyslam.io.swath import Swaths, swaths_to_survey
 from bathyslam.survey import Survey
 
 
+VERTICAL_REFERENCE = "GSF depth as processed (the water surface unless tide-corrected)"
+
+
 def read_gsf(path: str | Path, crs: str = "auto") -> Survey:
     """Read the swath bathymetry pings of a GSF file into a Survey with levelled soundings."""
     path = Path(path)
@@ -58,6 +61,7 @@ def read_gsf(path: str | Path, crs: str = "auto") -> Survey:
                 fix_time_s=t, fix_lat_deg=np.array(lats, dtype=np.float64),
                 fix_lon_deg=np.array(lons, dtype=np.float64))
     survey = swaths_to_survey(sw, path=path, source=f"gsf {path.name}", crs=crs,
+                              vertical_reference=VERTICAL_REFERENCE,
                               dropped={"flagged_beams": flagged})
     survey.meta["depth_datagrams"] = len(times)
     return survey

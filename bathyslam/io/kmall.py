@@ -90,6 +90,7 @@ def read_kmall(path: str | Path, crs: str = "auto") -> Survey:
                 fix_time_s=t, fix_lat_deg=np.array(lats, np.float64),
                 fix_lon_deg=np.array(lons, np.float64))
     survey = swaths_to_survey(sw, path=path, source=f"kmall {path.name}", crs=crs,
+                              vertical_reference="water level (MRZ z re the water level; no tide)",
                               dropped={"rejected_or_extra_detections": rejected})
     survey.meta["depth_datagrams"] = len(mrz)
     return survey

@@ -81,6 +81,7 @@ def read_kongsberg_all(path: str | Path, crs: str = "auto") -> Survey:
     order = {"<": "little-endian", ">": "big-endian"}[e]
     invalid = sum(p[4] for p in pings)
     survey = swaths_to_survey(sw, path=path, source=f"kongsberg_all {path.name}", crs=crs,
+                              vertical_reference="water line (transducer depth added; no tide)",
                               dropped={"invalid_beams": int(invalid)})
     survey.meta.update(byte_order=order, depth_datagrams=len(pings),
                        datagrams="XYZ 88" if pings[0][5] else "depth (D)")

@@ -119,7 +119,8 @@ def read_seaward(folder: str | Path) -> Survey:
     return Survey(ping_time_s=stamps, soundings=np.concatenate(clouds) if clouds else np.zeros((0, 3)),
                   ping_offsets=np.concatenate([[0], np.cumsum(counts)]),
                   provided_poses=make_poses(rotation, position),
-                  meta={"name": folder.name, "source": f"seaward {folder.name}", "dropped": dropped})
+                  meta={"name": folder.name, "source": f"seaward {folder.name}", "dropped": dropped,
+                        "vertical_reference": "the odometry's z (as the dataset gives it)"})
 
 
 def _is_float(text: str) -> bool:

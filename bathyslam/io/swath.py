@@ -81,8 +81,8 @@ class Selection:
                    non_finite=int((~finite).sum()))
 
 
-def swaths_to_survey(sw: Swaths, *, path, source: str, crs: str = "auto",
-                     dropped: dict | None = None) -> Survey:
+def swaths_to_survey(sw: Swaths, *, path, source: str, vertical_reference: str,
+                     crs: str = "auto", dropped: dict | None = None) -> Survey:
     """Georeference the swaths (`Selection` of the pings), interpolate each ping's position,
     project it, turn its true heading into a grid bearing and its soundings' plan offsets
     into grid metres (`Georef.grid_factors`), and move to the local frame."""
@@ -112,6 +112,7 @@ def swaths_to_survey(sw: Swaths, *, path, source: str, crs: str = "auto",
     dropped = {**(dropped or {}), "outside_position_records": sel.outside,
                "non_finite_soundings": sel.non_finite}
     meta = {"source": source, "dropped": dropped, "levelled_soundings": sw.roll_deg is None,
+            "vertical_reference": vertical_reference,
             "grid_convergence_deg": [float(convergence.min()), float(convergence.max())],
             "grid_scale": [float(scale.min()), float(scale.max())],
             **georef.meta((float(x[0]), float(y[0])))}

@@ -118,7 +118,8 @@ def read_table(folder: str | Path, frame: str = "vehicle") -> Survey:
         world_to_vehicle_inplace(xyz, poses, offsets)
     return Survey(ping_time_s=n["t_s"], soundings=xyz, ping_offsets=offsets, provided_poses=poses,
                   meta={"name": folder.name, "source": f"table {folder.name}",
-                        "dropped": {"non_finite_soundings": int((~finite).sum())}})
+                        "dropped": {"non_finite_soundings": int((~finite).sum())},
+                        "vertical_reference": "the table's z (as it gives it)"})
 
 
 def write_table(folder: str | Path, survey: Survey, poses: np.ndarray, fmt: str = "csv") -> Path:

@@ -69,7 +69,8 @@ def read_xtf(path: str | Path, crs: str = "auto") -> Survey:
                 fix_lat_deg=np.array([n.RawYcoordinate for n in nav], dtype=np.float64),
                 fix_lon_deg=np.array([n.RawXcoordinate for n in nav], dtype=np.float64),
                 roll_deg=attitude("Roll"), pitch_deg=attitude("Pitch"))
-    survey = swaths_to_survey(sw, path=path, source=f"xtf {path.name}", crs=crs)
+    survey = swaths_to_survey(sw, path=path, source=f"xtf {path.name}", crs=crs,
+                              vertical_reference="sonar head (no draft, heave or tide)")
     survey.meta["depth_datagrams"] = len(pings)
     return survey
 

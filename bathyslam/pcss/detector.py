@@ -302,7 +302,7 @@ class CandidateSearch:
         """Keyframes before q outside the recent window. Keyframes whose +-`window_pings`
         submaps share pings with the query's never are, whatever `exclude_recent_pings`
         says: they would match themselves."""
-        gap = max(self.cfg.exclude_recent_pings, 2 * self.window_pings + 1)
+        gap = recent_gap_pings(self.cfg, self.window_pings)
         return np.flatnonzero(self.pings[q] - self.pings[:q] >= gap)
 
     def __call__(self, q: int, xy: np.ndarray, sigma_m: Callable[[np.ndarray], np.ndarray]
@@ -331,6 +331,11 @@ class CandidateSearch:
             keep = np.sort(np.argsort(used, kind="stable")[:k])
             return ids[keep], gate[keep]
         return ids, gate
+
+
+def recent_gap_pings(cfg: PcssConfig, window_pings: int) -> int:
+    """Pings between a keyframe and the nearest earlier one it may be scored against."""
+    return max(cfg.exclude_recent_pings, 2 * window_pings + 1)
 
 
 class LoopDetector:

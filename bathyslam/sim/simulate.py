@@ -61,6 +61,7 @@ def simulate(cfg: SimulationConfig, seed: int, name: str = "synthetic") -> Simul
         fixes=simulate_fixes(cfg.fixes, motion, ping_time_s, rng_fixes),
         true_poses=motion.poses(ping_time_s),
         meta={"name": name, "source": "bathyslam simulator", "seed": seed,
+              "vertical_reference": "sea surface (simulated)",
               "simulation": cfg.model_dump(mode="json"), "mbes_stats": stats},
     )
     return SimulationResult(survey=survey, terrain=terrain, motion=motion)
