@@ -110,18 +110,36 @@ def _summary_table(summary: dict) -> Table:
 
     add("source", str(summary["source"]))
     add("pings", f"{summary['pings']:,} ({summary['empty_pings']:,} with no soundings)")
+    good = (f": {summary['soundings_good_pct']:.1f} % of the file's, "
+            f"{summary['soundings_flagged_pct']:.1f} % flagged by the vendor"
+            if "soundings_good_pct" in summary else "")
     add("soundings", f"{summary['soundings']:,} (median {summary['beams_per_ping_median']:.0f}"
-        " per ping)")
+        f" per ping){good}")
+    if "beams_per_ping" in summary:
+        lo, mid, hi = summary["beams_per_ping"]
+        add("beams per ping", f"{lo} .. {hi} (median {mid:.0f})")
     add("duration", f"{summary['duration_s']:.1f} s at {summary['ping_rate_hz']:.2f} Hz"
-        f" (first ping t = {summary['start_time_s']:.3f} s)")
+        + (f", {summary['start_utc']} to {summary['end_utc']}" if "start_utc" in summary else
+           f" (first ping t = {summary['start_time_s']:.3f} s)"))
     if "track_length_m" in summary:
-        add("track length", f"{summary['track_length_m'] / 1000:.2f} km ({summary['poses_from']})")
+        speed = (f", mean speed {summary['mean_speed_mps']:.2f} m/s"
+                 if "mean_speed_mps" in summary else "")
+        add("track length", f"{summary['track_length_m'] / 1000:.2f} km{speed} "
+            f"({summary['poses_from']})")
+    if "heading_deg" in summary:
+        h = summary["heading_deg"]
+        add("heading", f"{h['start']:.1f} at the start, {h['end']:.1f} at the end, all within "
+            f"{h['arc'][0]:.1f} .. {h['arc'][1]:.1f} deg ({h['north']} north)")
+    if "lat_deg" in summary:
+        add("lat / lon", f"lat {summary['lat_deg'][0]:.6f} .. {summary['lat_deg'][1]:.6f}, "
+            f"lon {summary['lon_deg'][0]:.6f} .. {summary['lon_deg'][1]:.6f}")
     if "extent_m" in summary:
         x, y = summary["extent_m"]["x"], summary["extent_m"]["y"]
         add("extent", f"x {x[0]:.1f} .. {x[1]:.1f} m, y {y[0]:.1f} .. {y[1]:.1f} m "
             f"({x[1] - x[0]:.0f} x {y[1] - y[0]:.0f} m)")
         d = summary["depth_range_m"]
-        add("depth range", f"{d[0]:.2f} .. {d[1]:.2f} m")
+        add("depth range", f"{d[0]:.2f} .. {d[1]:.2f} m, re "
+            f"{summary.get('vertical_reference', 'unknown')}")
     sensors = summary["sensors"]
     parts = []
     for name, s in sensors.items():

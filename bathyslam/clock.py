@@ -14,6 +14,12 @@ import numpy as np
 GPS_EPOCH_POSIX_S = 315_964_800.0  # 1980-01-06T00:00:00Z
 TAI_MINUS_GPS_S = 19.0
 ADJUSTED_OFFSET_S = 1e9  # LAS "adjusted standard GPS time" is GPS seconds less 1e9
+POSIX_AFTER_S = 1e8  # ping times past this are POSIX stamps (1973 on), not seconds from start
+
+
+def is_posix(t_s: np.ndarray) -> bool:
+    """Whether ping times are POSIX stamps (a file's clock) rather than seconds from a start."""
+    return bool(len(t_s)) and float(np.min(t_s)) > POSIX_AFTER_S
 
 
 def gps_minus_utc_s(posix_s: np.ndarray) -> np.ndarray:
@@ -37,3 +43,11 @@ def adjusted_gps_time(posix_s: np.ndarray) -> np.ndarray:
     """LAS 1.4's adjusted standard GPS time (GPS seconds since its epoch, less 1e9)."""
     posix_s = np.asarray(posix_s, dtype=np.float64)
     return posix_s - GPS_EPOCH_POSIX_S + gps_minus_utc_s(posix_s) - ADJUSTED_OFFSET_S
+
+
+def iso_times(t_s: np.ndarray) -> list[str]:
+    """ISO 8601 UTC (microseconds, 'Z') of POSIX times; seconds as they are otherwise."""
+    if is_posix(t_s):
+        stamps = (t_s * 1e6).round().astype("int64").astype("datetime64[us]")
+        return [f"{s}Z" for s in np.datetime_as_string(stamps, unit="us")]
+    return [f"{t:.6f}" for t in t_s]

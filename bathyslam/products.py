@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Callable, Iterator
 
 import numpy as np
 
-from bathyslam.clock import adjusted_gps_time
+from bathyslam.clock import adjusted_gps_time, is_posix
 from bathyslam.errors import BathyslamError
 from bathyslam.outputs import atomic_path
 from bathyslam.run_folder import FolderLock, record_files, require_complete
@@ -203,7 +203,7 @@ def write_laz(path: Path, world: np.ndarray, *, origin: tuple[float, float], crs
     header.system_identifier = "bathyslam"
     if crs is not None:
         header.add_crs(vertical.crs(crs))
-    posix = len(fields.time_s) and fields.time_s.min() > 1e8
+    posix = is_posix(fields.time_s)
     if posix:
         header.global_encoding.gps_time_type = laspy.header.GpsTimeType.STANDARD
     try:

@@ -1,4 +1,6 @@
-"""What `info` prints: a survey's size, timing, coverage and which sensors it carries."""
+"""What `info` prints: a survey's size, timing, coverage and which sensors it carries, with
+what mbinfo users look for (UTC start and end, lat/lon bounds, mean speed, headings, good and
+flagged soundings, the vertical reference)."""
 
 from __future__ import annotations
 
@@ -6,8 +8,12 @@ from typing import Any
 
 import numpy as np
 
+from bathyslam.clock import is_posix, iso_times
+from bathyslam.crs import Georef
 from bathyslam.geometry import track_length
 from bathyslam.survey import Survey
+
+REJECTED = ("flagged_beams", "invalid_beams", "rejected_or_extra_detections")  # by the vendor
 
 
 def _rate(t: np.ndarray) -> float:
@@ -36,6 +42,17 @@ def survey_summary(survey: Survey, *, threads: int = 1) -> dict[str, Any]:
     }
     if "origin_wgs84" in survey.meta:
         out["origin_wgs84"] = survey.meta["origin_wgs84"]
+    if is_posix(t):
+        out["start_utc"], out["end_utc"] = iso_times(t[[0, -1]])
+    if len(beams):
+        out["beams_per_ping"] = [int(beams.min()), float(np.median(beams)), int(beams.max())]
+    out["vertical_reference"] = survey.meta.get("vertical_reference", "unknown")
+    dropped = survey.meta.get("dropped", {})
+    flagged = sum(dropped.get(k, 0) for k in REJECTED)
+    total = survey.n_soundings + sum(dropped.values())
+    if total:
+        out["soundings_good_pct"] = 100.0 * survey.n_soundings / total
+        out["soundings_flagged_pct"] = 100.0 * flagged / total
     for key in ("byte_order", "datagrams", "depth_datagrams"):
         if key in survey.meta:
             out[key] = survey.meta[key]
@@ -43,6 +60,9 @@ def survey_summary(survey: Survey, *, threads: int = 1) -> dict[str, Any]:
     if poses is not None and len(poses):
         out["poses_from"] = "ground truth" if survey.true_poses is not None else "provided navigation"
         out["track_length_m"] = track_length(poses[:, :3, 3])
+        if len(t) > 1 and t[-1] > t[0]:
+            out["mean_speed_mps"] = out["track_length_m"] / float(t[-1] - t[0])
+        out.update(_headings_and_bounds(survey, poses))
         if survey.n_soundings:
             lo, hi = survey.world_extent(poses, threads=threads)
             out["extent_m"] = {"x": [float(lo[0]), float(hi[0])], "y": [float(lo[1]), float(hi[1])]}
@@ -60,3 +80,34 @@ def survey_summary(survey: Survey, *, threads: int = 1) -> dict[str, Any]:
         if key in survey.meta:
             out[key] = survey.meta[key]
     return out
+
+
+def _headings_and_bounds(survey: Survey, poses: np.ndarray) -> dict[str, Any]:
+    """Heading at the start and the end and the arc holding every heading (deg, clockwise
+    from north: true with a CRS, else the grid's), and with a CRS the lat/lon bounds of the
+    track and each ping's outermost soundings."""
+    grid = (90.0 - np.degrees(np.arctan2(poses[:, 1, 0], poses[:, 0, 0]))) % 360.0
+    crs = survey.meta.get("crs")
+    georef = Georef(crs, tuple(survey.meta.get("origin_m", (0.0, 0.0)))) if crs else None
+    heading = grid if georef is None else (grid + georef.grid_factors(
+        poses[:, 0, 3], poses[:, 1, 3])[0]) % 360.0
+    ordered = np.sort(heading)
+    gaps = np.diff(np.r_[ordered, ordered[0] + 360.0])
+    widest = int(np.argmax(gaps))  # the arc is the circle less its widest empty gap
+    out: dict[str, Any] = {"heading_deg": {
+        "north": "true" if georef else "grid", "start": float(heading[0]),
+        "end": float(heading[-1]),
+        "arc": [float(ordered[(widest + 1) % len(ordered)]), float(ordered[widest])]}}
+    if georef is None:
+        return out
+    counts = survey.beams_per_ping()
+    has = np.flatnonzero(counts > 0)
+    ends = np.r_[survey.ping_offsets[has], survey.ping_offsets[has + 1] - 1]
+    pings = np.r_[has, has]
+    edge = np.einsum("nij,nj->ni", poses[pings, :3, :3], survey.soundings[ends]) + poses[pings, :3, 3]
+    xy = np.vstack([poses[:, :2, 3], edge[:, :2]])
+    lat, lon = georef.to_wgs84(xy[:, 0], xy[:, 1])
+    out["lat_deg"], out["lon_deg"] = [float(lat.min()), float(lat.max())], \
+        [float(lon.min()), float(lon.max())]
+    return out
+

@@ -16,11 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
+from bathyslam.clock import iso_times
 from bathyslam.crs import Georef
 from bathyslam.outputs import write_text
 from bathyslam.survey import Survey
 
-POSIX_AFTER_S = 1e8  # ping times past this are POSIX stamps (1973 on), not seconds from start
 DECIMALS = 8  # of a degree in the GeoJSON: about a millimetre
 
 
@@ -45,14 +45,6 @@ def _headings(poses: np.ndarray, georef: Georef | None) -> np.ndarray:
         return grid
     convergence, _ = georef.grid_factors(poses[:, 0, 3], poses[:, 1, 3])
     return (grid + convergence) % 360.0
-
-
-def iso_times(t_s: np.ndarray) -> list[str]:
-    """ISO 8601 UTC (microseconds, 'Z') of POSIX times; seconds as they are otherwise."""
-    if len(t_s) and t_s.min() > POSIX_AFTER_S:
-        stamps = (t_s * 1e6).round().astype("int64").astype("datetime64[us]")
-        return [f"{s}Z" for s in np.datetime_as_string(stamps, unit="us")]
-    return [f"{t:.6f}" for t in t_s]
 
 
 def write_navigation_csv(path: Path, t_s: np.ndarray, dr: np.ndarray, corrected: np.ndarray,

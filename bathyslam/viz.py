@@ -31,6 +31,7 @@ from typing import Iterator
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from bathyslam.clock import is_posix
 from bathyslam.loops import LoopRecord
 from bathyslam.mapping import MapGrids
 from bathyslam.outputs import atomic_path
@@ -95,7 +96,7 @@ def _time_kind(scene: Scene) -> str:
     """How the ping_time timeline holds the pings' own stamps: epoch seconds (after 1973) as
     timestamps, anything else (seconds since a start) as durations."""
     t = scene.ping_time_s
-    return "timestamp" if len(t) and t.min() > 1e8 else "duration"
+    return "timestamp" if is_posix(t) else "duration"
 
 
 def _panel_png(image: np.ndarray, extent: list[float], *, title: str, label: str, cmap: str,

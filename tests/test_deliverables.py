@@ -110,3 +110,24 @@ def test_export_writes_a_geographic_grid_and_fails_whole(tmp_path):
     assert len(failed.stderr.strip().splitlines()) == 1, failed.stderr
     assert {p.name: p.read_bytes() for p in run.iterdir() if p.suffix in (".tif", ".laz")} == before
     assert not [p for p in run.iterdir() if p.name.startswith(".export")]
+
+
+@needs_real
+@pytest.mark.parametrize("name", sorted(FILES))
+def test_info_says_what_mbinfo_says(name):
+    """UTC start and end, lat/lon bounds holding the first fix, mean speed, headings (true),
+    beams per ping, good / flagged shares and the vertical reference."""
+    from bathyslam.io import open_path
+    from bathyslam.summary import survey_summary
+
+    want = FILES[name]
+    s = survey_summary(open_path(REAL / name))
+    start = np.datetime64(s["start_utc"].rstrip("Z")) - np.datetime64(want["start"])
+    assert abs(start / np.timedelta64(1, "s")) < (2.5 if "T" in want["start"] else 86400)
+    assert s["end_utc"] > s["start_utc"] and s["start_utc"].endswith("Z")
+    assert s["lat_deg"][0] <= want["lat"] + 1e-4 and want["lat"] - 1e-4 <= s["lat_deg"][1]
+    assert s["lon_deg"][0] <= want["lon"] + 1e-4 and want["lon"] - 1e-4 <= s["lon_deg"][1]
+    assert 0 < s["mean_speed_mps"] < 10 and s["heading_deg"]["north"] == "true"
+    assert s["beams_per_ping"][0] <= s["beams_per_ping"][1] <= s["beams_per_ping"][2]
+    assert s["soundings_good_pct"] + s["soundings_flagged_pct"] <= 100.0 + 1e-9
+    assert s["vertical_reference"] != "unknown"
