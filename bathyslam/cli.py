@@ -111,7 +111,7 @@ def _summary_table(summary: dict) -> Table:
     add("source", str(summary["source"]))
     add("pings", f"{summary['pings']:,} ({summary['empty_pings']:,} with no soundings)")
     good = (f": {summary['soundings_good_pct']:.1f} % of the file's, "
-            f"{summary['soundings_flagged_pct']:.1f} % flagged by the vendor"
+            f"{summary['soundings_flagged_pct']:.1f} % flagged by the vendor (withheld)"
             if "soundings_good_pct" in summary else "")
     add("soundings", f"{summary['soundings']:,} (median {summary['beams_per_ping_median']:.0f}"
         f" per ping){good}")

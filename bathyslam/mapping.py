@@ -190,28 +190,46 @@ def plot_maps(grids: MapGrids, c_before: Consistency, c_after: Consistency, path
 @dataclass(frozen=True)
 class SoundingFields:
     """What each sounding carries into the PLY and LAZ maps: its ping, survey line (-1: in a
-    turn), ping time and line file; made once for every map of a run (each is as long as
-    the survey)."""
+    turn), ping time, line file, beam number and, for the soundings the file flagged (after
+    the survey's own, `placed`), why they are withheld; made once for every map of a run."""
 
-    ping: np.ndarray  # (N,) uint32
-    line: np.ndarray  # (N,) int32
-    time_s: np.ndarray  # (N,) float64
-    file: np.ndarray  # (N,) int32, index into the survey's meta["files"] (0: one file)
+    ping: np.ndarray  # (N + M,) uint32
+    line: np.ndarray  # (N + M,) int32
+    time_s: np.ndarray  # (N + M,) float64
+    file: np.ndarray  # (N + M,) int32, index into the survey's meta["files"] (0: one file)
+    beam: np.ndarray  # (N + M,) int32, the file's beam number (-1: not known)
+    withheld: np.ndarray  # (N + M,) uint8, 0 or a code of survey.WITHHELD_REASONS
 
     @classmethod
     def of(cls, survey: Survey, lines: np.ndarray) -> "SoundingFields":
-        ping = survey.ping_index()
+        w = survey.withheld
+        ping = survey.ping_index() if w is None else np.r_[survey.ping_index(), w.ping]
         file = np.zeros(len(ping), np.int32) if survey.ping_file is None \
             else survey.ping_file[ping].astype(np.int32)
+        beam = np.full(survey.n_soundings, -1, np.int32) if survey.beam is None else survey.beam
+        reason = np.zeros(survey.n_soundings, np.uint8)
+        if w is not None:
+            beam, reason = np.r_[beam, w.beam].astype(np.int32), np.r_[reason, w.reason]
         return cls(ping.astype(np.uint32), lines[ping].astype(np.int32), survey.ping_time_s[ping],
-                   file)
+                   file, beam.astype(np.int32), reason.astype(np.uint8))
 
 
-def write_map_ply(path: Path, survey: Survey, world: np.ndarray, fields: SoundingFields) -> Path:
-    """The georeferenced soundings as binary PLY, each with its ping, survey line and time; the
-    header names the CRS and the origin the local coordinates are relative to."""
+def placed(survey: Survey, world: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """The map's points as `SoundingFields` lists them: the soundings (`world`), then the
+    withheld ones placed with their ping's pose."""
+    w = survey.withheld
+    if w is None or not len(w.ping):
+        return world
+    held = np.einsum("nij,nj->ni", poses[w.ping, :3, :3], w.soundings) + poses[w.ping, :3, 3]
+    return np.vstack([world, held])
+
+
+def write_map_ply(path: Path, survey: Survey, points: np.ndarray, fields: SoundingFields) -> Path:
+    """The georeferenced soundings (`placed`) as binary PLY, each with its fields; the header
+    names the CRS and the origin the local coordinates are relative to."""
     e, n = survey.meta.get("origin_m", (0.0, 0.0))
     comments = (f"crs {survey.meta.get('crs') or 'none (local frame)'}",
                 f"origin_m {e:.3f} {n:.3f} (add to x, y for the CRS coordinates)")
-    return write_ply(path, world, comments, ping=fields.ping, line=fields.line,
-                     time=fields.time_s, file=fields.file)
+    return write_ply(path, points, comments, ping=fields.ping, line=fields.line,
+                     time=fields.time_s, file=fields.file, beam=fields.beam,
+                     withheld=fields.withheld)

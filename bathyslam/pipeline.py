@@ -34,7 +34,7 @@ from bathyslam.journal import WindowJournal
 from bathyslam.loop_table import write_loops_csv
 from bathyslam.loops import LoopRecord, counts, rejection_reasons
 from bathyslam.mapping import (Consistency, MapGrids, SoundingFields, consistency, correct_poses,
-                               map_grids, plot_maps, survey_lines, write_map_ply)
+                               map_grids, placed, plot_maps, survey_lines, write_map_ply)
 from bathyslam.navigation import DeadReckoning, dead_reckon
 from bathyslam.pcss.detector import recent_gap_pings
 from bathyslam.products import products_entry, vertical_of, write_products
@@ -320,12 +320,13 @@ class Run:
                 lines = survey_lines(dr.poses, dr.distance_m, cfg, self.d) \
                     if data.ping_file is None else data.ping_file  # line files: one line each
                 fields = SoundingFields.of(data, lines)  # once for both maps: 0.3 GiB at 100 %
-                files = [side.submit(self._write_map, "before", data, prep.world_dr, fields)]
+                files = [side.submit(self._write_map, "before", data, prep.world_dr, dr.poses,
+                                     fields)]
                 write_tum(self.folder.path("trajectory_optimized.tum"), data.ping_time_s, poses)
                 files.append(side.submit(write_track, self.folder.path, data, dr.poses, poses,
                                          lines))
                 world = data.world_soundings(poses, threads=local_workers(self.config.compute))
-                files.append(side.submit(self._write_map, "after", data, world, fields,
+                files.append(side.submit(self._write_map, "after", data, world, poses, fields,
                                          laz=cfg.write_laz))
                 before = consistency(prep.world_dr, lines, data.ping_offsets, cell)
                 after = consistency(world, lines, data.ping_offsets, cell)
@@ -344,13 +345,15 @@ class Run:
                                                vertical_of(data, cfg.vertical), written)
         return mapped
 
-    def _write_map(self, name: str, data: Survey, world: np.ndarray, fields: SoundingFields, *,
-                   laz: bool = False) -> list[str]:
-        """One map's map_<name>.ply (with `write_ply`), GeoTIFF and (with `laz`) LAZ."""
+    def _write_map(self, name: str, data: Survey, world: np.ndarray, poses: np.ndarray,
+                   fields: SoundingFields, *, laz: bool = False) -> list[str]:
+        """One map's map_<name>.ply (with `write_ply`), GeoTIFF and (with `laz`) LAZ; the PLY
+        and the LAZ hold the withheld soundings too, placed with `poses`."""
         cfg = self.config.mapping
+        points = placed(data, world, poses)
         if cfg.write_ply:
-            write_map_ply(self.folder.path(f"map_{name}.ply"), data, world, fields)
-        return write_products(self.folder.path, data, name, world, fields,
+            write_map_ply(self.folder.path(f"map_{name}.ply"), data, points, fields)
+        return write_products(self.folder.path, data, name, points, fields,
                               grid_cell_m=cfg.grid_cell_m, vertical=vertical_of(data, cfg.vertical),
                               laz=laz)
 

@@ -184,10 +184,11 @@ def write_geotiff(path: Path, grid: DepthGrid, crs: str | None, vertical: Vertic
 def write_laz(path: Path, world: np.ndarray, *, origin: tuple[float, float], crs: str | None,
               vertical: Vertical, fields: SoundingFields) -> Path:
     """LAS 1.4 point format 6, LAZ-compressed: coordinates in the CRS (millimetres, or 1e-8
-    degree for a geographic one), z in the `vertical` convention, class 40 (bathymetry), GPS
-    time (adjusted standard GPS time, with the date's leap seconds, when the pings carry
-    POSIX stamps), the survey line as point source (0 = in a turn), and the ping and the
-    line file as extra dimensions."""
+    degree for a geographic one), z in the `vertical` convention, class 40 (bathymetry), the
+    withheld bit on the soundings the file flagged, GPS time (adjusted standard GPS time, with
+    the date's leap seconds, when the pings carry POSIX stamps), the survey line as point
+    source (0 = in a turn), and the ping, line file, beam and withheld reason as extra
+    dimensions."""
     import laspy
 
     geographic = crs is not None and _is_geographic(crs)
@@ -195,7 +196,10 @@ def write_laz(path: Path, world: np.ndarray, *, origin: tuple[float, float], crs
     header.add_extra_dims([
         laspy.ExtraBytesParams(name="ping", type=np.uint32, description="ping index"),
         laspy.ExtraBytesParams(name="file", type=np.uint16,
-                               description="line file (report survey.files)")])
+                               description="line file (report survey.files)"),
+        laspy.ExtraBytesParams(name="beam", type=np.int16, description="beam number (-1: none)"),
+        laspy.ExtraBytesParams(name="withheld_reason", type=np.uint8,
+                               description="0 kept, 1 vendor flag, 2 reject")])
     xy_scale = 1e-8 if geographic else 0.001
     header.scales = np.array([xy_scale, xy_scale, 0.001])
     first = world[0, :2] if len(world) else np.zeros(2)
@@ -232,6 +236,10 @@ def _write_points(writer, header, world: np.ndarray, origin: tuple[float, float]
         points.point_source_id = np.clip(fields.line[lo:hi] + 1, 0, 65535).astype(np.uint16)
         points.ping = fields.ping[lo:hi]
         points.file = np.clip(fields.file[lo:hi], 0, 65535).astype(np.uint16)
+        points.beam = np.clip(fields.beam[lo:hi], -1, 32767).astype(np.int16)
+        reason = fields.withheld[lo:hi]
+        points.withheld = (reason > 0).astype(np.uint8)
+        points.withheld_reason = reason
         writer.write_points(points)
 
 
@@ -246,17 +254,19 @@ def vertical_of(survey, convention: str) -> Vertical:
     return Vertical(convention, str(survey.meta.get("vertical_reference", "unknown")))
 
 
-def write_products(path_of: Callable[[str], Path], survey, name: str, world: np.ndarray,
+def write_products(path_of: Callable[[str], Path], survey, name: str, points: np.ndarray,
                    fields: SoundingFields, *, grid_cell_m: float, vertical: Vertical,
                    laz: bool = False) -> list[str]:
-    """map_<name>.tif and (with `laz`) soundings_<name>.laz of one map of a run, each at
-    `path_of(file)`, the soundings' fields in the LAZ; returns the files written."""
+    """map_<name>.tif of the soundings and (with `laz`) soundings_<name>.laz of every point
+    (`mapping.placed`, withheld ones flagged) of one map of a run, each at `path_of(file)`;
+    returns the files written."""
     crs, origin = survey.meta.get("crs"), tuple(survey.meta.get("origin_m", (0.0, 0.0)))
     files = [f"map_{name}.tif"]
-    write_geotiff(path_of(files[0]), grid_depth(world, grid_cell_m, origin), crs, vertical)
+    grid = grid_depth(points[fields.withheld == 0], grid_cell_m, origin)
+    write_geotiff(path_of(files[0]), grid, crs, vertical)
     if laz:
         files.append(f"soundings_{name}.laz")
-        write_laz(path_of(files[1]), world, origin=origin, crs=crs, vertical=vertical,
+        write_laz(path_of(files[1]), points, origin=origin, crs=crs, vertical=vertical,
                   fields=fields)
     return files
 
@@ -327,12 +337,15 @@ def _export(run_dir: Path, crs: str | None, cell_m: float | None) -> dict:
             return staging / name
 
         for name, v in maps.items():
-            world = np.column_stack([v["x"], v["y"], v["z"]])
+            kept = v["withheld"] == 0 if "withheld" in v else slice(None)
+            world = np.column_stack([v["x"], v["y"], v["z"]])[kept]
             write_geotiff(staged(f"{name}.tif"), grid_depth(world, grid_cell, origin), dst,
                           vertical)
+        n = len(first["x"])  # PLY maps of earlier releases lack the newer fields
         fields = SoundingFields(ping=first["ping"], line=first["line"], time_s=first["time"],
-                                file=first["file"] if "file" in first else
-                                np.zeros(len(first["x"]), np.int32))
+                                file=first.get("file", np.zeros(n, np.int32)),
+                                beam=first.get("beam", np.full(n, -1, np.int32)),
+                                withheld=first.get("withheld", np.zeros(n, np.uint8)))
         write_laz(staged("soundings_after.laz"), np.column_stack([first["x"], first["y"],
                                                                   first["z"]]),
                   origin=origin, crs=dst, vertical=vertical, fields=fields)

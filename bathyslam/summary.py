@@ -13,7 +13,6 @@ from bathyslam.crs import Georef
 from bathyslam.geometry import track_length
 from bathyslam.survey import Survey
 
-REJECTED = ("flagged_beams", "invalid_beams", "rejected_or_extra_detections")  # by the vendor
 
 
 def _rate(t: np.ndarray) -> float:
@@ -47,12 +46,12 @@ def survey_summary(survey: Survey, *, threads: int = 1) -> dict[str, Any]:
     if len(beams):
         out["beams_per_ping"] = [int(beams.min()), float(np.median(beams)), int(beams.max())]
     out["vertical_reference"] = survey.meta.get("vertical_reference", "unknown")
-    dropped = survey.meta.get("dropped", {})
-    flagged = sum(dropped.get(k, 0) for k in REJECTED)
-    total = survey.n_soundings + sum(dropped.values())
+    flagged = 0 if survey.withheld is None else len(survey.withheld.ping)
+    total = survey.n_soundings + flagged + sum(survey.meta.get("dropped", {}).values())
     if total:
         out["soundings_good_pct"] = 100.0 * survey.n_soundings / total
         out["soundings_flagged_pct"] = 100.0 * flagged / total
+        out["soundings_withheld"] = flagged
     for key in ("byte_order", "datagrams", "depth_datagrams"):
         if key in survey.meta:
             out[key] = survey.meta[key]

@@ -64,6 +64,28 @@ class FixData:
     sigma_m: np.ndarray  # (F,)
 
 
+WITHHELD_REASONS = ("", "flagged by the vendor", "rejected or extra detection (vendor)")
+
+
+@dataclass(frozen=True)
+class Withheld:
+    """Soundings the file flagged: in no stage and no grid, but placed with their ping's pose
+    in the LAZ, withheld, with the reason (`WITHHELD_REASONS[reason]`)."""
+
+    ping: np.ndarray  # (M,) int64, the survey ping each belongs to
+    soundings: np.ndarray  # (M, 3) float64, vehicle frame
+    beam: np.ndarray  # (M,) int32, beam number in its ping as the file numbers them
+    reason: np.ndarray  # (M,) uint8, code into WITHHELD_REASONS
+
+    def of_pings(self, pings: np.ndarray, n_pings: int) -> Withheld:
+        """Those of the survey pings `pings` (increasing), renumbered as pings 0..len-1."""
+        new = np.full(n_pings, -1, dtype=np.int64)
+        new[pings] = np.arange(len(pings))
+        keep = new[self.ping] >= 0
+        return Withheld(new[self.ping[keep]], self.soundings[keep], self.beam[keep],
+                        self.reason[keep])
+
+
 @dataclass(frozen=True)
 class Survey:
     """One survey: what every reader returns and every stage consumes."""
@@ -79,6 +101,8 @@ class Survey:
     provided_poses: np.ndarray | None = None  # (P, 4, 4) navigation carried by the file
     true_poses: np.ndarray | None = None  # (P, 4, 4) ground truth, when known
     ping_file: np.ndarray | None = None  # (P,) int, index into meta["files"] (many line files)
+    beam: np.ndarray | None = None  # (N,) int32 beam number of each sounding, as the file has it
+    withheld: Withheld | None = None  # soundings the file flagged, for the LAZ only
     meta: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -108,7 +132,10 @@ class Survey:
         return Survey(ping_time_s=self.ping_time_s[pings], soundings=self.soundings[index],
                       ping_offsets=np.r_[0, np.cumsum(counts)].astype(np.int64),
                       provided_poses=pick(self.provided_poses), true_poses=pick(self.true_poses),
-                      ping_file=pick(self.ping_file), meta=dict(self.meta))
+                      ping_file=pick(self.ping_file),
+                      beam=None if self.beam is None else self.beam[index],
+                      withheld=None if self.withheld is None
+                      else self.withheld.of_pings(pings, self.n_pings), meta=dict(self.meta))
 
     def beams_per_ping(self) -> np.ndarray:
         """Number of soundings in each ping, (P,)."""
@@ -223,6 +250,15 @@ def validate(s: Survey) -> None:
                         "with determinant 1)")
     if s.ping_file is not None and s.ping_file.shape != (p,):
         _fail(name, f"ping_file must be ({p},), got {s.ping_file.shape}")
+    if s.beam is not None and s.beam.shape != (s.soundings.shape[0],):
+        _fail(name, f"beam must be ({s.soundings.shape[0]},), got {s.beam.shape}")
+    w = s.withheld
+    if w is not None:
+        m = len(w.ping)
+        if w.soundings.shape != (m, 3) or w.beam.shape != (m,) or w.reason.shape != (m,):
+            _fail(name, f"withheld: ping, soundings, beam and reason must be {m} long")
+        if m and (w.ping.min() < 0 or w.ping.max() >= p or not np.isfinite(w.soundings).all()):
+            _fail(name, "withheld: a ping index outside the survey or a non-finite sounding")
     for group in SENSOR_GROUPS:
         data = getattr(s, group)
         if data is None:

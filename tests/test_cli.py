@@ -77,7 +77,7 @@ def test_run_writes_every_output_and_evaluate_reproduces_it(tmp_path):
     out = bathyslam("run", str(cfg), "-o", str(run), "--view", env=env)
     assert out.returncode == 0, out.stderr
     names, vertices = read_ply(run / "map_after.ply")  # binary PLY written with numpy
-    assert names == ["x", "y", "z", "ping", "line", "time", "file"]
+    assert names == ["x", "y", "z", "ping", "line", "time", "file", "beam", "withheld"]
     assert np.all(np.diff(vertices["ping"].astype(np.int64)) >= 0)
     report = json.loads((run / "report.json").read_text())
     assert all(report["stages"][s]["status"] == "done" for s in

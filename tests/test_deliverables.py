@@ -51,11 +51,17 @@ def test_a_yaml_naming_only_the_file_runs_and_delivers(tmp_path, name):
         assert tif.res == (cell, cell) and tif.crs.to_epsg() == FILES[name]["epsg"]
         assert tif.descriptions[0].startswith("depth (m, positive down, re ")
         assert tif.units[0] == "metre" and tif.tags()["vertical"] == "depth"
+        assert tif.read(3, masked=True).sum() == survey.n_soundings  # no withheld one
         depth = tif.read(1, masked=True)
         lo, hi = FILES[name]["depth"]
         assert lo - 1 <= depth.min() and depth.max() <= hi + 1
     las = laspy.read(run / "soundings_after.laz")
     assert las.header.version.minor == 4 and set(np.unique(las.classification)) == {40}
+    # the file's flagged soundings: kept, withheld, with their reason and beam number
+    held = las.withheld == 1
+    assert held.sum() == FILES[name]["withheld"] == (las.withheld_reason > 0).sum()
+    assert las.header.point_count == survey.n_soundings + held.sum()
+    assert las.beam.min() >= 0 and np.array_equal(np.sort(las.ping[~held]), las.ping[~held])
     crs = las.header.parse_crs()
     assert [a.direction for a in crs.axis_info] == ["east", "north", "down"]
     assert lo - 1 <= las.z.min() and las.z.max() <= hi + 1  # depths, positive down

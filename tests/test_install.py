@@ -34,7 +34,7 @@ def read_ply(path: Path) -> tuple[list[str], np.ndarray]:
     head, body = raw.split(b"end_header\n", 1)
     lines = head.decode().splitlines()
     assert "format binary_little_endian 1.0" in lines
-    types = {"double": "<f8", "uint": "<u4", "int": "<i4"}
+    types = {"double": "<f8", "uint": "<u4", "int": "<i4", "uchar": "<u1"}
     props = [line.split()[1:] for line in lines if line.startswith("property")]
     dtype = np.dtype([(name, types[t]) for t, name in props])
     n = int(next(line for line in lines if line.startswith("element vertex")).split()[2])

@@ -33,7 +33,8 @@ def test_real_files_read_as_independent_readers_found(name):
     s = open_path(path)
     assert s.meta["depth_datagrams"] == want["datagrams"]
     assert s.n_soundings == want["soundings"]
-    assert sum(v for k, v in s.meta["dropped"].items()) == want["dropped"]
+    withheld = 0 if s.withheld is None else len(s.withheld.ping)
+    assert sum(v for k, v in s.meta["dropped"].items()) == 0 and withheld == want["withheld"]
     origin = s.meta["origin_wgs84"]
     assert abs(origin["lat_deg"] - want["lat"]) < 1e-4 and abs(origin["lon_deg"] - want["lon"]) < 1e-4
     assert s.meta["crs"] == f"EPSG:{want['epsg']}"
@@ -135,12 +136,13 @@ def test_run_on_a_real_file_writes_georeferenced_products(tmp_path, name, config
             assert want["depth"][0] - 1 <= depth.min() and depth.max() <= want["depth"][1] + 1
     las = laspy.read(tmp_path / "run" / "soundings_after.laz")
     assert las.header.parse_crs().sub_crs_list[0].to_epsg() == want["epsg"]
-    assert las.header.point_count == want["soundings"]
+    assert las.header.point_count == want["soundings"] + want["withheld"]
+    assert (las.withheld == 1).sum() == want["withheld"]  # the file's flags, kept withheld
     ply = (tmp_path / "run" / "map_after.ply").read_bytes()[:400]
     assert f"comment crs EPSG:{want['epsg']}".encode() in ply
     assert abs(np.median(las.x) - east) < 3000 and abs(np.median(las.y) - north) < 3000
     pings = report["survey"]["pings"]
-    seen = np.unique(las.ping)
+    seen = np.unique(las.ping[las.withheld == 0])
     assert seen.max() < pings and len(seen) == pings - report["survey"]["empty_pings"]
 
 

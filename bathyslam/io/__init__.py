@@ -18,7 +18,7 @@ import numpy as np
 
 from bathyslam.config import BathySlamConfig
 from bathyslam.errors import BathyslamError
-from bathyslam.survey import Survey, sounding_index
+from bathyslam.survey import Survey, Withheld, sounding_index
 
 
 READERS: dict[str, str] = {  # format -> "module:function" under bathyslam.io, imported lazily
@@ -85,6 +85,7 @@ def drop_far_soundings(survey: Survey) -> Survey:
     dropped = {**survey.meta.get("dropped", {}), "beyond_15_km": int(far.sum())}
     return replace(survey, soundings=survey.soundings[~far],
                    ping_offsets=np.r_[0, np.cumsum(counts)].astype(np.int64),
+                   beam=None if survey.beam is None else survey.beam[~far],
                    meta={**survey.meta, "dropped": dropped})
 
 
@@ -192,9 +193,26 @@ def merge_lines(surveys: list[Survey], files: list[Path]) -> Survey:
     meta = {**surveys[0].meta, "name": files[0].parent.name or surveys[0].meta.get("name"),
             "source": f"{len(files)} files in {files[0].parent}", "dropped": dropped,
             "files": [str(f) for f in files]}
+    beam = None if any(s.beam is None for s in surveys) else \
+        np.concatenate([s.beam for s in surveys])[index]
     return Survey(ping_time_s=t[order], soundings=soundings[index],
                   ping_offsets=np.r_[0, np.cumsum(counts)].astype(np.int64),
-                  provided_poses=np.concatenate(poses)[order], ping_file=ping_file, meta=meta)
+                  provided_poses=np.concatenate(poses)[order], ping_file=ping_file, beam=beam,
+                  withheld=_merged_withheld(surveys, order), meta=meta)
+
+
+def _merged_withheld(surveys: list[Survey], order: np.ndarray) -> Withheld | None:
+    """The line files' withheld soundings, their pings renumbered into the merged order."""
+    if all(s.withheld is None for s in surveys):
+        return None
+    merged_of = np.empty(len(order), dtype=np.int64)
+    merged_of[order] = np.arange(len(order))  # concatenated ping -> merged ping
+    first = np.cumsum([0] + [s.n_pings for s in surveys[:-1]])
+    parts = [(s.withheld, f) for s, f in zip(surveys, first) if s.withheld is not None]
+    return Withheld(ping=np.concatenate([merged_of[w.ping + f] for w, f in parts]),
+                    soundings=np.concatenate([w.soundings for w, _ in parts]),
+                    beam=np.concatenate([w.beam for w, _ in parts]),
+                    reason=np.concatenate([w.reason for w, _ in parts]))
 
 
 def open_survey(config: BathySlamConfig) -> Survey:

@@ -4,7 +4,7 @@ Chosen by measurement on the real sample (docs/formats.md): gsfu gives the right
 (gsfpy 2.0 swaps latitude and longitude; themachinethatgoesping indexes GSF but returns no
 pings; bluemvmt-gsf decodes through JSON). Each ping record carries its own position,
 heading and levelled beam arrays (depth down, across-track starboard, along-track); beams
-flagged "ignore" (bit 0 of the beam flags) are dropped and counted.
+flagged "ignore" (bit 0 of the beam flags) are withheld: in the LAZ, in no grid.
 """
 
 from __future__ import annotations
@@ -29,8 +29,7 @@ def read_gsf(path: str | Path, crs: str = "auto") -> Survey:
     gsfu = require("GSFU.gsfu", "reading GSF")
     if not path.is_file() or path.stat().st_size == 0:
         raise SurveyFormatError(f"{path}: {'empty file' if path.is_file() else 'file not found'}")
-    times, lats, lons, heads, beams = [], [], [], [], []
-    flagged = 0
+    times, lats, lons, heads, beams, flagged = [], [], [], [], [], []
     offset = 0
     try:
         reader = gsfu.gsf(str(path))
@@ -41,9 +40,9 @@ def read_gsf(path: str | Path, crs: str = "auto") -> Survey:
             across = _beam(b, "AcrossTrack_m", n)
             along = _beam(b, "AlongTrack_m", n)
             flags = b.get("BeamFlags")
-            ok = np.ones(n, bool) if flags is None else (np.asarray(flags) & 0x01) == 0
-            flagged += int((~ok).sum())
-            beams.append(np.column_stack([along, across, depth])[ok])
+            ignore = np.zeros(n, bool) if flags is None else (np.asarray(flags) & 0x01) != 0
+            flagged.append(ignore.astype(np.uint8))  # WITHHELD_REASONS[1]
+            beams.append(np.column_stack([along, across, depth]))
             times.append(_posix(ping["PingTime"]))
             lats.append(ping["Latitude_deg"])
             lons.append(ping["Longitude_deg"])
@@ -59,10 +58,10 @@ def read_gsf(path: str | Path, crs: str = "auto") -> Survey:
                 along_m=xyz[:, 0], across_m=xyz[:, 1], depth_m=xyz[:, 2],
                 heading_deg=np.array(heads, dtype=np.float64), ref_up_m=np.zeros(len(t)),
                 fix_time_s=t, fix_lat_deg=np.array(lats, dtype=np.float64),
-                fix_lon_deg=np.array(lons, dtype=np.float64))
+                fix_lon_deg=np.array(lons, dtype=np.float64),
+                flag=np.concatenate(flagged) if flagged else np.zeros(0, np.uint8))
     survey = swaths_to_survey(sw, path=path, source=f"gsf {path.name}", crs=crs,
-                              vertical_reference=VERTICAL_REFERENCE,
-                              dropped={"flagged_beams": flagged})
+                              vertical_reference=VERTICAL_REFERENCE)
     survey.meta["depth_datagrams"] = len(times)
     return survey
 

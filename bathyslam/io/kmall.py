@@ -4,8 +4,9 @@
 Each MRZ ping carries the reference point's position and heading at the ping time (Kongsberg
 interpolates them from its position and attitude sensors) and soundings levelled in the
 surface coordinate system relative to the reference point (x forward, y starboard, z down);
-the reference point is `z_waterLevelReRefPoint_m` above the water line. Only main
-detections that were not rejected (detectionType 0) are kept. pykmall's own index skips
+the reference point is `z_waterLevelReRefPoint_m` above the water line. Main detections
+(detectionType 0) are the survey's soundings; extra and rejected ones are withheld (in the
+LAZ, in no grid). pykmall's own index skips
 damaged bytes silently, so the index here refuses them with the byte offset instead; its
 per-sounding struct loop read 31,000 soundings/s, the vectorised read here is far faster.
 """
@@ -62,15 +63,13 @@ def read_kmall(path: str | Path, crs: str = "auto") -> Survey:
         raise SurveyFormatError(f"{path}: cannot read ({err.strerror})") from None
     reader = kmall.kmall(str(path))
     reader.OpenFiletoRead()
-    times, lats, lons, heads, ups, beams = [], [], [], [], [], []
-    rejected = 0
+    times, lats, lons, heads, ups, beams, flags = [], [], [], [], [], [], []
     try:
         for offset, t in mrz:
             reader.FID.seek(offset)
             info, soundings = _mrz(reader)
-            keep = soundings["detectionType"] == 0
-            rejected += int((~keep).sum())
-            beams.append(np.column_stack([soundings[a][keep].astype(np.float64) for a in "xyz"]))
+            flags.append(np.where(soundings["detectionType"] == 0, 0, 2).astype(np.uint8))
+            beams.append(np.column_stack([soundings[a].astype(np.float64) for a in "xyz"]))
             times.append(t)
             lats.append(info["latitude_deg"])
             lons.append(info["longitude_deg"])
@@ -88,10 +87,10 @@ def read_kmall(path: str | Path, crs: str = "auto") -> Survey:
                 along_m=xyz[:, 0], across_m=xyz[:, 1], depth_m=xyz[:, 2],
                 heading_deg=np.array(heads, np.float64), ref_up_m=np.array(ups, np.float64),
                 fix_time_s=t, fix_lat_deg=np.array(lats, np.float64),
-                fix_lon_deg=np.array(lons, np.float64))
+                fix_lon_deg=np.array(lons, np.float64),
+                flag=np.concatenate(flags) if flags else np.zeros(0, np.uint8))
     survey = swaths_to_survey(sw, path=path, source=f"kmall {path.name}", crs=crs,
-                              vertical_reference="water level (MRZ z re the water level; no tide)",
-                              dropped={"rejected_or_extra_detections": rejected})
+                              vertical_reference="water level (MRZ z re the water level; no tide)")
     survey.meta["depth_datagrams"] = len(mrz)
     return survey
 

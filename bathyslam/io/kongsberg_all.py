@@ -77,12 +77,12 @@ def read_kongsberg_all(path: str | Path, crs: str = "auto") -> Survey:
                 along_m=beams[:, 0], across_m=beams[:, 1], depth_m=beams[:, 2],
                 heading_deg=np.array([p[2] for p in pings]),
                 ref_up_m=np.array([-p[3] for p in pings]),
-                fix_time_s=fix[:, 0], fix_lat_deg=fix[:, 1], fix_lon_deg=fix[:, 2])
+                fix_time_s=fix[:, 0], fix_lat_deg=fix[:, 1], fix_lon_deg=fix[:, 2],
+                flag=np.concatenate([p[4] for p in pings]),
+                beam=np.concatenate([p[6] for p in pings]))
     order = {"<": "little-endian", ">": "big-endian"}[e]
-    invalid = sum(p[4] for p in pings)
     survey = swaths_to_survey(sw, path=path, source=f"kongsberg_all {path.name}", crs=crs,
-                              vertical_reference="water line (transducer depth added; no tide)",
-                              dropped={"invalid_beams": int(invalid)})
+                              vertical_reference="water line (transducer depth added; no tide)")
     survey.meta.update(byte_order=order, depth_datagrams=len(pings),
                        datagrams="XYZ 88" if pings[0][5] else "depth (D)")
     return survey
@@ -113,14 +113,14 @@ def _beams(path: Path, offset: int, body: np.ndarray, start: int, n: int, size: 
 
 
 def _xyz88(path: Path, offset: int, e: str, body: np.ndarray, t: float):
-    """XYZ 88: heading, transducer depth and float32 (x, y, z) per beam; invalid beams out."""
+    """XYZ 88: heading, transducer depth and float32 (x, y, z) per beam, invalid ones flagged."""
     heading = body[0:2].view(e + "u2")[0] / 100.0
     tx_depth = float(body[4:8].view(e + "f4")[0])
     n = int(body[8:10].view(e + "u2")[0])
     beams = _beams(path, offset, body, 20, n, 20).view(np.dtype([(k, e + v) for k, v in _XYZ_BEAM]))
-    ok = (beams["detection"] & 0x80) == 0
-    xyz = np.column_stack([beams["x"], beams["y"], beams["z"]]).astype(np.float64)[ok]
-    return t, xyz, float(heading), tx_depth, int((~ok).sum()), True
+    invalid = ((beams["detection"] & 0x80) != 0).astype(np.uint8)  # WITHHELD_REASONS[1]
+    xyz = np.column_stack([beams["x"], beams["y"], beams["z"]]).astype(np.float64)
+    return t, xyz, float(heading), tx_depth, invalid, True, np.arange(n)
 
 
 def _depth(path: Path, offset: int, e: str, body: np.ndarray, t: float, model: int):
@@ -137,4 +137,5 @@ def _depth(path: Path, offset: int, e: str, body: np.ndarray, t: float, model: i
     multiplier = int(body[12 + n * 16:13 + n * 16].view("i1")[0]) if body.size > 12 + n * 16 else 0
     xyz = np.column_stack([beams["x"] * xy_res, beams["y"] * xy_res, beams["z"] * z_res])
     depth = tx_depth_cm / 100.0 + 655.36 * multiplier
-    return t, xyz.astype(np.float64), float(heading), depth, 0, False
+    return t, xyz.astype(np.float64), float(heading), depth, np.zeros(n, np.uint8), False, \
+        beams["beam"].astype(np.int32)

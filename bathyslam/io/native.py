@@ -17,20 +17,21 @@ import numpy as np
 
 from bathyslam.errors import SurveyFormatError
 from bathyslam.io import survey_name
-from bathyslam.survey import AttitudeData, DepthData, DvlData, FixData, ImuData, Survey
+from bathyslam.survey import (AttitudeData, DepthData, DvlData, FixData, ImuData, Survey,
+                              Withheld)
 
 FORMAT_NAME = "bathyslam-survey"
 FORMAT_VERSION = 1
 SURVEY_FILE = "survey.npz"
 _GROUPS = {"imu": ImuData, "dvl": DvlData, "depth": DepthData, "attitude": AttitudeData,
-           "fixes": FixData}
+           "fixes": FixData, "withheld": Withheld}
 
 
 def survey_arrays(survey: Survey) -> dict[str, np.ndarray]:
     """Flatten a survey into named arrays (groups as `imu.t_s`, ...)."""
     arrays = {"ping_time_s": survey.ping_time_s, "soundings": survey.soundings,
               "ping_offsets": survey.ping_offsets}
-    for label in ("provided_poses", "true_poses", "ping_file"):
+    for label in ("provided_poses", "true_poses", "ping_file", "beam"):
         if getattr(survey, label) is not None:
             arrays[label] = getattr(survey, label)
     for group in _GROUPS:

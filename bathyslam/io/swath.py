@@ -23,7 +23,7 @@ import numpy as np
 from bathyslam.crs import Georef
 from bathyslam.errors import SurveyFormatError
 from bathyslam.geometry import euler_to_matrix, make_poses
-from bathyslam.survey import Survey, sounding_index
+from bathyslam.survey import Survey, Withheld, sounding_index
 
 log = logging.getLogger(__name__)
 FIX_SLACK_S = 2.0  # a ping this far outside the position records still takes the nearest fix
@@ -45,17 +45,21 @@ class Swaths:
     fix_lon_deg: np.ndarray
     roll_deg: np.ndarray | None = None  # per ping; None: the soundings are levelled
     pitch_deg: np.ndarray | None = None
+    flag: np.ndarray | None = None  # (N,) uint8: 0 good, else a code of WITHHELD_REASONS
+    beam: np.ndarray | None = None  # (N,) beam numbers as the file gives them (else: place)
 
 
 @dataclass(frozen=True)
 class Selection:
     """Which swath pings and soundings a survey keeps, in the survey's order: pings sorted by
     time, those outside the position records dropped, pings of one time stamp (dual heads)
-    merged, soundings that are not finite dropped."""
+    merged, soundings that are not finite dropped, flagged ones set apart (withheld)."""
 
     ping: np.ndarray  # (P,) swath ping of each survey ping (the first of a merged time)
     counts: np.ndarray  # (P,) soundings of each survey ping
     source: np.ndarray  # (N,) swath sounding of each survey sounding
+    withheld: np.ndarray  # (M,) swath sounding of each flagged one
+    withheld_ping: np.ndarray  # (M,) its survey ping
     outside: int  # pings dropped outside the position records
     non_finite: int  # soundings dropped
 
@@ -72,20 +76,22 @@ class Selection:
         counts = np.diff(sw.offsets)[order]
         source = sounding_index(sw.offsets[order], counts)
         first = np.r_[True, np.diff(t) > 0]
-        group = np.cumsum(first) - 1  # survey ping of each kept swath ping
+        ping_of = np.repeat(np.cumsum(first) - 1, counts)  # survey ping of each sounding
         finite = np.isfinite(sw.along_m[source]) & np.isfinite(sw.across_m[source]) \
             & np.isfinite(sw.depth_m[source])
-        ping_of = np.repeat(group, counts)[finite]
-        return cls(ping=order[first], counts=np.bincount(ping_of, minlength=int(first.sum())),
-                   source=source[finite], outside=int((~inside).sum()),
-                   non_finite=int((~finite).sum()))
+        flagged = np.zeros(len(source), bool) if sw.flag is None else sw.flag[source] > 0
+        good, held = finite & ~flagged, finite & flagged
+        return cls(ping=order[first], counts=np.bincount(ping_of[good], minlength=int(first.sum())),
+                   source=source[good], withheld=source[held], withheld_ping=ping_of[held],
+                   outside=int((~inside).sum()), non_finite=int((~finite).sum()))
 
 
 def swaths_to_survey(sw: Swaths, *, path, source: str, vertical_reference: str,
                      crs: str = "auto", dropped: dict | None = None) -> Survey:
     """Georeference the swaths (`Selection` of the pings), interpolate each ping's position,
     project it, turn its true heading into a grid bearing and its soundings' plan offsets
-    into grid metres (`Georef.grid_factors`), and move to the local frame."""
+    into grid metres (`Georef.grid_factors`), and move to the local frame. Flagged soundings
+    (`Swaths.flag`) go to the survey's `withheld`, placed the same way."""
     if len(sw.time_s) == 0:
         raise SurveyFormatError(f"{path}: no depth pings")
     if len(sw.fix_time_s) == 0:
@@ -101,14 +107,19 @@ def swaths_to_survey(sw: Swaths, *, path, source: str, vertical_reference: str,
     t, ping = sw.time_s[sel.ping], sel.ping
     x, y = _interp(t, ft, fx), _interp(t, ft, fy)
     convergence, scale = georef.grid_factors(x, y)
-    xyz = np.column_stack([sw.along_m[sel.source], -sw.across_m[sel.source],
-                           -sw.depth_m[sel.source]])
     zero = np.zeros(len(t))
     roll = zero if sw.roll_deg is None else np.radians(sw.roll_deg[ping])
     pitch = zero if sw.pitch_deg is None else -np.radians(sw.pitch_deg[ping])  # y is port
-    xyz = _grid_scaled(xyz, euler_to_matrix(roll, pitch, zero), scale, sel.counts)
+    S = _grid_scaling(euler_to_matrix(roll, pitch, zero), scale)
+    xyz = _vehicle(sw, sel.source, np.repeat(np.arange(len(t)), sel.counts), S)
     R = euler_to_matrix(roll, pitch, np.radians(90.0 - (sw.heading_deg[ping] - convergence)))
     poses = make_poses(R, np.column_stack([x, y, sw.ref_up_m[ping]]))
+    beam = _beam_numbers(sw)
+    withheld = None
+    if len(sel.withheld):
+        withheld = Withheld(ping=sel.withheld_ping.astype(np.int64),
+                            soundings=_vehicle(sw, sel.withheld, sel.withheld_ping, S),
+                            beam=beam[sel.withheld], reason=sw.flag[sel.withheld])
     dropped = {**(dropped or {}), "outside_position_records": sel.outside,
                "non_finite_soundings": sel.non_finite}
     meta = {"source": source, "dropped": dropped, "levelled_soundings": sw.roll_deg is None,
@@ -118,16 +129,32 @@ def swaths_to_survey(sw: Swaths, *, path, source: str, vertical_reference: str,
             **georef.meta((float(x[0]), float(y[0])))}
     return Survey(ping_time_s=t, soundings=xyz,
                   ping_offsets=np.concatenate([[0], np.cumsum(sel.counts)]).astype(np.int64),
-                  provided_poses=poses, meta=meta)
+                  provided_poses=poses, beam=beam[sel.source], withheld=withheld, meta=meta)
 
 
-def _grid_scaled(xyz: np.ndarray, level: np.ndarray, scale: np.ndarray,
-                 counts: np.ndarray) -> np.ndarray:
-    """Vehicle-frame soundings whose level plan offsets are scaled by their ping's grid scale
-    (level^T diag(k, k, 1) level per ping: for levelled soundings, x and y times k)."""
-    S = np.einsum("pji,pj,pjk->pik", level, np.column_stack([scale, scale, np.ones_like(scale)]),
-                  level)
-    return np.einsum("nij,nj->ni", np.repeat(S, counts, axis=0), xyz)
+def _beam_numbers(sw: Swaths) -> np.ndarray:
+    """Each swath sounding's beam number: the file's own, or its place in its ping."""
+    if sw.beam is not None:
+        return sw.beam.astype(np.int32)
+    counts = np.diff(sw.offsets)
+    return (np.arange(int(sw.offsets[-1])) - np.repeat(sw.offsets[:-1], counts)).astype(np.int32)
+
+
+def _grid_scaling(level: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """Per ping, level^T diag(k, k, 1) level: the vehicle-frame map that scales a sounding's
+    level plan offset by the ping's grid scale k (for levelled soundings: x and y times k)."""
+    return np.einsum("pji,pj,pjk->pik", level,
+                     np.column_stack([scale, scale, np.ones_like(scale)]), level)
+
+
+def _vehicle(sw: Swaths, rows: np.ndarray, ping: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """Vehicle-frame (along, -across, -depth) of swath soundings `rows` of survey pings
+    `ping`, grid-scaled by their ping's map in `S` (levelled: x and y times its k, in place)."""
+    xyz = np.column_stack([sw.along_m[rows], -sw.across_m[rows], -sw.depth_m[rows]])
+    if sw.roll_deg is None:
+        xyz[:, :2] *= S[ping, 0, 0][:, None]
+        return xyz
+    return np.einsum("nij,nj->ni", S[ping], xyz)
 
 
 VELOCITY_BASELINE_S = 1.0  # extrapolation's velocity spans at least this: burst fixes 0.4 ms apart
