@@ -525,6 +525,8 @@ class MappingConfig(StrictModel):
         "(positive up), from the survey's vertical reference")
     write_ply: bool = Field(True, description="write map_before.ply and map_after.ply")
     write_laz: bool = Field(True, description="write soundings_after.laz")
+    write_bag: bool = Field(True, description="write map_after.bag (BAG 1.6) for a survey "
+                            "with a CRS")
     recording_points: int = Field(1_000_000, ge=1000, description="points per map in recording.rrd")
 
 

@@ -355,7 +355,7 @@ class Run:
             write_map_ply(self.folder.path(f"map_{name}.ply"), data, points, fields)
         return write_products(self.folder.path, data, name, points, fields,
                               grid_cell_m=cfg.grid_cell_m, vertical=vertical_of(data, cfg.vertical),
-                              laz=laz)
+                              laz=laz, bag=laz and cfg.write_bag)
 
     def evaluation(self, prep: Prepared, result: SlamResult, pool: Executor,
                    poses: np.ndarray | None = None) -> LoopTruth | None:

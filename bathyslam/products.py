@@ -181,6 +181,48 @@ def write_geotiff(path: Path, grid: DepthGrid, crs: str | None, vertical: Vertic
     return path
 
 
+BAG_NODATA = 1.0e6  # the Open Navigation Surface's "no data"
+
+
+def write_bag(path: Path, grid: DepthGrid, crs: str, vertical: Vertical) -> Path:
+    """A BAG 1.6 (Open Navigation Surface; GDAL's BAG driver): elevation (positive up, as BAG
+    has it, whatever `mapping.vertical` says) and as its uncertainty the standard deviation of
+    the cell's soundings, declared so (`rawStdDev`); the vertical datum in its WKT."""
+    import rasterio
+    from rasterio._err import CPLE_BaseError
+    from rasterio.errors import RasterioError
+    from rasterio.transform import from_origin
+
+    from rasterio._env import GDALDataFinder
+
+    up = Vertical("elevation", vertical.reference)
+    rows, cols = grid.mean.shape
+    empty = ~(np.isfinite(grid.mean) & (grid.count > 0))
+    layers = [np.where(empty, BAG_NODATA, grid.mean), np.where(empty, BAG_NODATA, grid.std)]
+    options = {"VAR_VERTICAL_UNCERT_CODE": "rawStdDev",
+               "VAR_VERT_WKT": up.crs(crs).sub_crs_list[1].to_wkt(version="WKT1_GDAL"),
+               "VAR_ABSTRACT": "bathyslam depth grid after loop closure; uncertainty: standard "
+                               "deviation of the cell's soundings (not a TPU model)",
+               "VAR_PROCESS_STEP_DESCRIPTION": "gridded by bathyslam from loop-closure "
+                                               "corrected soundings (cell mean)"}
+    data = GDALDataFinder().search()  # named: GDAL_DATA is not set on a writer's side thread
+    if data and (Path(data) / "bag_template.xml").is_file():
+        options["TEMPLATE"] = str(Path(data) / "bag_template.xml")
+    with atomic_path(path) as tmp:
+        try:
+            with rasterio.open(tmp, "w", driver="BAG", height=rows, width=cols, count=2,
+                               dtype="float32", nodata=BAG_NODATA, crs=crs,
+                               transform=from_origin(grid.west, grid.north, *grid.cell),
+                               **options) as dst:
+                dst.write(np.stack(layers).astype(np.float32))
+            with rasterio.open(tmp) as src:  # read back: a failed write only warns
+                src.read()
+        except (RasterioError, CPLE_BaseError) as err:
+            raise BathyslamError(f"{path}: could not be written whole (full disk or file size "
+                                 f"limit?): {' '.join(str(err).split())[:200]}") from None
+    return path
+
+
 def write_laz(path: Path, world: np.ndarray, *, origin: tuple[float, float], crs: str | None,
               vertical: Vertical, fields: SoundingFields) -> Path:
     """LAS 1.4 point format 6, LAZ-compressed: coordinates in the CRS (millimetres, or 1e-8
@@ -256,17 +298,21 @@ def vertical_of(survey, convention: str) -> Vertical:
 
 def write_products(path_of: Callable[[str], Path], survey, name: str, points: np.ndarray,
                    fields: SoundingFields, *, grid_cell_m: float, vertical: Vertical,
-                   laz: bool = False) -> list[str]:
-    """map_<name>.tif of the soundings and (with `laz`) soundings_<name>.laz of every point
-    (`mapping.placed`, withheld ones flagged) of one map of a run, each at `path_of(file)`;
-    returns the files written."""
+                   laz: bool = False, bag: bool = False) -> list[str]:
+    """map_<name>.tif of the soundings, with `bag` map_<name>.bag of the same grid (for a
+    survey with a CRS) and with `laz` soundings_<name>.laz of every point (`mapping.placed`,
+    withheld ones flagged) of one map of a run, each at `path_of(file)`; returns the files
+    written."""
     crs, origin = survey.meta.get("crs"), tuple(survey.meta.get("origin_m", (0.0, 0.0)))
     files = [f"map_{name}.tif"]
     grid = grid_depth(points[fields.withheld == 0], grid_cell_m, origin)
     write_geotiff(path_of(files[0]), grid, crs, vertical)
+    if bag and crs is not None:  # a BAG has to be on the Earth
+        files.append(f"map_{name}.bag")
+        write_bag(path_of(files[-1]), grid, crs, vertical)
     if laz:
         files.append(f"soundings_{name}.laz")
-        write_laz(path_of(files[1]), points, origin=origin, crs=crs, vertical=vertical,
+        write_laz(path_of(files[-1]), points, origin=origin, crs=crs, vertical=vertical,
                   fields=fields)
     return files
 

@@ -55,6 +55,18 @@ def test_a_yaml_naming_only_the_file_runs_and_delivers(tmp_path, name):
         depth = tif.read(1, masked=True)
         lo, hi = FILES[name]["depth"]
         assert lo - 1 <= depth.min() and depth.max() <= hi + 1
+    # the BAG: GDAL's driver and our ONS reader agree with the GeoTIFF, uncertainty declared
+    from bathyslam.io.bag import read_bag
+
+    assert "map_after.bag" in products["files"]
+    with rasterio.open(run / "map_after.bag") as bag:
+        assert bag.driver == "BAG" and bag.descriptions == ("elevation", "uncertainty")
+        assert "rawStdDev" in bag.tags(ns="xml:BAG")["xml:BAG"]
+    with rasterio.open(run / "map_after.tif") as tif:
+        depth = tif.read(1, masked=True).filled(np.nan)
+    elevation = read_bag(run / "map_after.bag").heights[::-1]  # rows south to north
+    assert np.array_equal(np.isnan(elevation), np.isnan(depth))
+    assert np.nanmax(np.abs(elevation + depth)) < 1e-3
     las = laspy.read(run / "soundings_after.laz")
     assert las.header.version.minor == 4 and set(np.unique(las.classification)) == {40}
     # the file's flagged soundings: kept, withheld, with their reason and beam number

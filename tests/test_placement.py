@@ -99,3 +99,35 @@ def test_xtf_navigation_fixes_of_one_second_spread_over_it(monkeypatch):
     assert fraction.max() > 0.9 and np.median(fraction) == pytest.approx(0.5, abs=0.15)
     gaps = np.diff(np.sort(sw.fix_time_s))
     assert np.percentile(gaps, 90) < 0.2  # 25 fixes a second, none a second apart
+
+
+def test_line_files_across_a_utm_zone_boundary_share_the_first_files_crs(tmp_path, tiny_deep):
+    """Two GSF lines either side of 6 E: the second on its own would be UTM 32; merged, both
+    are placed in the first's UTM 31, each ping where its own fix is in that zone."""
+    pytest.importorskip("GSFU")
+    from pyproj import Transformer
+
+    from bathyslam.crs import Georef
+    from bathyslam.io.gsf import write_gsf
+
+    survey = tiny_deep.survey
+    georef = Georef.for_fixes(np.array([51.0]), np.array([5.99]))
+    assert georef.crs == "EPSG:32631"
+    halves = np.array_split(np.arange(survey.n_pings), 2)
+    files = []
+    for k, pings in enumerate(halves):
+        poses = survey.true_poses[pings].copy()
+        poses[:, 0, 3] += 2000.0 * k  # the second line 2 km east: past 6 E
+        files.append(write_gsf(tmp_path / f"line{k}.gsf", survey.ping_subset(pings), poses,
+                               georef))
+    alone = open_path(files[1])
+    assert alone.meta["crs"] == "EPSG:32632"
+    merged = open_path(tmp_path)
+    assert merged.meta["crs"] == "EPSG:32631" and merged.n_pings == survey.n_pings
+    to31 = Transformer.from_crs("EPSG:32632", "EPSG:32631", always_xy=True)
+    x, y = alone.provided_poses[:, 0, 3] + alone.meta["origin_m"][0], \
+        alone.provided_poses[:, 1, 3] + alone.meta["origin_m"][1]
+    e, n = to31.transform(x, y)
+    second = merged.ping_file == 1
+    got = merged.provided_poses[second, :2, 3] + np.array(merged.meta["origin_m"])
+    assert np.abs(got - np.column_stack([e, n])).max() < 1e-3

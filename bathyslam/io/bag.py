@@ -1,7 +1,8 @@
 """Read a BAG 1.x seabed grid (Bathymetric Attributed Grid: HDF5 with an ISO XML record).
 
 Only what a terrain needs: the elevation grid (z up, metres; the nodata value 1e6 becomes
-NaN), its node spacing and the south-west corner from the XML's `cornerPoints`. Rows run
+NaN), its node spacing and the south-west corner from the XML's `cornerPoints` (in the
+smXML of BAG 1.0-1.4 or the ISO 19139 of 1.5 on, as GDAL and bathyslam write it). Rows run
 south to north, as the BAG specification lays them out. h5py comes with the `formats` extra.
 """
 
@@ -48,9 +49,11 @@ def read_bag(path: str | Path) -> SeabedGrid:
     if z.ndim != 2 or min(z.shape) < 2:
         raise SurveyFormatError(f"{path}: BAG elevation is {z.shape}, not a 2-D grid")
     text = xml.decode("utf-8", errors="replace")
-    corners = re.search(r"<cornerPoints>.*?<gml:coordinates[^>]*>([^<]+)</gml:coordinates>",
+    # BAG 1.0-1.4 write smXML elements, 1.5 on ISO 19139's gmd/gco ones
+    corners = re.search(r"<(?:gmd:)?cornerPoints>.*?<gml:coordinates[^>]*>([^<]+)"
+                        r"</gml:coordinates>", text, re.S)
+    spacing = re.search(r"<(?:gmd:)?resolution>.*?<(?:smXML:value|gco:Measure[^>]*)>([^<]+)<",
                         text, re.S)
-    spacing = re.search(r"<resolution>.*?<smXML:value>([^<]+)</smXML:value>", text, re.S)
     if corners is None or spacing is None:
         raise SurveyFormatError(f"{path}: BAG metadata lacks cornerPoints or resolution")
     try:
