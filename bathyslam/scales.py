@@ -4,7 +4,8 @@ resolution by depth, coarsened until the soundings fill it).
 
 Measured on the vehicle-frame soundings and the provided navigation, so no pose estimate is
 needed: the range below the sonar (water depth for a ship, altitude for an AUV: what sets
-the footprint), the swath width, and the spacing of the beams across and the pings along.
+the footprint), the swath width, and the soundings' plan density (swath width times the
+spacing of the pings, over the beams of a ping).
 """
 
 from __future__ import annotations
@@ -32,12 +33,13 @@ class SwathGeometry:
     swath_m: float  # across-track width of a ping's soundings
     across_m: float  # between neighbouring beams of a ping
     along_m: float  # between consecutive pings (nan without provided navigation)
+    beams: float  # soundings per ping
 
     @classmethod
     def of(cls, survey: Survey) -> SwathGeometry:
         pings = np.unique(np.linspace(0, survey.n_pings - 1, min(SAMPLE_PINGS, survey.n_pings))
                           .astype(np.int64))
-        depth, swath, across = [], [], []
+        depth, swath, across, beams = [], [], [], []
         for k in pings:
             v = survey.ping_soundings(int(k))
             if len(v) < 2:
@@ -45,19 +47,22 @@ class SwathGeometry:
             depth.append(np.median(-v[:, 2]))
             swath.append(np.ptp(v[:, 1]))
             across.append(np.median(np.hypot(*np.diff(v[:, :2], axis=0).T)))
+            beams.append(len(v))
         if not depth:
-            return cls(math.nan, math.nan, math.nan, math.nan)
+            return cls(math.nan, math.nan, math.nan, math.nan, math.nan)
         along = math.nan
         if survey.provided_poses is not None and survey.n_pings > 1:
             along = float(np.median(np.hypot(*np.diff(survey.provided_poses[:, :2, 3], axis=0).T)))
         return cls(float(np.median(depth)), float(np.median(swath)), float(np.median(across)),
-                   along)
+                   along, float(np.median(beams)))
 
     @property
     def spacing_m(self) -> float:
-        """The larger of the beam and the ping spacing: a cell finer than it is dotted."""
-        finite = [v for v in (self.across_m, self.along_m) if np.isfinite(v)]
-        return max(finite) if finite else math.nan
+        """The soundings' plan spacing were they spread evenly over the swath (the square
+        root of the area per sounding); the beams' own spacing without the pings' one."""
+        if np.isfinite(self.along_m) and self.along_m > 0 and self.beams > 0:
+            return math.sqrt(self.swath_m * self.along_m / self.beams)
+        return self.across_m
 
 
 def round_125(x: float) -> float:

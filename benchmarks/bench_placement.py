@@ -1,7 +1,10 @@
 """Placement of vendor soundings on the projected grid: plan error per real file against an
 independent geodesic placement (tests/test_placement.py), with the grid convergence and
 scale (as read) and without them (as before), and the cost of the two exact ways to place a
-survey: PROJ's factors once per ping, or a geodesic and a projection per sounding.
+survey: PROJ's factors once per ping, or a geodesic and a projection per sounding. Then the
+grid each file gets: the old cell (0.05 d of the shipped vendor configs) against the auto
+one (scales.py), with the soundings' median nearest-neighbour spacing and the share of the
+cells inside the soundings' hull that hold one.
 
     .venv/bin/python benchmarks/bench_placement.py [--repeat 5]
 
@@ -96,7 +99,30 @@ def main() -> None:
              f"{args.repeat}): PROJ factors per ping {factors_s * 1e3:.1f} ms; geodesic and "
              f"projection per sounding {geodesic_s * 1e3:.0f} ms. Both are exact to the "
              "millimetre at 4 km; the factors keep the soundings in the vehicle frame."]
+    rows += ["", "| file | depth below sonar (m) | NN spacing (m) | old cell (m) | old fill | "
+             "auto cell (m) | auto fill | auto d (m) |", "| --- | ---: | ---: | ---: | ---: | ---: | "
+             "---: | ---: |"]
+    for name in sorted(FILES):
+        rows.append(grid_row(name))
     save_table("placement", "Soundings on the projected grid against a geodesic from the fix", rows)
+
+
+def grid_row(name: str) -> str:
+    """One file's old and auto grid cells and how full each grid is."""
+    from scipy.spatial import cKDTree
+
+    from bathyslam.products import grid_depth
+    from bathyslam.scales import SwathGeometry, grid_cell, submap_scales
+
+    s = open_path(REAL / name)
+    world = s.world_soundings(s.provided_poses)
+    spacing = np.median(cKDTree(world[:, :2]).query(world[:, :2], k=2)[0][:, 1])
+    g = SwathGeometry.of(s)
+    old = 0.05 * (100.0 if name.endswith(".gsf") else 10.0)  # vendor_deep / vendor_shallow
+    new = grid_cell(g)
+    fill = [grid_depth(world, c, (0.0, 0.0)).filled() for c in (old, new)]
+    return (f"| {name} | {g.depth_m:.1f} | {spacing:.3f} | {old:g} | {fill[0]:.3f} | {new:g} | "
+            f"{fill[1]:.3f} | {submap_scales(g)[1]:g} |")
 
 
 if __name__ == "__main__":

@@ -149,3 +149,24 @@ def test_info_says_what_mbinfo_says(name):
     assert s["beams_per_ping"][0] <= s["beams_per_ping"][1] <= s["beams_per_ping"][2]
     assert s["soundings_good_pct"] + s["soundings_flagged_pct"] <= 100.0 + 1e-9
     assert s["vertical_reference"] != "unknown"
+
+
+@needs_real
+def test_elevation_positive_up_when_asked(tmp_path):
+    """`mapping.vertical: elevation`: the grid, the BAG and the LAZ all hold heights, the LAZ
+    axis points up, and the band says so."""
+    import laspy
+    import rasterio
+
+    cfg = tmp_path / "only.yaml"
+    cfg.write_text(f"dataset:\n  path: {REAL / 'OS01_sample.kmall'}\nmapping:\n  vertical: elevation\n")
+    out = subprocess.run([sys.executable, "-m", "bathyslam", "run", str(cfg), "-o",
+                          str(tmp_path / "run"), "--no-viz"], capture_output=True, text=True,
+                         cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    with rasterio.open(tmp_path / "run" / "map_after.tif") as tif:
+        assert tif.descriptions[0].startswith("elevation (m, positive up, re water level")
+        assert tif.read(1, masked=True).max() < 0
+    las = laspy.read(tmp_path / "run" / "soundings_after.laz")
+    assert las.z[las.withheld == 0].max() < 0
+    assert [a.direction for a in las.header.parse_crs().axis_info][-1] == "up"

@@ -12,8 +12,9 @@ from bathyslam.config import config_from_dict
 from bathyslam.scales import SwathGeometry, for_survey, grid_cell, round_125, submap_scales
 
 
-def geometry(depth, swath=100.0, across=0.1, along=0.1):
-    return SwathGeometry(depth_m=depth, swath_m=swath, across_m=across, along_m=along)
+def geometry(depth, swath=100.0, across=0.1, along=0.1, beams=1000.0):
+    return SwathGeometry(depth_m=depth, swath_m=swath, across_m=across, along_m=along,
+                         beams=beams)
 
 
 def test_round_125():
@@ -36,8 +37,12 @@ def test_noaa_resolution_by_depth(depth, cell):
 
 
 def test_the_cell_doubles_until_the_soundings_fill_it():
-    assert grid_cell(geometry(10.0, across=0.08, along=1.72)) == 4.0  # 1.5 x 1.72 m > 2 m
-    assert grid_cell(geometry(10.0, across=0.7, along=float("nan"))) == 2.0
+    """Spacing: the square root of the area per sounding (swath x ping spacing / beams)."""
+    belgica = geometry(10.0, swath=35.0, along=1.72, beams=512)
+    assert belgica.spacing_m == pytest.approx(0.343, abs=1e-3) and grid_cell(belgica) == 1.0
+    assert grid_cell(geometry(10.0, swath=35.0, along=10.0, beams=100)) == 4.0  # 1.87 m apart
+    assert grid_cell(geometry(10.0, across=0.7, along=float("nan"))) == 2.0  # beams only
+    assert grid_cell(geometry(4000.0, swath=4800.0, along=30.0, beams=290)) == 256.0
 
 
 def test_auto_scales_follow_the_survey_and_explicit_ones_stay(tiny_clean):
