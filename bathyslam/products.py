@@ -12,6 +12,7 @@ import json
 import os
 import shutil
 import tempfile
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Iterator
@@ -148,8 +149,6 @@ def write_geotiff(path: Path, grid: DepthGrid, crs: str | None, vertical: Vertic
     float32 bands, each described with its unit: the depth or elevation (`vertical`), its
     standard deviation (not yet a TPU: the spread of the cell's soundings) and the count."""
     import rasterio
-    from rasterio._err import CPLE_BaseError
-    from rasterio.errors import RasterioError
     from rasterio.transform import from_origin
 
     rows, cols = grid.mean.shape
@@ -160,25 +159,40 @@ def write_geotiff(path: Path, grid: DepthGrid, crs: str | None, vertical: Vertic
     bands = ((vertical.label, vertical.z(grid.mean), "metre"),
              ("standard deviation of the cell's soundings (m; not an uncertainty model)",
               grid.std, "metre"), ("soundings per cell", grid.count, ""))
-    with atomic_path(path) as tmp:
-        try:
-            with rasterio.open(tmp, "w", **profile) as dst:
-                for band, (name, data, unit) in enumerate(bands, start=1):
-                    dst.write(np.where(np.isfinite(data) & (grid.count > 0), data, NODATA)
-                              .astype(np.float32), band)
-                    dst.set_band_description(band, name)
-                    dst.set_band_unit(band, unit)
-                dst.update_tags(vertical=vertical.convention,
-                                vertical_reference=vertical.reference, software="bathyslam")
-            # GDAL only warns when a write fails (a full disk, a file size limit), which would
-            # leave a truncated file behind a clean exit: read every band back
-            with rasterio.open(tmp) as src:
-                for band in range(1, src.count + 1):
-                    src.read(band)
-        except (RasterioError, CPLE_BaseError) as err:
-            raise BathyslamError(f"{path}: could not be written whole (full disk or file size "
-                                 f"limit?): {' '.join(str(err).split())[:200]}") from None
+    with atomic_path(path) as tmp, _whole(path):
+        with rasterio.open(tmp, "w", **profile) as dst:
+            for band, (name, data, unit) in enumerate(bands, start=1):
+                dst.write(np.where(np.isfinite(data) & (grid.count > 0), data, NODATA)
+                          .astype(np.float32), band)
+                dst.set_band_description(band, name)
+                dst.set_band_unit(band, unit)
+            dst.update_tags(vertical=vertical.convention,
+                            vertical_reference=vertical.reference, software="bathyslam")
+        _read_back(tmp)
     return path
+
+
+@contextmanager
+def _whole(path: Path) -> Iterator[None]:
+    """GDAL's errors while a raster is written or read back, as one line naming `path`."""
+    from rasterio._err import CPLE_BaseError  # GDAL's own errors: rasterio exports no alias
+    from rasterio.errors import RasterioError
+
+    try:
+        yield
+    except (RasterioError, CPLE_BaseError) as err:
+        raise BathyslamError(f"{path}: could not be written whole (full disk or file size "
+                             f"limit?): {' '.join(str(err).split())[:200]}") from None
+
+
+def _read_back(tmp: Path) -> None:
+    """Read every band of a raster just written: GDAL only warns when a write fails (a full
+    disk, a file size limit), which would leave a truncated file behind a clean exit."""
+    import rasterio
+
+    with rasterio.open(tmp) as src:
+        for band in range(1, src.count + 1):
+            src.read(band)
 
 
 BAG_NODATA = 1.0e6  # the Open Navigation Surface's "no data"
@@ -189,11 +203,8 @@ def write_bag(path: Path, grid: DepthGrid, crs: str, vertical: Vertical) -> Path
     has it, whatever `mapping.vertical` says) and as its uncertainty the standard deviation of
     the cell's soundings, declared so (`rawStdDev`); the vertical datum in its WKT."""
     import rasterio
-    from rasterio._err import CPLE_BaseError
-    from rasterio.errors import RasterioError
-    from rasterio.transform import from_origin
-
     from rasterio._env import GDALDataFinder
+    from rasterio.transform import from_origin
 
     up = Vertical("elevation", vertical.reference)
     rows, cols = grid.mean.shape
@@ -208,18 +219,13 @@ def write_bag(path: Path, grid: DepthGrid, crs: str, vertical: Vertical) -> Path
     data = GDALDataFinder().search()  # named: GDAL_DATA is not set on a writer's side thread
     if data and (Path(data) / "bag_template.xml").is_file():
         options["TEMPLATE"] = str(Path(data) / "bag_template.xml")
-    with atomic_path(path) as tmp:
-        try:
-            with rasterio.open(tmp, "w", driver="BAG", height=rows, width=cols, count=2,
-                               dtype="float32", nodata=BAG_NODATA, crs=crs,
-                               transform=from_origin(grid.west, grid.north, *grid.cell),
-                               **options) as dst:
-                dst.write(np.stack(layers).astype(np.float32))
-            with rasterio.open(tmp) as src:  # read back: a failed write only warns
-                src.read()
-        except (RasterioError, CPLE_BaseError) as err:
-            raise BathyslamError(f"{path}: could not be written whole (full disk or file size "
-                                 f"limit?): {' '.join(str(err).split())[:200]}") from None
+    with atomic_path(path) as tmp, _whole(path):
+        with rasterio.open(tmp, "w", driver="BAG", height=rows, width=cols, count=2,
+                           dtype="float32", nodata=BAG_NODATA, crs=crs,
+                           transform=from_origin(grid.west, grid.north, *grid.cell),
+                           **options) as dst:
+            dst.write(np.stack(layers).astype(np.float32))
+        _read_back(tmp)
     return path
 
 
