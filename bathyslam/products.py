@@ -21,7 +21,7 @@ import numpy as np
 
 from bathyslam.clock import adjusted_gps_time, is_posix
 from bathyslam.errors import BathyslamError
-from bathyslam.outputs import atomic_path
+from bathyslam.outputs import atomic_path, write_json
 from bathyslam.run_folder import FolderLock, record_files, require_complete
 
 if TYPE_CHECKING:
@@ -332,15 +332,15 @@ def products_entry(survey, grid_cell_m: float, vertical: Vertical, files: list[s
 
 
 def export_run(run_dir: Path, crs: str | None = None, cell_m: float | None = None) -> dict:
-    """Write a run's GeoTIFFs and LAZ again from its PLY maps and report.json, in its CRS or
-    reprojected to `crs` (projected, or geographic: cells of `cell_m` on the ground in
-    degrees), at its cell or `cell_m`. Every file is written first and all are swapped in
-    together: a failure leaves the run's products as they were."""
+    """Write a run's GeoTIFFs, BAG and LAZ again from its PLY maps and report.json, in its CRS
+    or reprojected to `crs` (projected, or geographic: cells of `cell_m` on the ground in
+    degrees), at its cell or `cell_m`. Every file and report.json's account of the products
+    is written first and all are swapped in together: a failure leaves the run as it was."""
     run_dir = Path(run_dir)
     require_complete(run_dir)
     with FolderLock(run_dir):
         out = _export(run_dir, crs, cell_m)
-        record_files(run_dir, out["files"])
+        record_files(run_dir, [*out["files"], "report.json"])
     return out
 
 
@@ -355,7 +355,9 @@ def _export(run_dir: Path, crs: str | None, cell_m: float | None) -> dict:
     except (OSError, ValueError, KeyError):
         raise BathyslamError(f"{run_dir}: not a finished bathyslam run (no report.json with "
                              "mapping products)") from None
-    src, origin = products["crs"], tuple(products["origin_m"])
+    survey = report.get("survey", {})  # the PLY maps' frame: the survey's CRS and origin
+    src, origin = survey.get("crs", products["crs"]), tuple(survey.get("origin_m",
+                                                                       products["origin_m"]))
     vertical = Vertical(products.get("vertical", "depth"),
                         products.get("vertical_reference", "unknown"))
     # a run in its own frame has metres: --crs can only name a projected CRS for them
@@ -381,7 +383,8 @@ def _export(run_dir: Path, crs: str | None, cell_m: float | None) -> dict:
                 v["x"], v["y"] = v["x"] - origin[0], v["y"] - origin[1]
     out = {"crs": dst, "origin_m": list(origin), "grid_cell_m": cell,
            "grid_cell": list(np.broadcast_to(grid_cell, 2).astype(float)),
-           "vertical": vertical.convention, "files": []}
+           "vertical": vertical.convention, "vertical_reference": vertical.reference,
+           "files": []}
     staging = Path(tempfile.mkdtemp(prefix=".export-", dir=run_dir))
     try:  # every file into a staging folder first, all moved in once each is whole
         def staged(name: str) -> Path:
@@ -390,9 +393,10 @@ def _export(run_dir: Path, crs: str | None, cell_m: float | None) -> dict:
 
         for name, v in maps.items():
             kept = v["withheld"] == 0 if "withheld" in v else slice(None)
-            world = np.column_stack([v["x"], v["y"], v["z"]])[kept]
-            write_geotiff(staged(f"{name}.tif"), grid_depth(world, grid_cell, origin), dst,
-                          vertical)
+            grid = grid_depth(np.column_stack([v["x"], v["y"], v["z"]])[kept], grid_cell, origin)
+            write_geotiff(staged(f"{name}.tif"), grid, dst, vertical)
+            if name == "map_after" and "map_after.bag" in products["files"] and dst:
+                write_bag(staged("map_after.bag"), grid, dst, vertical)
         n = len(first["x"])  # PLY maps of earlier releases lack the newer fields
         fields = SoundingFields(ping=first["ping"], line=first["line"], time_s=first["time"],
                                 file=first.get("file", np.zeros(n, np.int32)),
@@ -401,7 +405,10 @@ def _export(run_dir: Path, crs: str | None, cell_m: float | None) -> dict:
         write_laz(staged("soundings_after.laz"), np.column_stack([first["x"], first["y"],
                                                                   first["z"]]),
                   origin=origin, crs=dst, vertical=vertical, fields=fields)
-        for name in out["files"]:
+        others = [f for f in products["files"] if f not in out["files"]]  # track, CSV: WGS84
+        report["stages"]["mapping"]["products"] = {**out, "files": [*out["files"], *others]}
+        write_json(staging / "report.json", report)
+        for name in [*out["files"], "report.json"]:
             os.replace(staging / name, run_dir / name)
     finally:
         shutil.rmtree(staging, ignore_errors=True)

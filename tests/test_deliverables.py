@@ -5,6 +5,7 @@ LAZ with class 40 and its vertical CRS, and the navigation back out (GeoJSON, CS
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import subprocess
 import sys
@@ -117,6 +118,17 @@ def test_export_writes_a_geographic_grid_and_fails_whole(tmp_path):
         assert ground == pytest.approx((0.5, 0.5), rel=0.01)
     las = laspy.read(run / "soundings_after.laz")
     assert -122.38 < las.x.min() < las.x.max() < -122.37 and 37.75 < las.y.min() < 37.76
+    with rasterio.open(run / "map_after.bag") as bag:
+        assert bag.crs.is_geographic
+    report = json.loads((run / "report.json").read_text())
+    assert report["stages"]["mapping"]["products"]["crs"] == "EPSG:4326"  # says what it holds
+    manifest = json.loads((run / "manifest.json").read_text())["files"]
+    assert manifest["report.json"]["sha1"] == hashlib.sha1((run / "report.json").read_bytes()).hexdigest()
+    again = subprocess.run([*export, "--crs", "EPSG:26910"], capture_output=True, text=True,
+                           cwd=ROOT)  # from the PLY's own frame, not the last export's
+    assert again.returncode == 0, again.stderr
+    with rasterio.open(run / "map_after.tif") as tif:
+        assert tif.crs.to_epsg() == 26910 and 554_700 < tif.bounds.left < 554_900
     before = {p.name: p.read_bytes() for p in run.iterdir() if p.suffix in (".tif", ".laz")}
 
     def small_files():
