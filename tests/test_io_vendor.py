@@ -282,3 +282,20 @@ def test_projected_surveys_move_to_a_local_frame_with_their_crs():
     small = Survey(ping_time_s=s.ping_time_s, soundings=s.soundings, ping_offsets=s.ping_offsets,
                    provided_poses=make_poses(np.repeat(np.eye(3)[None], n, 0), xyz - xyz[0]))
     assert localise(small).meta["origin_m"] == [0.0, 0.0]  # already local: left alone
+
+
+@needs_real
+@pytest.mark.parametrize("name, order", [("mbf_em300raw.mb56", ">"),
+                                         ("0077_20221109_123655_Belgica.all", "<")])
+def test_a_flipped_byte_in_a_depth_datagram_fails_its_checksum(tmp_path, name, order):
+    """23 flipped bytes in the .mb56 once read as depths to 67 km; the datagram's checksum
+    names the damage instead."""
+    raw = bytearray((REAL / name).read_bytes())
+    offset = 0
+    while chr(raw[offset + 5]) not in "XD":  # the first depth datagram
+        offset += 4 + int.from_bytes(raw[offset:offset + 4], "big" if order == ">" else "little")
+    raw[offset + 40] ^= 0x5A
+    damaged = tmp_path / name
+    damaged.write_bytes(bytes(raw))
+    with pytest.raises(SurveyFormatError, match=f"byte {offset}: '.' datagram checksum"):
+        open_path(damaged)

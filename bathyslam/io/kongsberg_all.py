@@ -1,7 +1,8 @@
 """Kongsberg .all (and the EM300-era raw files, MB-System format 56): a vectorised reader.
 
 Datagrams are `length, STX, type, model, date, time, counter, serial, body, ETX, checksum`,
-little- or big-endian by the system's era (detected from the first datagram). Depths come
+little- or big-endian by the system's era (detected from the first datagram); the checksum of
+every datagram read is verified. Depths come
 from XYZ 88 (`X`, float32 metres) or the older depth datagram (`D`, scaled integers); both
 are levelled and heading-aligned (x forward, y starboard, z down from the transmit
 transducer), so pings get level poses (see `io/swath.py`). Positions come from `P`
@@ -28,6 +29,7 @@ _HEADER = [("length", "u4"), ("stx", "u1"), ("type", "u1"), ("model", "u2"), ("d
 _XYZ_BEAM = [("z", "f4"), ("y", "f4"), ("x", "f4"), ("window", "u2"), ("quality", "u1"),
              ("incidence", "i1"), ("detection", "u1"), ("cleaning", "i1"), ("reflectivity", "i2")]
 _MAX_BEAMS = 4096
+DECODED = {"X", "D", "P"}  # the datagrams read: their checksums are verified
 
 
 def read_kongsberg_all(path: str | Path, crs: str = "auto") -> Survey:
@@ -55,6 +57,8 @@ def read_kongsberg_all(path: str | Path, crs: str = "auto") -> Survey:
             raise SurveyFormatError(f"{path}: byte {offset}: not a Kongsberg datagram (no STX/ETX)")
         body = raw[offset + 20:end - 3]
         kind = chr(int(h["type"]))
+        if kind in DECODED:
+            _check_sum(path, offset, e, raw, end)
         t = _time(path, offset, int(h["date"]), int(h["time_ms"]))
         if kind == "X":
             pings.append(_xyz88(path, offset, e, body, t))
@@ -86,6 +90,18 @@ def read_kongsberg_all(path: str | Path, crs: str = "auto") -> Survey:
     survey.meta.update(byte_order=order, depth_datagrams=len(pings),
                        datagrams="XYZ 88" if pings[0][5] else "depth (D)")
     return survey
+
+
+def _check_sum(path: Path, offset: int, e: str, raw: np.ndarray, end: int) -> None:
+    """The datagram's 16-bit checksum (the sum of the bytes between STX and ETX) against its
+    bytes: flipped bytes otherwise read as depths of kilometres. Checked on the datagrams
+    read (installation and text datagrams of EM300-era files carry blanks there)."""
+    stated = int(raw[end - 2:end].view(e + "u2")[0])
+    actual = int(raw[offset + 5:end - 3].sum(dtype=np.uint64)) & 0xFFFF
+    if stated != actual:
+        raise SurveyFormatError(f"{path}: byte {offset}: '{chr(int(raw[offset + 5]))}' datagram "
+                                f"checksum {stated:#06x} does not match its bytes "
+                                f"({actual:#06x}): damaged")
 
 
 def _byte_order(path: Path, raw: np.ndarray) -> str:
