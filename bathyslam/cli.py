@@ -433,11 +433,14 @@ def dump_config_cmd(config: Path = typer.Argument(..., metavar="CONFIG",
         from bathyslam.io import open_survey
         from bathyslam.scales import for_survey
 
-        with err_console.status("reading the survey for the values in effect ..."):
-            cfg, line = for_survey(cfg, open_survey(cfg))
+        try:
+            with err_console.status("reading the survey for the values in effect ..."):
+                cfg, line = for_survey(cfg, open_survey(cfg))
+        except BathyslamError as err:  # the config is still worth seeing: "auto" stays
+            line = f"auto values left auto: {' '.join(str(err).split())}"
         if line:
-            err_console.print(line, markup=False, highlight=False)
-    console.print(dump_config(cfg), markup=False, highlight=False)
+            err_console.print(line, markup=False, highlight=False, soft_wrap=True)
+    typer.echo(dump_config(cfg), nl=False)  # as it is: rich would wrap long lines
 
 
 class _OneLineFormatter(logging.Formatter):

@@ -121,3 +121,24 @@ def test_cli_reports_config_errors_in_one_line_with_exit_2():
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "simulation.trajectory.speed_mps" in lines[0]
     assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("config", sorted(p.name for p in (ROOT / "configs").glob("*.yaml")))
+def test_dump_config_loads_back_for_every_shipped_config(tmp_path, config):
+    """`dump-config c.yaml > d.yaml; run d.yaml`: the dump is YAML as it is, never wrapped at
+    the terminal's width (long paths and comments once split over lines and did not load)."""
+    from typer.testing import CliRunner
+
+    from bathyslam.cli import app
+
+    sets = [] if config == "synthetic_shallow.yaml" else ["--set", "mapping.grid_cell_m=1"]
+    out = CliRunner().invoke(app, ["dump-config", str(ROOT / "configs" / config), *sets])
+    assert out.exit_code == 0, out.output
+    dumped = tmp_path / "d.yaml"
+    dumped.write_text(out.stdout)
+    back, shipped = load_config(dumped).model_dump(), load_config(ROOT / "configs" / config,
+                                                                  sets[1:]).model_dump()
+    if not sets:  # the survey was simulated for the cell in effect: NOAA's 1 m at 10 m depth
+        assert back["mapping"]["grid_cell_m"] == 1.0
+        back["mapping"]["grid_cell_m"] = "auto"
+    assert back == shipped

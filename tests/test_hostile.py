@@ -330,3 +330,24 @@ def test_outputs_never_follow_a_planted_temporary_name(tmp_path):
             names.add(tmp.name)
             tmp.write_text("x")
     assert len(names) == 20  # never the same name twice
+
+
+@pytest.mark.parametrize("where", ["the survey file", "a file of a survey folder"])
+def test_a_fifo_is_refused_not_read_forever(tmp_path, where):
+    """`info` on a FIFO named f.npz, or a Seaward folder whose odom.csv is one, blocked
+    forever; now one line and exit 2."""
+    import os
+
+    if where == "the survey file":
+        path = tmp_path / "f.npz"
+        os.mkfifo(path)
+        target = path
+    else:
+        target = tmp_path / "site"
+        (target / "pcds").mkdir(parents=True)
+        os.mkfifo(target / "odom.csv")
+        path = target / "odom.csv"
+    out = bathyslam("info", str(target))
+    assert out.returncode == 2
+    assert out.stderr.strip() == (f"error: {path}: not a regular file (a FIFO, socket or "
+                                  "device); survey files must be plain files")

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import glob
 import importlib
+import stat
 from dataclasses import replace
 from pathlib import Path
 
@@ -63,6 +64,7 @@ def survey_name(path: str | Path) -> str:
 def read_path(path: Path, fmt: str, *, crs: str = "auto", frame: str = "vehicle") -> Survey:
     """Read a survey file of a known format into the local frame, CRS and origin in its meta
     (`crs` for readers of geographic fixes and to label projected ones; `frame` for tables)."""
+    refuse_special_files(Path(path))
     module, function = READERS[fmt].split(":")
     reader = getattr(importlib.import_module(f"bathyslam.io.{module}"), function)
     options = {"crs": crs} if fmt in GEOGRAPHIC else {"frame": frame} if fmt == "table" else {}
@@ -70,6 +72,21 @@ def read_path(path: Path, fmt: str, *, crs: str = "auto", frame: str = "vehicle"
     if str(survey.meta.get("name", "")).lower() in GENERIC_STEMS | {""}:
         survey = replace(survey, meta={**survey.meta, "name": survey_name(path)})
     return survey if fmt in GEOGRAPHIC else localise(survey, crs)
+
+
+def refuse_special_files(path: Path) -> None:
+    """One line for a survey path that is, or a survey folder that holds, a FIFO, socket or
+    device: reading one would block forever or never end."""
+    def special(p: Path) -> bool:
+        mode = p.stat().st_mode if p.exists() else 0
+        return bool(mode) and not (stat.S_ISREG(mode) or stat.S_ISDIR(mode))
+
+    found = [path] if special(path) else []
+    if path.is_dir() and not found:
+        found = [p for p in path.rglob("*") if special(p)][:1]
+    if found:
+        raise BathyslamError(f"{found[0]}: not a regular file (a FIFO, socket or device); "
+                             "survey files must be plain files")
 
 
 def drop_far_soundings(survey: Survey) -> Survey:
