@@ -39,9 +39,25 @@ def _sha1(path: Path) -> str:
     return h.hexdigest()
 
 
-def _is_run_folder(path: Path) -> bool:
-    """A folder bathyslam may replace: ours (manifest or config.yaml) or empty."""
-    return (path / MANIFEST).is_file() or (path / CONFIG).is_file() or not any(path.iterdir())
+OURS_TOO = (MANIFEST, CACHE, "evaluation.json")  # written by bathyslam, not in the manifest
+
+
+def _manifest_files(path: Path) -> set[str] | None:
+    """The top-level names a bathyslam manifest in `path` lists, or None when there is none
+    (a `config.yaml` alone no longer makes a folder ours: any project folder may have one)."""
+    try:
+        data = json.loads((path / MANIFEST).read_text())
+        return {Path(name).parts[0] for name in data["files"]} if data.get("complete") else None
+    except (OSError, ValueError, KeyError, TypeError, AttributeError, IndexError):
+        return None
+
+
+def foreign_entries(path: Path) -> list[str]:
+    """What a run folder holds that bathyslam did not write (the user's own files): kept
+    through a rerun. Everything, for a folder without a bathyslam manifest."""
+    ours = _manifest_files(path)
+    names = sorted(p.name for p in path.iterdir())
+    return names if ours is None else [n for n in names if n not in ours and n not in OURS_TOO]
 
 
 class FolderLock:
@@ -97,7 +113,7 @@ class RunFolder:
     in; `close` releases the lock (a context manager does both ends)."""
 
     def __init__(self, final: Path, *, config_text: str, resume: bool = False) -> None:
-        self.final = Path(final)
+        self.final = Path(final).resolve()  # through a symlink once: the swap renames folders
         parent, name = self.final.parent, self.final.name
         self.staging = parent / f".{name}.staging"
         self._old = parent / f".{name}.old"
@@ -131,9 +147,10 @@ class RunFolder:
         self._lock.acquire()
         try:
             self._finish_interrupted_swap()
-            if self.final.is_dir() and not _is_run_folder(self.final):
+            if self.final.is_dir() and any(self.final.iterdir()) \
+                    and _manifest_files(self.final) is None:
                 raise BathyslamError(f"{self.final}: a folder with other files, not a bathyslam "
-                                     f"run; choose another --output")
+                                     f"run (no manifest.json of one); choose another --output")
             if self.resume:
                 self._check_resumable()
             else:
@@ -147,8 +164,17 @@ class RunFolder:
 
     def _finish_interrupted_swap(self) -> None:
         """A run killed inside `commit`, after its manifest was written, is complete in
-        staging: finish its swap."""
+        staging: finish its swap. The files the user added to the run folder move into the
+        new one first (a name the new run also wrote stops the swap, naming it)."""
         if (self.staging / MANIFEST).is_file():
+            keep = foreign_entries(self.final) if self.final.is_dir() else []
+            clash = [n for n in keep if (self.staging / n).exists()]
+            if clash:
+                raise BathyslamError(f"{self.final}: your {', '.join(clash)} would be replaced "
+                                     f"by this run's; move them away and run again (the new "
+                                     f"run is in {self.staging})")
+            for name in keep:
+                os.replace(self.final / name, self.staging / name)
             if self._old.exists() and self.final.exists():
                 shutil.rmtree(self._old)
             if self.final.exists():

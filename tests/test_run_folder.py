@@ -23,11 +23,11 @@ def test_a_run_appears_only_when_committed_and_replaces_the_earlier_whole(tmp_pa
         rf.path("loops.csv").write_text("second")
         assert (final / "loops.csv").read_text() == "first"  # the earlier run, untouched
         assert not (final / "other.txt").exists()
-        (final / "other.txt").write_text("a file of the earlier run")
+        (final / "other.txt").write_text("the user's own file")
         rf.commit({"config": "second"})
     assert (final / "loops.csv").read_text() == "second"
     assert (final / "config.yaml").read_text() == "second"
-    assert not (final / "other.txt").exists()  # nothing of the earlier run is left
+    assert (final / "other.txt").read_text() == "the user's own file"  # kept, not listed
     manifest = require_complete(final)
     assert set(manifest) == {"config.yaml", "loops.csv", "report.json"}
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]  # no staging, lock or old
@@ -99,3 +99,50 @@ def test_it_never_replaces_a_folder_that_is_not_a_run(tmp_path):
     assert (mine / "thesis.tex").read_text() == "years of work"
     with pytest.raises(BathyslamError, match=r"no manifest\.json \(not a finished bathyslam run"):
         require_complete(mine)
+
+
+def test_a_project_folder_with_a_config_yaml_is_not_taken_for_a_run(tmp_path):
+    """`run proj/config.yaml -o proj` once deleted the survey, the notes and raw/ and
+    overwrote config.yaml: only a bathyslam manifest makes a folder a run's."""
+    proj = tmp_path / "proj"
+    (proj / "raw").mkdir(parents=True)
+    for name, text in (("config.yaml", "dataset: {}"), ("line.all", "survey"),
+                       ("notes.txt", "notes"), ("raw/x.mb56", "raw")):
+        (proj / name).write_text(text)
+    with pytest.raises(BathyslamError, match="not a bathyslam run"):
+        RunFolder(proj, config_text="a").open()
+    assert sorted(p.name for p in proj.rglob("*")) == ["config.yaml", "line.all", "notes.txt",
+                                                       "raw", "x.mb56"]
+    assert (proj / "config.yaml").read_text() == "dataset: {}"
+
+
+def test_a_rerun_keeps_what_the_user_added_and_refuses_to_replace_it(tmp_path):
+    """my_analysis.qgz and figures/ added to a run folder survive a rerun into it; a file of
+    the user's that the new run would write stops the swap, naming it."""
+    final = tmp_path / "run"
+    _complete(final, "first")
+    (final / "my_analysis.qgz").write_text("qgis project")
+    (final / "figures").mkdir()
+    (final / "figures" / "fig1.png").write_text("png")
+    _complete(final, "second")
+    assert (final / "my_analysis.qgz").read_text() == "qgis project"
+    assert (final / "figures" / "fig1.png").read_text() == "png"
+    assert "my_analysis.qgz" not in require_complete(final)
+    (final / "extra.csv").write_text("mine")
+    with pytest.raises(BathyslamError, match="your extra.csv would be replaced"), \
+            RunFolder(final, config_text="third") as rf:
+        rf.path("extra.csv").write_text("the run's")
+        rf.commit({"config": "third"})
+    assert (final / "extra.csv").read_text() == "mine" and (final / "loops.csv").read_text() == "second"
+
+
+def test_output_through_a_symlink_is_the_folder_it_points_to(tmp_path):
+    """`-o link` to a folder: the run swaps the real folder; the link stays a link."""
+    real = tmp_path / "real"
+    real.mkdir()
+    link = tmp_path / "link"
+    link.symlink_to(real)
+    _complete(link, "first")
+    _complete(link, "second")
+    assert link.is_symlink() and (link / "loops.csv").read_text() == "second"
+    assert (real / "loops.csv").read_text() == "second"

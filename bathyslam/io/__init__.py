@@ -33,6 +33,7 @@ SUFFIXES = {".npz": "bathyslam", ".cereal": "auvlib", ".csv": "table", ".parquet
             ".mb57": "kongsberg_all", ".mb58": "kongsberg_all", ".kmall": "kmall", ".xtf": "xtf"}
 LOCAL_LIMIT_M = 1e4  # provided positions beyond this are projected coordinates: move the origin
 MAX_RANGE_M = 15_000.0  # no sounding lies farther from its sonar (the deepest sea is 11 km)
+MAX_MERGE_M = 500_000.0  # line files of one survey start within this of the first one
 
 
 def detect_format(path: Path) -> str:
@@ -158,12 +159,12 @@ def open_path(path: str | Path | list, fmt: str = "auto", *, crs: str = "auto",
 
 
 def survey_paths(path: Path | list[Path]) -> list[Path]:
-    """The files a `dataset.path` names: a list, a glob, a folder of vendor line files, or
-    one file or survey folder."""
+    """The files a `dataset.path` names: a list, a glob (unless a file has that very name), a
+    folder of vendor line files, or one file or survey folder."""
     if isinstance(path, list):
         return [Path(p) for p in path]
     text = str(path)
-    if any(c in text for c in "*?["):
+    if any(c in text for c in "*?[") and not Path(text).exists():  # a real name is taken as is
         found = sorted(Path(p) for p in glob.glob(text))
         if not found:
             raise BathyslamError(f"{text}: the glob matches no file")
@@ -187,9 +188,13 @@ def merge_lines(surveys: list[Survey], files: list[Path]) -> Survey:
         raise BathyslamError(f"{files[0].parent}: only files with their own navigation can be merged")
     origin = np.array(surveys[0].meta.get("origin_m", (0.0, 0.0)))
     poses = []
-    for s in surveys:
+    for s, f in zip(surveys, files):
         p = s.provided_poses.copy()
         p[:, :2, 3] += np.array(s.meta.get("origin_m", (0.0, 0.0))) - origin
+        away = float(np.hypot(*p[0, :2, 3])) if len(p) else 0.0
+        if away > MAX_MERGE_M:
+            raise BathyslamError(f"{f}: starts {away / 1000:,.0f} km from {files[0].name}: not "
+                                 "one survey (give each region's files as a survey of its own)")
         poses.append(p)
     t = np.concatenate([s.ping_time_s for s in surveys])
     order = np.argsort(t, kind="stable")
