@@ -29,7 +29,7 @@ from bathyslam.errors import BathyslamError, Interrupted
 from bathyslam.evaluation.evaluator import LoopTruth, RunEvaluator
 from bathyslam.evaluation.loops import plot_pr
 from bathyslam.geometry import transform
-from bathyslam.io import open_survey
+from bathyslam.io import input_fingerprint, open_survey
 from bathyslam.journal import WindowJournal
 from bathyslam.loop_table import write_loops_csv
 from bathyslam.loops import LoopRecord, counts, rejection_reasons
@@ -435,7 +435,8 @@ def run(config: BathySlamConfig, run_dir: Path, visualise: bool = True,
     close = last >= STAGES.index("graph")
     survey = _mappable(open_survey(config))  # first: config.yaml holds the scales in effect
     config, line = for_survey(config, survey)
-    with RunFolder(Path(run_dir), config_text=dump_config(config), resume=resume) as folder:
+    with RunFolder(Path(run_dir), config_text=dump_config(config), resume=resume,
+                   inputs=input_fingerprint(config)) as folder:
         r = Run(config, folder, notify)
         if line:
             r.log.say(line)

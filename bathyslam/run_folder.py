@@ -27,6 +27,7 @@ log = logging.getLogger(__name__)
 MANIFEST = "manifest.json"
 CONFIG = "config.yaml"
 STATE = "state"  # the resume journal; removed at commit
+INPUTS = "inputs.json"  # what identifies the input files, for `--resume`
 CACHE = "cache"  # the feature cache; kept, and shared with the next run into the folder
 _NOT_LISTED = (CACHE,)
 
@@ -112,13 +113,15 @@ class RunFolder:
     `resume`); stages get paths in it from `path`; `commit` writes the manifest and swaps it
     in; `close` releases the lock (a context manager does both ends)."""
 
-    def __init__(self, final: Path, *, config_text: str, resume: bool = False) -> None:
+    def __init__(self, final: Path, *, config_text: str, resume: bool = False,
+                 inputs: dict | None = None) -> None:
         self.final = Path(final).resolve()  # through a symlink once: the swap renames folders
         parent, name = self.final.parent, self.final.name
         self.staging = parent / f".{name}.staging"
         self._old = parent / f".{name}.old"
         self._lock = FolderLock(self.final)
         self.config_text, self.resume = config_text, resume
+        self.inputs = inputs or {}  # `io.input_fingerprint`: the files the run reads
 
     def __enter__(self) -> "RunFolder":
         self.open()
@@ -192,6 +195,16 @@ class RunFolder:
             raise BathyslamError(f"{self.final}: the unfinished run has another config "
                                  f"({self.staging / CONFIG}); resume with the same config and "
                                  f"--set values, or run without --resume")
+        try:
+            started = json.loads((self.staging / INPUTS).read_text())
+        except (OSError, ValueError):
+            started = None
+        if started != self.inputs:
+            changed = sorted(set(started or {}) ^ set(self.inputs) | {
+                k for k in self.inputs if (started or {}).get(k) != self.inputs[k]})
+            raise BathyslamError(f"{self.final}: the input files changed since the unfinished "
+                                 f"run started ({', '.join(changed[:2]) or INPUTS}); run without "
+                                 "--resume")
         for tmp in self.staging.rglob(".*.tmp*"):  # a write the kill cut short
             tmp.unlink()
         log.info("resuming the unfinished run in %s", self.staging)
@@ -205,6 +218,7 @@ class RunFolder:
         if (self.final / CACHE).is_dir():  # the feature cache lives on: hard links, no copy
             shutil.copytree(self.final / CACHE, self.cache, copy_function=os.link)
         write_text(self.staging / CONFIG, self.config_text)
+        write_json(self.staging / INPUTS, self.inputs)
 
     def commit(self, report: dict) -> None:
         """report.json and manifest.json, then the staging folder replaces the run folder."""

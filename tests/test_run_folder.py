@@ -29,7 +29,7 @@ def test_a_run_appears_only_when_committed_and_replaces_the_earlier_whole(tmp_pa
     assert (final / "config.yaml").read_text() == "second"
     assert (final / "other.txt").read_text() == "the user's own file"  # kept, not listed
     manifest = require_complete(final)
-    assert set(manifest) == {"config.yaml", "loops.csv", "report.json"}
+    assert set(manifest) == {"config.yaml", "inputs.json", "loops.csv", "report.json"}
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]  # no staging, lock or old
 
 
@@ -146,3 +146,23 @@ def test_output_through_a_symlink_is_the_folder_it_points_to(tmp_path):
     _complete(link, "second")
     assert link.is_symlink() and (link / "loops.csv").read_text() == "second"
     assert (real / "loops.csv").read_text() == "second"
+
+
+def test_resume_refuses_when_the_survey_file_was_replaced(tmp_path):
+    """kill -9, replace the survey by another, --resume: it once finished with a mix of the
+    two surveys; the input fingerprint (size, time, first and last MiB) now refuses."""
+    from bathyslam.config import config_from_dict
+    from bathyslam.io import input_fingerprint
+
+    survey = tmp_path / "line.all"
+    survey.write_bytes(b"a" * 3_000_000)
+    cfg = config_from_dict({"dataset": {"path": str(survey)}})
+    final = tmp_path / "run"
+    with pytest.raises(RuntimeError), RunFolder(final, config_text="a",
+                                                inputs=input_fingerprint(cfg)):
+        raise RuntimeError("killed")
+    with RunFolder(final, config_text="a", resume=True, inputs=input_fingerprint(cfg)):
+        pass  # the same file: resumes
+    survey.write_bytes(b"a" * 2_999_999 + b"b")  # same size, last byte changed
+    with pytest.raises(BathyslamError, match="the input files changed since the unfinished run"):
+        RunFolder(final, config_text="a", resume=True, inputs=input_fingerprint(cfg)).open()

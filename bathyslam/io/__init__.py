@@ -255,6 +255,37 @@ def open_survey(config: BathySlamConfig) -> Survey:
     return attach_truth(survey, ds.truth) if ds.truth is not None else survey
 
 
+def input_fingerprint(config: BathySlamConfig) -> dict[str, list]:
+    """What identifies the files a config reads (survey, fixes, truth): per file its size,
+    modification time and a SHA-1 of its first and last MiB (fast on a 10 GB file); a folder
+    by its files' names, sizes and times. `run --resume` refuses when it changed."""
+    ds = config.dataset
+    if ds.format == "synthetic" and ds.fixes is None:
+        return {}
+    paths = [] if ds.format == "synthetic" else survey_paths(ds.path)
+    paths += [Path(p) for p in (ds.fixes, ds.truth) if p is not None]
+    out: dict[str, list] = {}
+    for root in paths:
+        files = sorted(p for p in Path(root).rglob("*") if p.is_file()) if Path(root).is_dir() \
+            else [Path(root)]
+        for f in files:
+            st = f.stat()
+            out[str(f.resolve())] = [st.st_size, st.st_mtime_ns, _ends_sha1(f, st.st_size)]
+    return out
+
+
+def _ends_sha1(path: Path, size: int, block: int = 1 << 20) -> str:
+    import hashlib
+
+    h = hashlib.sha1()
+    with open(path, "rb") as fh:
+        h.update(fh.read(block))
+        if size > block:
+            fh.seek(max(block, size - block))
+            h.update(fh.read(block))
+    return h.hexdigest()
+
+
 def attach_fixes(survey: Survey, path: Path) -> Survey:
     """The survey with the fixes of a CSV file (`io.fixes`) instead of its own; how many fell
     outside its pings' time span in meta["fixes_dropped"]."""
