@@ -12,6 +12,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from real_files import REAL, needs_real
 from test_cli import ROOT, bathyslam, tiny_yaml
 
 LIMITED = ("import resource, runpy, sys\n"
@@ -351,3 +352,73 @@ def test_a_fifo_is_refused_not_read_forever(tmp_path, where):
     assert out.returncode == 2
     assert out.stderr.strip() == (f"error: {path}: not a regular file (a FIFO, socket or "
                                   "device); survey files must be plain files")
+
+
+def _all_datagrams(raw: bytes) -> list[tuple[int, int]]:
+    """(start, end) of every datagram of a little-endian Kongsberg .all file."""
+    out, offset = [], 0
+    while offset + 4 <= len(raw):
+        end = offset + 4 + int.from_bytes(raw[offset:offset + 4], "little")
+        out.append((offset, end))
+        offset = end
+    return out
+
+
+def _datagram(head: bytes, body: bytes) -> bytes:
+    """A little-endian .all datagram: the 16 header bytes after STX, a body, ETX and the
+    checksum of the bytes between STX and ETX."""
+    inner = head + body
+    length = 1 + len(inner) + 3
+    return (length.to_bytes(4, "little") + b"\x02" + inner + b"\x03"
+            + (sum(inner) & 0xFFFF).to_bytes(2, "little"))
+
+
+@needs_real
+@pytest.mark.parametrize("case", ["P body of 4 bytes", "P body empty", "X body of 9 bytes",
+                                  "a fix 150 deg away"])
+def test_short_or_absurd_all_datagrams_are_one_line(tmp_path, case):
+    """Datagrams with valid checksums but a body shorter than its header, or a fix moved by
+    150 deg (once ValueError, IndexError, a 1.69 TiB allocation)."""
+    raw = (REAL / "0077_20221109_123655_Belgica.all").read_bytes()
+    kinds = {chr(raw[a + 5]): (a, b) for a, b in reversed(_all_datagrams(raw))}
+    a, b = kinds["X" if case.startswith("X") else "P"]
+    head, body = raw[a + 5:a + 21], raw[a + 21:b - 3]
+    if case == "a fix 150 deg away":
+        lon = int.from_bytes(body[4:8], "little", signed=True) + 150 * 10**7
+        body = body[:4] + lon.to_bytes(4, "little", signed=True) + body[8:]
+        fragment = "m/s): a damaged fix"
+    else:
+        body = body[:{"P body of 4 bytes": 4, "P body empty": 0, "X body of 9 bytes": 9}[case]]
+        fragment = "header: damaged"
+    path = tmp_path / "line.all"
+    path.write_bytes(raw[:a] + _datagram(head, body) + raw[b:])
+    out = bathyslam("info", str(path))
+    assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1, out.stderr
+    assert fragment in out.stderr
+
+
+@needs_real
+def test_a_file_name_with_glob_characters_is_read_as_named(tmp_path):
+    """`info "glob/line[1].all"` beside glob/line1.all read line1.all; alone, "matches no
+    file" although it exists."""
+    import shutil
+
+    src = REAL / "0077_20221109_123655_Belgica.all"
+    shutil.copy(src, tmp_path / "line[1].all")
+    out = bathyslam("info", str(tmp_path / "line[1].all"), "--json")
+    assert out.returncode == 0 and "line[1]" in out.stdout, out.stderr
+    (tmp_path / "line1.all").write_bytes(b"not the one")
+    out = bathyslam("info", str(tmp_path / "line[1].all"), "--json")
+    assert out.returncode == 0 and "line[1]" in out.stdout, out.stderr
+
+
+@needs_real
+def test_files_from_two_regions_are_not_merged(tmp_path):
+    """An XTF from San Francisco beside a GSF from the Marshall Islands: once one 9,313 km
+    survey and an 877 TiB allocation; now one line naming the file."""
+    import shutil
+
+    for name in ("0009_150708_R2Testing_0001.xtf", "GSF3_08_test_file.gsf"):
+        shutil.copy(REAL / name, tmp_path / name)
+    out = bathyslam("info", str(tmp_path))
+    assert out.returncode == 2 and "km from" in out.stderr and "not one survey" in out.stderr

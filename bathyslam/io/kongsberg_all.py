@@ -29,7 +29,7 @@ _HEADER = [("length", "u4"), ("stx", "u1"), ("type", "u1"), ("model", "u2"), ("d
 _XYZ_BEAM = [("z", "f4"), ("y", "f4"), ("x", "f4"), ("window", "u2"), ("quality", "u1"),
              ("incidence", "i1"), ("detection", "u1"), ("cleaning", "i1"), ("reflectivity", "i2")]
 _MAX_BEAMS = 4096
-DECODED = {"X", "D", "P"}  # the datagrams read: their checksums are verified
+DECODED = {"X": 20, "D": 12, "P": 17}  # datagrams read (checksums verified): header bytes
 
 
 def read_kongsberg_all(path: str | Path, crs: str = "auto") -> Survey:
@@ -59,6 +59,10 @@ def read_kongsberg_all(path: str | Path, crs: str = "auto") -> Survey:
         kind = chr(int(h["type"]))
         if kind in DECODED:
             _check_sum(path, offset, e, raw, end)
+            if body.size < DECODED[kind]:
+                raise SurveyFormatError(f"{path}: byte {offset}: '{kind}' datagram of "
+                                        f"{body.size} bytes, shorter than its {DECODED[kind]}-byte "
+                                        "header: damaged")
         t = _time(path, offset, int(h["date"]), int(h["time_ms"]))
         if kind == "X":
             pings.append(_xyz88(path, offset, e, body, t))
@@ -66,7 +70,7 @@ def read_kongsberg_all(path: str | Path, crs: str = "auto") -> Survey:
             pings.append(_depth(path, offset, e, body, t, int(h["model"])))
         elif kind == "P":
             lat, lon = body[:8].view(e + "i4")
-            fixes.append((t, lat / 2e7, lon / 1e7, int(body[16]) if body.size > 16 else 0))
+            fixes.append((t, lat / 2e7, lon / 1e7, int(body[16])))
         offset = end
     if not pings:
         raise SurveyFormatError(f"{path}: no depth datagrams (XYZ 88 'X' or depth 'D')")

@@ -103,6 +103,7 @@ def swaths_to_survey(sw: Swaths, *, path, source: str, vertical_reference: str,
         raise SurveyFormatError(f"{path}: no finite position record")
     georef = Georef.for_fixes(flat, flon, crs)
     fx, fy = georef.project(flat, flon)
+    _check_speeds(path, ft, fx, fy)
     sel = Selection.of(sw, ft, path)
     t, ping = sw.time_s[sel.ping], sel.ping
     x, y = _interp(t, ft, fx), _interp(t, ft, fy)
@@ -130,6 +131,26 @@ def swaths_to_survey(sw: Swaths, *, path, source: str, vertical_reference: str,
     return Survey(ping_time_s=t, soundings=xyz,
                   ping_offsets=np.concatenate([[0], np.cumsum(sel.counts)]).astype(np.int64),
                   provided_poses=poses, beam=beam[sel.source], withheld=withheld, meta=meta)
+
+
+MAX_SPEED_MPS = 50.0  # no survey platform moves faster (100 knots); a fix beyond it is damaged
+SPEED_BASELINE_S = 1.0  # speeds over fixes at least this far apart (burst fixes: 0.4 ms)
+
+
+def _check_speeds(path, ft: np.ndarray, fx: np.ndarray, fy: np.ndarray) -> None:
+    """One line naming the first fix whose position implies a platform faster than
+    `MAX_SPEED_MPS` (a damaged or mistyped fix would otherwise size every grid)."""
+    j = np.searchsorted(ft, ft + SPEED_BASELINE_S)
+    i = np.flatnonzero(j < len(ft))
+    if not len(i):
+        return
+    speed = np.hypot(fx[j[i]] - fx[i], fy[j[i]] - fy[i]) / (ft[j[i]] - ft[i])
+    fast = np.flatnonzero(speed > MAX_SPEED_MPS)
+    if len(fast):
+        k = i[fast[0]]
+        raise SurveyFormatError(f"{path}: the position at t = {ft[k]:.3f} s and the one "
+                                f"{ft[j[k]] - ft[k]:.2f} s later are {speed[fast[0]] * (ft[j[k]] - ft[k]):,.0f} m "
+                                f"apart ({speed[fast[0]]:,.0f} m/s): a damaged fix")
 
 
 def _beam_numbers(sw: Swaths) -> np.ndarray:
