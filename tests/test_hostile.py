@@ -422,3 +422,26 @@ def test_files_from_two_regions_are_not_merged(tmp_path):
         shutil.copy(REAL / name, tmp_path / name)
     out = bathyslam("info", str(tmp_path))
     assert out.returncode == 2 and "km from" in out.stderr and "not one survey" in out.stderr
+
+
+@needs_real
+@pytest.mark.parametrize("case", ["76 bytes overwritten", "100 bytes short"])
+def test_a_damaged_xtf_is_named_not_read_in_part(tmp_path, case):
+    """76 bytes overwritten inside a packet once gave 130 of 923 pings and exit 0 (pyxtf
+    stops quietly); a file 100 bytes short was accepted. The packets' framing names them."""
+    raw = bytearray((REAL / "0009_150708_R2Testing_0001.xtf").read_bytes())
+    offset, starts = 1024, []
+    while offset < len(raw):
+        starts.append(offset)
+        offset += int.from_bytes(raw[offset + 10:offset + 14], "little")
+    if case == "76 bytes overwritten":
+        at = starts[1000] - 30
+        raw[at:at + 76] = bytes(76)
+        fragment = f"byte {starts[1000]}: not an XTF packet"
+    else:
+        raw = raw[:-100]
+        fragment = "bytes runs past the end of the file"
+    path = tmp_path / "line.xtf"
+    path.write_bytes(bytes(raw))
+    out = bathyslam("info", str(path))
+    assert out.returncode == 2 and fragment in out.stderr, out.stderr

@@ -13,6 +13,8 @@ attitude's 908 ms), whatever its name says. pyxtf has no decoder for packet 65 (
 from __future__ import annotations
 
 import calendar
+import math
+import mmap
 import struct
 import warnings
 from pathlib import Path
@@ -34,12 +36,17 @@ def read_xtf(path: str | Path, crs: str = "auto") -> Survey:
     pyxtf = require("pyxtf", "reading XTF")
     if not path.is_file() or path.stat().st_size == 0:
         raise SurveyFormatError(f"{path}: {'empty file' if path.is_file() else 'file not found'}")
+    framed = count_packets(path)  # first: pyxtf stops quietly at a packet it cannot decode
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # pyxtf warns for every packet type it cannot decode
             _, packets = pyxtf.xtf_read(str(path))
     except Exception as err:  # pyxtf raises many types on a damaged file
         raise SurveyFormatError(f"{path}: not a readable XTF file ({type(err).__name__})") from None
+    read = sum(len(v) for v in packets.values())
+    if read != framed:
+        raise SurveyFormatError(f"{path}: pyxtf read {read} of the file's {framed} packets: "
+                                "a damaged packet")
     kinds = {int(k): v for k, v in packets.items()}
     pings = [_bth0(path, k, p.data) for k, p in enumerate(kinds.get(R2SONIC_BATHY, []))]
     if not pings:
@@ -73,6 +80,32 @@ def read_xtf(path: str | Path, crs: str = "auto") -> Survey:
                               vertical_reference="sonar head (no draft, heave or tide)")
     survey.meta["depth_datagrams"] = len(pings)
     return survey
+
+
+XTF_MAGIC = b"\xce\xfa"  # 0xFACE, little-endian, opens every packet
+
+
+def count_packets(path: Path) -> int:
+    """Packets in an XTF file by its framing (after the file header, 1024 bytes with 1024
+    more for each 8 channels past 6; each packet: magic 0xFACE ... NumBytesThisRecord); one
+    line naming the byte where the framing breaks or runs past the end."""
+    with open(path, "rb") as fh, mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as raw:
+        if len(raw) < 1024:
+            raise SurveyFormatError(f"{path}: {len(raw)} bytes, shorter than an XTF file header")
+        channels = int.from_bytes(raw[166:168], "little") + int.from_bytes(raw[168:170], "little")
+        offset, n = 1024 * (1 + max(0, math.ceil((channels - 6) / 8))), 0
+        while offset < len(raw):
+            if raw[offset:offset + 2] != XTF_MAGIC or offset + 14 > len(raw):
+                raise SurveyFormatError(f"{path}: byte {offset}: not an XTF packet (no 0xFACE "
+                                        "magic): damaged or truncated")
+            size = int.from_bytes(raw[offset + 10:offset + 14], "little")
+            if size < 14 or offset + size > len(raw):
+                raise SurveyFormatError(f"{path}: byte {offset}: a packet of {size} bytes runs "
+                                        f"past the end of the file ({len(raw) - offset} left): "
+                                        "truncated")
+            offset += size
+            n += 1
+    return n
 
 
 def _posix(record, fraction_s: float) -> float:
