@@ -337,7 +337,7 @@ def export_run(run_dir: Path, crs: str | None = None, cell_m: float | None = Non
     degrees), at its cell or `cell_m`. Every file and report.json's account of the products
     is written first and all are swapped in together: a failure leaves the run as it was."""
     run_dir = Path(run_dir)
-    require_complete(run_dir)
+    require_complete(run_dir, verify=True)  # it reads only what the run wrote
     with FolderLock(run_dir):
         out = _export(run_dir, crs, cell_m)
         record_files(run_dir, [*out["files"], "report.json"])
@@ -352,7 +352,8 @@ def _export(run_dir: Path, crs: str | None, cell_m: float | None) -> dict:
     try:
         report = json.loads((run_dir / "report.json").read_text())
         products = report["stages"]["mapping"]["products"]
-    except (OSError, ValueError, KeyError):
+        products["files"], products["grid_cell_m"]
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
         raise BathyslamError(f"{run_dir}: not a finished bathyslam run (no report.json with "
                              "mapping products)") from None
     survey = report.get("survey", {})  # the PLY maps' frame: the survey's CRS and origin
@@ -368,6 +369,11 @@ def _export(run_dir: Path, crs: str | None, cell_m: float | None) -> dict:
             raise BathyslamError(f"{run_dir / (name + '.ply')}: missing (the run had "
                                  "mapping.write_ply: false)")
         maps[name] = read_ply(run_dir / f"{name}.ply")
+        bad = ~(np.isfinite(maps[name]["x"]) & np.isfinite(maps[name]["y"])
+                & np.isfinite(maps[name]["z"]))
+        if bad.any():
+            raise BathyslamError(f"{run_dir / (name + '.ply')}: {int(bad.sum())} vertices are "
+                                 f"not finite (the first is vertex {int(np.argmax(bad))})")
     first = maps["map_after"]
     cell = cell_m or products["grid_cell_m"]
     grid_cell: float | tuple[float, float] = cell

@@ -232,8 +232,9 @@ class RunFolder:
         self._finish_interrupted_swap()
 
 
-def require_complete(run_dir: Path) -> dict:
-    """The manifest of a complete run folder, or one line saying why the folder is not one."""
+def require_complete(run_dir: Path, *, verify: bool = False) -> dict:
+    """The manifest of a complete run folder, or one line saying why the folder is not one;
+    with `verify`, also why a file differs from the manifest (size or SHA-1)."""
     run_dir = Path(run_dir)
     manifest = run_dir / MANIFEST
     if not manifest.is_file():
@@ -250,6 +251,11 @@ def require_complete(run_dir: Path) -> dict:
     if missing:
         raise BathyslamError(f"{run_dir}: incomplete, {len(missing)} file(s) of its manifest "
                              f"missing ({', '.join(missing[:3])})")
+    for name, entry in entries.items() if verify else ():
+        p = run_dir / name
+        if p.stat().st_size != entry.get("bytes") or _sha1(p) != entry.get("sha1"):
+            raise BathyslamError(f"{p}: changed since the run wrote it (not the size or SHA-1 "
+                                 "its manifest.json lists)")
     return entries
 
 

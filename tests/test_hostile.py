@@ -445,3 +445,41 @@ def test_a_damaged_xtf_is_named_not_read_in_part(tmp_path, case):
     path.write_bytes(bytes(raw))
     out = bathyslam("info", str(path))
     assert out.returncode == 2 and fragment in out.stderr, out.stderr
+
+
+@needs_real
+def test_export_reads_only_what_the_run_wrote_and_names_what_is_wrong(tmp_path):
+    """A NaN in map_after.ply, a report.json of {"stages": 5}: once tracebacks; and export
+    never checked the manifest's SHA-1s. Each is now one line, exit 2."""
+    import json
+
+    import numpy as np
+
+    from bathyslam.io.ply import read_ply, write_ply
+
+    cfg = tmp_path / "only.yaml"
+    cfg.write_text(f"dataset:\n  path: {REAL / '0009_150708_R2Testing_0001.xtf'}\n")
+    run = tmp_path / "run"
+    assert bathyslam("run", str(cfg), "-o", str(run), "--no-viz").returncode == 0
+
+    def rehash(name):  # as if the run had written it so
+        manifest = json.loads((run / "manifest.json").read_text())
+        data = (run / name).read_bytes()
+        manifest["files"][name] = {"bytes": len(data), "sha1": hashlib.sha1(data).hexdigest()}
+        (run / "manifest.json").write_text(json.dumps(manifest))
+
+    ply = read_ply(run / "map_after.ply")
+    fields = {k: np.array(v) for k, v in ply.items() if k not in "xyz"}
+    points = np.column_stack([ply["x"], ply["y"], ply["z"]])
+    points[7, 2] = np.nan
+    write_ply(run / "map_after.ply", points, **fields)
+    out = bathyslam("export", str(run))
+    assert out.returncode == 2 and "map_after.ply: changed since the run wrote it" in out.stderr
+    rehash("map_after.ply")
+    out = bathyslam("export", str(run))
+    assert out.returncode == 2 and "1 vertices are not finite (the first is vertex 7)" in out.stderr
+    (run / "report.json").write_text('{"stages": 5}')
+    rehash("report.json")
+    out = bathyslam("export", str(run))
+    assert out.returncode == 2 and "not a finished bathyslam run" in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
