@@ -96,7 +96,7 @@ class DatasetConfig(StrictModel):
 class TerrainConfig(StrictModel):
     """Seabed height field: fractal base plus explicit, place-dependent features."""
 
-    resolution_m: float = Field(gt=0, description="grid node spacing")
+    resolution_m: float = Field(ge=0.01, description="grid node spacing")
     margin_m: float = Field(ge=0, description="terrain extends this far beyond the track")
     base_depth_m: float = Field(lt=0, description="mean seabed height (negative, z up)")
     depth_limits_m: Range = Field(description="seabed height is clipped to [min, max]")
@@ -157,8 +157,8 @@ class TrajectoryConfig(StrictModel):
     """Lawnmower lines, cross lines at other headings and the turns between them."""
 
     vehicle: Literal["auv", "surface"]
-    n_lines: int = Field(ge=1)
-    line_length_m: float = Field(gt=0)
+    n_lines: int = Field(ge=1, le=10_000)
+    line_length_m: float = Field(gt=0, le=1e6)
     line_spacing_m: float = Field(gt=0)
     line_heading_deg: float = Field(description="heading of the first line, ENU (0 = east)")
     cross_line_headings_deg: list[float] = Field(
@@ -174,7 +174,8 @@ class TrajectoryConfig(StrictModel):
     pitch_amplitude_deg: float = Field(ge=0)
     pitch_period_s: float = Field(gt=0)
     heave_amplitude_m: float = Field(ge=0, description="surface vehicles only")
-    control_rate_hz: float = Field(10.0, gt=0, description="rate of the steering simulation")
+    control_rate_hz: float = Field(10.0, gt=0, le=1000,
+                                   description="rate of the steering simulation")
 
 
 class MbesConfig(StrictModel):
@@ -182,7 +183,7 @@ class MbesConfig(StrictModel):
 
     swath_deg: float = Field(gt=0, lt=170)
     n_beams: int = Field(ge=2, le=4096)
-    ping_rate_hz: float = Field(gt=0)
+    ping_rate_hz: float = Field(gt=0, le=1000)
     max_range_m: float = Field(gt=0)
     range_noise_frac: float = Field(ge=0, description="range noise std as fraction of range")
     dropout_prob: float = Field(ge=0, lt=1, description="probability a beam returns nothing")
@@ -206,9 +207,9 @@ class SensorsConfig(StrictModel):
         "DVL scale error), dvl_drift (a drifting one), misalignment (the DVL's axes turned "
         "from the vehicle's); none: `quality` alone")
     level: Literal["mild", "strong"] = Field("strong", description="drift level of the family")
-    imu_rate_hz: float = Field(gt=0)
-    dvl_rate_hz: float = Field(gt=0)
-    depth_rate_hz: float = Field(gt=0)
+    imu_rate_hz: float = Field(gt=0, le=10_000)
+    dvl_rate_hz: float = Field(gt=0, le=1000)
+    depth_rate_hz: float = Field(gt=0, le=1000)
     gyro_noise_dps: float = Field(ge=0, description="gyro white noise std per sample, deg/s")
     gyro_bias_dps: float = Field(ge=0, description="std of the constant gyro bias, deg/s")
     accel_noise_mps2: float = Field(ge=0)
@@ -220,7 +221,7 @@ class SensorsConfig(StrictModel):
     heading_source: Literal["compass", "ins"] = Field(
         "compass", description="compass: dead reckoning filters the IMU and magnetometer; ins: "
         "the survey carries an INS's attitude (ins_*), which dead reckoning takes")
-    ins_rate_hz: float = Field(10.0, gt=0, description="rate of the INS's attitude output")
+    ins_rate_hz: float = Field(10.0, gt=0, le=1000, description="rate of the INS's attitude output")
     ins_heading_sigma_deg: float = Field(
         0.1, ge=0, description="the INS's heading error at the start (its alignment), 1 sigma")
     ins_heading_walk_deg_per_sqrt_h: float = Field(
@@ -271,7 +272,8 @@ class SimulationConfig(StrictModel):
     """The built-in survey simulator; `preset` fills every value not given explicitly."""
 
     preset: Literal["deep", "shallow", "glacial", "plain", "bag"] = "deep"
-    scale: float = Field(1.0, gt=0, description="area factor; 23 gives an Antarctica-sized survey")
+    scale: float = Field(1.0, gt=0, le=1000,
+                         description="area factor; 23 gives an Antarctica-sized survey")
     terrain: TerrainConfig
     trajectory: TrajectoryConfig
     mbes: MbesConfig
@@ -297,7 +299,7 @@ class NavigationConfig(StrictModel):
     mode: Literal["auto", "filter", "provided"] = Field(
         "auto", description="auto: filter IMU/DVL/depth when present, else provided poses")
     madgwick_gain: float = Field(0.033, gt=0, le=1, description="Madgwick beta (MARG)")
-    attitude_rate_hz: float = Field(10.0, gt=0, description="IMU block-averaged to this rate")
+    attitude_rate_hz: float = Field(10.0, gt=0, le=1000, description="IMU block-averaged to this rate")
     magnetic_declination_deg: float = Field(0.0, ge=-180, le=180,
                                             description="true minus magnetic north")
     velocity_walk_mps_per_sqrt_s: float = Field(
@@ -414,7 +416,7 @@ class VerificationConfig(StrictModel):
                           "the keyframes of a pass apart along the track)")
     method: Literal["small_gicp", "open3d_gicp", "kiss_icp"] = Field(
         "small_gicp", description="fine registration back end (small_gicp measured best)")
-    coarse_cell_frac: float = Field(0.02, gt=0, description="height-grid cell of the coarse search / d")
+    coarse_cell_frac: float = Field(0.02, ge=1e-3, description="height-grid cell of the coarse search / d")
     min_coarse_ncc: float = Field(0.85, ge=-1, le=1, description="least height-grid NCC to try ICP")
     correspondence_schedule: list[Annotated[float, Field(gt=0)]] = Field(
         [2.0, 0.5], min_length=1, description="ICP max correspondence distance per round / cell")
@@ -513,7 +515,7 @@ class GraphConfig(StrictModel):
 class MappingConfig(StrictModel):
     """The corrected map: survey lines, the consistency grid and the outputs."""
 
-    cell_frac: float = Field(0.05, gt=0, description="consistency / depth grid cell / d")
+    cell_frac: float = Field(0.05, ge=1e-3, description="consistency / depth grid cell / d")
     line_turn_deg: float = Field(20.0, gt=0, description="heading change that ends a survey line")
     line_window_frac: float = Field(0.2, gt=0, description="track either side for that change / d")
     min_line_frac: float = Field(1.0, ge=0, description="shortest survey line kept / d")
@@ -549,7 +551,7 @@ class OutputConfig(StrictModel):
 class BathySlamConfig(StrictModel):
     """Root configuration of a bathyslam run."""
 
-    seed: int = Field(0, ge=0, description="seed of every random choice")
+    seed: int = Field(0, ge=0, lt=2**63, description="seed of every random choice")
     dataset: DatasetConfig = DatasetConfig()
     simulation: SimulationConfig | None = None
     navigation: NavigationConfig = NavigationConfig()
@@ -620,6 +622,8 @@ def _parse_override(item: str) -> tuple[list[str], Any]:
         value = yaml.safe_load(raw) if raw.strip() else None
     except yaml.YAMLError:
         value = raw
+    except (ValueError, RecursionError):  # a 5,000-digit number, a value nested too deep
+        raise ConfigError(f"--set {_short(item)}: not a value a config can hold") from None
     return parts, value
 
 
@@ -727,6 +731,9 @@ def load_config(path: str | Path, overrides: Sequence[str] = ()) -> BathySlamCon
         raise ConfigError(f"{path}: not UTF-8 text (byte {err.start})") from None
     try:
         data = yaml.safe_load(text) or {}
+    except (ValueError, RecursionError):  # Python's 4,300-digit int limit, deep nesting
+        raise ConfigError(f"{path}: holds a number too long or nesting too deep for a "
+                          "config") from None
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         where = f" at line {mark.line + 1}" if mark else ""

@@ -4,6 +4,7 @@ never hang, and leave the earlier run's outputs whole."""
 from __future__ import annotations
 
 import hashlib
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -483,3 +484,31 @@ def test_export_reads_only_what_the_run_wrote_and_names_what_is_wrong(tmp_path):
     out = bathyslam("export", str(run))
     assert out.returncode == 2 and "not a finished bathyslam run" in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("override, fragment", [
+    ("simulation.scale=1e300", "simulation.scale: Input should be less than or equal to 1000"),
+    ("simulation.mbes.ping_rate_hz=1e300", "ping_rate_hz: Input should be less than or equal to 1000"),
+    ("simulation.sensors.imu_rate_hz=1e9", "imu_rate_hz: Input should be less than or equal to 10000"),
+    ("simulation.trajectory.line_length_m=1e300", "line_length_m: Input should be less than"),
+    ("mapping.cell_frac=1e-300", "mapping.cell_frac: Input should be greater than or equal to 0.001"),
+    ("seed=" + "9" * 30, "seed: Input should be less than 9223372036854775808"),
+    ("seed=" + "9" * 5000, "not a value a config can hold"),
+])
+def test_physical_bounds_on_config_values(override, fragment):
+    """Values that once asked for 1.33 TiB, overflowed or recursed (row 15) are refused."""
+    from bathyslam.config import ConfigError, load_config
+
+    with pytest.raises(ConfigError, match=re.escape(fragment)):
+        load_config(ROOT / "configs/synthetic.yaml", [override])
+
+
+@pytest.mark.parametrize("text", ["a: " + "[" * 5000 + "]" * 5000, "seed: " + "9" * 5000],
+                         ids=["nested 5,000 deep", "a 5,000-digit seed"])
+def test_config_files_too_deep_or_too_long_are_one_line(tmp_path, text):
+    from bathyslam.config import ConfigError, load_config
+
+    path = tmp_path / "c.yaml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match="a number too long or nesting too deep"):
+        load_config(path)
