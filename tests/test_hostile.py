@@ -512,3 +512,19 @@ def test_config_files_too_deep_or_too_long_are_one_line(tmp_path, text):
     path.write_text(text)
     with pytest.raises(ConfigError, match="a number too long or nesting too deep"):
         load_config(path)
+
+
+@needs_real
+@pytest.mark.parametrize("name", ["GSF3_08_test_file.gsf", "mbf_em300raw.mb56",
+                                  "OS01_sample.kmall"])
+def test_a_file_concatenated_with_itself_is_refused(tmp_path, name):
+    """Once accepted with every sounding doubled (two pings of one time were taken for two
+    heads); a ping that comes twice with the same soundings now names the repeat."""
+    from bathyslam.errors import SurveyFormatError
+    from bathyslam.io import open_path
+
+    data = (REAL / name).read_bytes()
+    path = tmp_path / name
+    path.write_bytes(data + data)
+    with pytest.raises(SurveyFormatError, match="the file repeated inside itself"):
+        open_path(path)

@@ -65,6 +65,7 @@ class Selection:
 
     @classmethod
     def of(cls, sw: Swaths, fix_time_s: np.ndarray, path) -> Selection:
+        _check_clock(path, sw)
         order = np.argsort(sw.time_s, kind="stable")
         if np.any(np.diff(order) < 0):
             log.warning("%s: pings are not in time order; sorted them", path)
@@ -131,6 +132,32 @@ def swaths_to_survey(sw: Swaths, *, path, source: str, vertical_reference: str,
     return Survey(ping_time_s=t, soundings=xyz,
                   ping_offsets=np.concatenate([[0], np.cumsum(sel.counts)]).astype(np.int64),
                   provided_poses=poses, beam=beam[sel.source], withheld=withheld, meta=meta)
+
+
+MAX_GAP_S = 86_400.0  # a line file spans no day-long silence
+
+
+def _check_clock(path, sw: Swaths) -> None:
+    """One line when a ping comes twice (same time, same soundings: a file repeated inside
+    itself; two heads share a time with other soundings) or the clock jumps by more than
+    `MAX_GAP_S` (spliced or damaged times)."""
+    t = sw.time_s
+    if not np.isfinite(t).all():
+        raise SurveyFormatError(f"{path}: ping {int(np.argmax(~np.isfinite(t)))} has no time")
+    counts = np.diff(sw.offsets)
+    first = np.full(len(t), np.nan)  # each ping's first depth (nan: none, never a repeat)
+    first[counts > 0] = sw.depth_m[sw.offsets[:-1][counts > 0]]
+    key = np.column_stack([t, counts, first])
+    _, index, seen = np.unique(key, axis=0, return_index=True, return_counts=True)
+    if (seen > 1).any():
+        k = int(index[np.argmax(seen > 1)])
+        raise SurveyFormatError(f"{path}: ping {k} (t = {t[k]:.3f} s) comes {int(seen.max())} "
+                                "times with the same soundings: the file repeated inside itself?")
+    step = np.diff(np.sort(t))
+    gap = np.flatnonzero(step > MAX_GAP_S)
+    if len(gap):
+        raise SurveyFormatError(f"{path}: {step[gap[0]] / 86_400:,.1f} days without a ping: not "
+                                "one line (spliced or damaged times)")
 
 
 MAX_SPEED_MPS = 50.0  # no survey platform moves faster (100 knots); a fix beyond it is damaged
