@@ -247,7 +247,7 @@ def write_laz(path: Path, world: np.ndarray, *, origin: tuple[float, float], crs
                                description="line file (report survey.files)"),
         laspy.ExtraBytesParams(name="beam", type=np.int16, description="beam number (-1: none)"),
         laspy.ExtraBytesParams(name="withheld_reason", type=np.uint8,
-                               description="0 kept, 1 vendor flag, 2 reject")])
+                               description="0 kept,1 flag,2 reject,3 depth")])
     xy_scale = 1e-8 if geographic else 0.001
     header.scales = np.array([xy_scale, xy_scale, 0.001])
     first = world[0, :2] if len(world) else np.zeros(2)

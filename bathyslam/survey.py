@@ -64,7 +64,8 @@ class FixData:
     sigma_m: np.ndarray  # (F,)
 
 
-WITHHELD_REASONS = ("", "flagged by the vendor", "rejected or extra detection (vendor)")
+WITHHELD_REASONS = ("", "flagged by the vendor", "rejected or extra detection (vendor)",
+                    "a depth no seabed has (beyond 12,000 m)")
 
 
 @dataclass(frozen=True)

@@ -167,9 +167,25 @@ def test_damaged_vendor_files_are_one_line_errors(tmp_path, name, data):
     path = tmp_path / name
     path.write_bytes(_damaged(raw, cut, flips))
     try:
-        open_path(path)
+        survey = open_path(path)
     except SurveyFormatError as err:
         assert "\n" not in str(err) and str(path) in str(err)
+    else:
+        assert plausible(survey), name  # accepted: then nothing absurd in it
+
+
+def plausible(s) -> bool:
+    """A survey no reader gate should let through otherwise: depths a seabed can have, no
+    day-long silence, no platform faster than 50 m/s."""
+    from bathyslam.geometry import track_length
+
+    if not s.n_soundings:
+        return True
+    depth = -s.world_soundings(s.provided_poses)[:, 2]
+    span = float(s.ping_time_s[-1] - s.ping_time_s[0])
+    track = track_length(s.provided_poses[:, :3, 3])
+    return bool(-200 < depth.min() and depth.max() < 12_100 and span < 86_400
+                and track <= 50.0 * span + 200.0)
 
 
 def test_a_simulated_survey_round_trips_through_gsf_line_files(tmp_path):

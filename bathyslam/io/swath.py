@@ -81,6 +81,7 @@ class Selection:
         finite = np.isfinite(sw.along_m[source]) & np.isfinite(sw.across_m[source]) \
             & np.isfinite(sw.depth_m[source])
         flagged = np.zeros(len(source), bool) if sw.flag is None else sw.flag[source] > 0
+        flagged |= implausible_depth(sw.depth_m[source])
         good, held = finite & ~flagged, finite & flagged
         return cls(ping=order[first], counts=np.bincount(ping_of[good], minlength=int(first.sum())),
                    source=source[good], withheld=source[held], withheld_ping=ping_of[held],
@@ -119,9 +120,12 @@ def swaths_to_survey(sw: Swaths, *, path, source: str, vertical_reference: str,
     beam = _beam_numbers(sw)
     withheld = None
     if len(sel.withheld):
+        reason = np.zeros(len(sel.withheld), np.uint8) if sw.flag is None \
+            else sw.flag[sel.withheld].copy()
+        reason[implausible_depth(sw.depth_m[sel.withheld])] = IMPLAUSIBLE
         withheld = Withheld(ping=sel.withheld_ping.astype(np.int64),
                             soundings=_vehicle(sw, sel.withheld, sel.withheld_ping, S),
-                            beam=beam[sel.withheld], reason=sw.flag[sel.withheld])
+                            beam=beam[sel.withheld], reason=reason)
     dropped = {**(dropped or {}), "outside_position_records": sel.outside,
                "non_finite_soundings": sel.non_finite}
     meta = {"source": source, "dropped": dropped, "levelled_soundings": sw.roll_deg is None,
@@ -135,6 +139,14 @@ def swaths_to_survey(sw: Swaths, *, path, source: str, vertical_reference: str,
 
 
 MAX_GAP_S = 86_400.0  # a line file spans no day-long silence
+DEPTH_RANGE_M = (-100.0, 12_000.0)  # below the sonar: the deepest sea is 11 km
+IMPLAUSIBLE = 3  # WITHHELD_REASONS code of a depth outside DEPTH_RANGE_M
+
+
+def implausible_depth(depth_m: np.ndarray) -> np.ndarray:
+    """Soundings no seabed can give (NaN is not one: those are dropped as non-finite)."""
+    with np.errstate(invalid="ignore"):
+        return (depth_m < DEPTH_RANGE_M[0]) | (depth_m > DEPTH_RANGE_M[1])
 
 
 def _check_clock(path, sw: Swaths) -> None:
