@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import shlex
+import signal
 import sys
 from datetime import datetime
 from enum import Enum
@@ -180,6 +181,9 @@ def info(path: Path = typer.Argument(..., metavar="PATH",
         cfg = _load(path, overrides)
         with console.status("opening survey..."):
             survey = open_survey(cfg)
+    elif overrides:
+        raise BathyslamError(f"--set applies to a config; {path} is a survey (give a .yaml "
+                             "naming it, or drop --set)")
     else:
         survey = open_path(path)
     summary = survey_summary(survey)
@@ -450,11 +454,16 @@ class _OneLineFormatter(logging.Formatter):
         return f"{record.levelname.lower()}: {' '.join(super().format(record).split())}"
 
 
+def _terminated(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
 def main() -> None:
     """Entry point: run the app, turning input errors into one line and exit code 2."""
     from bathyslam.compute import keep_freed_memory
 
     keep_freed_memory()
+    signal.signal(signal.SIGTERM, _terminated)  # as Ctrl-C: say what was finished, resumable
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(_OneLineFormatter())
     logging.basicConfig(level=logging.WARNING, handlers=[handler])

@@ -312,13 +312,14 @@ def return_freed_memory() -> None:
 
 def _die_with_parent(parent: int) -> None:
     """Pool worker start: leave SIGINT to the parent (Ctrl-C reaches the whole process
-    group; the parent reports it once) and, on Linux, ask the kernel for SIGKILL when the
+    group; the parent reports it once), let SIGTERM end the worker quietly and, on Linux, ask the kernel for SIGKILL when the
     parent dies (kill -9 of a run left its workers computing for minutes)."""
     import ctypes
     import signal
 
     keep_freed_memory()
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # the CLI's handler is the parent's alone
     if sys.platform.startswith("linux"):
         pr_set_pdeathsig = 1
         ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGKILL)

@@ -33,6 +33,10 @@ def parse_crs(crs: str, *, projected: bool = True, what: str = "dataset.crs") ->
         parsed = CRS.from_user_input(int(text) if text.isdigit() else text)
     except CRSError:
         raise BathyslamError(f"{what}: {crs!r} is not a CRS pyproj knows") from None
+    if parsed.is_compound:
+        horizontal = parsed.sub_crs_list[0].to_epsg()
+        raise BathyslamError(f"{what}: {crs!r} is a compound CRS; give its horizontal part"
+                             + (f" (EPSG:{horizontal})" if horizontal else ""))
     code = parsed.to_epsg()
     if code is None:
         raise BathyslamError(f"{what}: {crs!r} has no EPSG code")
@@ -56,6 +60,8 @@ class Georef:
         if not (-90 <= lat0 <= 90 and -180 <= lon0 <= 360):
             raise BathyslamError(f"first position lat {lat0}, lon {lon0} is not on the Earth")
         code = f"EPSG:{utm_epsg(lat0, lon0)}" if crs == "auto" else parse_crs(crs)
+        if crs != "auto":
+            _check_covers(code, lat0, lon0)
         e, n = _transformer("EPSG:4326", code).transform(lon0, lat0)
         return cls(code, (float(np.round(e)), float(np.round(n))))
 
@@ -87,6 +93,28 @@ class Georef:
         lat, lon = self.to_wgs84(float(first_xy[0]), float(first_xy[1]))
         return {"crs": self.crs, "origin_m": list(self.origin_m),
                 "origin_wgs84": {"lat_deg": float(lat), "lon_deg": float(lon)}}
+
+
+AREA_MARGIN_DEG = 1.0  # a survey may run a little past its CRS's stated area of use
+
+
+def _check_covers(code: str, lat: float, lon: float) -> None:
+    """One line when a configured CRS is not meant for where the survey is (EPSG:3031, the
+    Antarctic polar stereographic, for data off Belgium)."""
+    from pyproj import CRS
+
+    crs = CRS.from_user_input(code)
+    area = crs.area_of_use
+    if area is None:
+        return
+    lon = (lon + 180.0) % 360.0 - 180.0
+    inside_lon = (area.west - AREA_MARGIN_DEG <= lon <= area.east + AREA_MARGIN_DEG
+                  if area.west <= area.east else lon >= area.west - AREA_MARGIN_DEG
+                  or lon <= area.east + AREA_MARGIN_DEG)  # an area across the antimeridian
+    if not (area.south - AREA_MARGIN_DEG <= lat <= area.north + AREA_MARGIN_DEG and inside_lon):
+        raise BathyslamError(f"dataset.crs: {code} ({crs.name}) is for lat {area.south:g}.."
+                             f"{area.north:g}, lon {area.west:g}..{area.east:g}; the survey's "
+                             f"first fix is at lat {lat:.4f}, lon {lon:.4f}")
 
 
 def reproject(x: np.ndarray, y: np.ndarray, src: str, dst: str) -> tuple[np.ndarray, np.ndarray]:

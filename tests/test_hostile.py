@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -98,7 +99,6 @@ def _npz_variant(tmp_path: Path, survey, change) -> Path:
     new meta (NULL for JSON null)."""
     import json
 
-    import numpy as np
 
     from bathyslam.io.native import FORMAT_NAME, FORMAT_VERSION, survey_arrays, write_npz_atomic
 
@@ -141,7 +141,6 @@ def test_hostile_npz_surveys_are_one_line(tmp_path, tiny_deep, case):
 
 
 def test_non_rotation_and_far_poses_are_one_line_and_a_far_sounding_is_dropped(tmp_path, tiny_deep):
-    import numpy as np
 
     from bathyslam.errors import SurveyFormatError
     from bathyslam.io import drop_far_soundings
@@ -198,7 +197,6 @@ def test_hostile_tables_are_one_line(tmp_path, case, fragment):
 @given(data=st.data())
 def test_damaged_npz_and_table_files_never_raise_anything_else(tmp_path, tiny_deep, data):
     """Truncations and byte flips of a bathyslam .npz and of a table survey's CSV files."""
-    import numpy as np
 
     from bathyslam.errors import BathyslamError
     from bathyslam.io import open_path
@@ -296,7 +294,6 @@ def test_an_npz_member_claiming_2_to_the_40_rows_is_one_line(tmp_path):
     """The header is read before the data: it asked numpy for 24 TiB (MemoryError)."""
     import zipfile
 
-    import numpy as np
     from numpy.lib import format as npy
 
     from bathyslam.errors import SurveyFormatError
@@ -454,7 +451,6 @@ def test_export_reads_only_what_the_run_wrote_and_names_what_is_wrong(tmp_path):
     never checked the manifest's SHA-1s. Each is now one line, exit 2."""
     import json
 
-    import numpy as np
 
     from bathyslam.io.ply import read_ply, write_ply
 
@@ -528,3 +524,39 @@ def test_a_file_concatenated_with_itself_is_refused(tmp_path, name):
     path.write_bytes(data + data)
     with pytest.raises(SurveyFormatError, match="the file repeated inside itself"):
         open_path(path)
+
+
+def test_a_csv_with_a_byte_order_mark_and_quotes_reads_as_without(tmp_path, tiny_deep):
+    """Spreadsheets save CSV with a BOM and quoted fields; once "missing column t_s"."""
+    from bathyslam.io.table import read_table, write_table
+
+    survey = tiny_deep.survey
+    plain = write_table(tmp_path / "plain", survey, survey.true_poses)
+    odd = tmp_path / "odd"
+    odd.mkdir()
+    for name in ("navigation.csv", "soundings.csv"):
+        lines = (plain / name).read_text().splitlines()
+        quoted = [",".join(f'"{v}"' for v in line.split(",")) for line in lines]
+        (odd / name).write_bytes(b"\xef\xbb\xbf" + "\n".join(quoted).encode() + b"\n")
+    a, b = read_table(plain), read_table(odd)
+    assert np.array_equal(a.soundings, b.soundings) and np.array_equal(a.ping_time_s, b.ping_time_s)
+
+
+def test_a_crs_not_meant_for_the_survey_or_a_compound_one_is_refused():
+    """EPSG:3031 for data off Belgium and compound EPSG:7415 were taken without a word."""
+    from bathyslam.crs import Georef
+    from bathyslam.errors import BathyslamError
+
+    belgium = (np.array([51.3685]), np.array([3.1393]))
+    with pytest.raises(BathyslamError, match=r"EPSG:3031 \(WGS 84 / Antarctic Polar "
+                                             r"Stereographic\) is for lat -90..-60"):
+        Georef.for_fixes(*belgium, "EPSG:3031")
+    with pytest.raises(BathyslamError, match=r"compound CRS; give its horizontal part \(EPSG:28992\)"):
+        Georef.for_fixes(*belgium, "EPSG:7415")
+    assert Georef.for_fixes(*belgium, "EPSG:25831").crs == "EPSG:25831"
+
+
+@needs_real
+def test_info_refuses_set_on_a_survey_path():
+    out = bathyslam("info", str(REAL / "OS01_sample.kmall"), "--set", "dataset.crs=EPSG:3031")
+    assert out.returncode == 2 and "--set applies to a config" in out.stderr

@@ -98,11 +98,13 @@ def test_a_run_killed_in_its_feature_maps_resumes_to_the_uninterrupted_outputs(r
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]  # staging and lock gone
 
 
-def test_sigint_says_what_was_done_and_how_to_resume(reference, tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_an_interrupt_says_what_was_done_and_how_to_resume(reference, tmp_path, sig):
+    """Ctrl-C, or a SIGTERM (a batch system's stop; once it printed nothing)."""
     cfg, ref = reference
     out = tmp_path / "run"
     proc = _start(cfg, out)
-    _, err = _stop_when(proc, lambda: STOPS["loop windows"](_staging(out)), signal.SIGINT)
+    _, err = _stop_when(proc, lambda: STOPS["loop windows"](_staging(out)), sig)
     assert proc.returncode == 130
     lines = err.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in err, err

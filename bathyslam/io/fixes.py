@@ -28,7 +28,7 @@ def read_fixes(path: Path, survey: Survey) -> tuple[FixData, int]:
     if not path.is_file():
         raise SurveyFormatError(f"{path}: fixes file not found")
     try:
-        with path.open(newline="", encoding="utf-8") as fh:
+        with path.open(newline="", encoding="utf-8-sig") as fh:  # a BOM is not in the header
             rows = csv.reader(fh)
             header = [h.strip().lower() for h in next(rows, [])]
             columns = _columns(path, header)

@@ -37,7 +37,7 @@ def read_odometry(path: Path) -> tuple[np.ndarray, np.ndarray, Rotation]:
     """(t_s (K,), positions (K, 3), rotations) from an odom.csv, sorted by time."""
     if not path.exists():
         raise SurveyFormatError(f"{path}: file not found")
-    with open(path, newline="") as fh:
+    with open(path, newline="", encoding="utf-8-sig") as fh:
         rows = list(csv.reader(fh))
     if len(rows) < 2:
         raise SurveyFormatError(f"{path}: no odometry rows")

@@ -36,24 +36,22 @@ def read_columns(path: Path, required: tuple[str, ...], optional: tuple[str, ...
     """Numeric columns of a CSV (header row) or Parquet file, by name."""
     if path.stat().st_size == 0:
         raise SurveyFormatError(f"{path}: empty file (expected a header row)")
-    if path.suffix == ".parquet":
-        import pyarrow.parquet as pq
+    parquet = path.suffix == ".parquet"
+    try:  # pyarrow's CSV reader takes quoted fields and a byte-order mark as they come
+        if parquet:
+            import pyarrow.parquet as pq
 
-        try:
             table = pq.read_table(path)
-        except Exception as err:  # pyarrow raises many types for a corrupt file
-            raise SurveyFormatError(f"{path}: not a readable Parquet file ({err})") from None
-        names = table.column_names
-        get = lambda name: table.column(name).to_numpy(zero_copy_only=False)  # noqa: E731
-    else:
-        try:
-            data = np.genfromtxt(path, delimiter=",", names=True, dtype=np.float64,
-                                 deletechars="", autostrip=True, invalid_raise=True)
-        except (ValueError, OSError, StopIteration, IndexError) as err:
-            why = " ".join(str(err).split())  # numpy's message spans several lines
-            raise SurveyFormatError(f"{path}: not a readable CSV table ({why})"[:300]) from None
-        names = data.dtype.names or ()
-        get = lambda name: np.atleast_1d(data[name])  # noqa: E731
+        else:
+            import pyarrow.csv as pc
+
+            table = pc.read_csv(path, parse_options=pc.ParseOptions(delimiter=","))
+    except Exception as err:  # pyarrow raises many types for a corrupt file
+        why = " ".join(str(err).split())
+        kind = "Parquet file" if parquet else "CSV table"
+        raise SurveyFormatError(f"{path}: not a readable {kind} ({why})"[:300]) from None
+    names = [n.strip() for n in table.column_names]
+    get = lambda name: table.column(names.index(name)).to_numpy(zero_copy_only=False)  # noqa: E731
     missing = [c for c in required if c not in names]
     if missing:
         raise SurveyFormatError(f"{path}: missing column(s) {', '.join(missing)} "
