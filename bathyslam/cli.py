@@ -467,6 +467,8 @@ def main() -> None:
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(_OneLineFormatter())
     logging.basicConfig(level=logging.WARNING, handlers=[handler])
+    # GDAL's errors reach Python logging through rasterio; a failed write is one line of ours
+    logging.getLogger("rasterio").setLevel(logging.CRITICAL)
     try:
         code = app(standalone_mode=False)
     except BathyslamError as err:

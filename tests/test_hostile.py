@@ -560,3 +560,55 @@ def test_a_crs_not_meant_for_the_survey_or_a_compound_one_is_refused():
 def test_info_refuses_set_on_a_survey_path():
     out = bathyslam("info", str(REAL / "OS01_sample.kmall"), "--set", "dataset.crs=EPSG:3031")
     assert out.returncode == 2 and "--set applies to a config" in out.stderr
+
+
+@needs_real
+def test_a_run_past_a_file_size_limit_fails_in_one_error_and_lists_nothing_broken(tmp_path):
+    """`ulimit -f 410`, a small cell, no PLY: once exit 0 with both GeoTIFFs truncated and in
+    the manifest. Every raster is read back: exit 2, an error naming the file, no folder."""
+    import resource
+
+    cfg = tmp_path / "small.yaml"
+    cfg.write_text(f"dataset:\n  path: {REAL / '0009_150708_R2Testing_0001.xtf'}\n"
+                   "mapping:\n  grid_cell_m: 0.02\n  write_ply: false\n")
+
+    def small_files():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (410 * 1024, 410 * 1024))
+
+    out = subprocess.run([sys.executable, "-m", "bathyslam", "run", str(cfg), "-o",
+                          str(tmp_path / "run"), "--no-viz"], capture_output=True, text=True,
+                         cwd=ROOT, preexec_fn=small_files)
+    assert out.returncode == 2 and not (tmp_path / "run").exists()
+    errors = [line for line in out.stderr.splitlines() if line.startswith("error: ")]
+    assert len(errors) == 1 and "map_before.tif: could not be written whole" in errors[0]
+    assert "Traceback" not in out.stderr  # (libtiff still prints its own "File too large")
+
+
+@needs_real
+def test_an_xtf_cut_at_a_packet_boundary_keeps_its_last_pings_in_place(tmp_path):
+    """Cut right after a ping packet, the last pings lie past the last fix: extrapolated over a
+    1 s baseline of fixes, they stay where the whole file puts them (over the last two burst
+    fixes, 0.4 ms apart, with each second's fixes in its first 10 ms, the last 11 pings once
+    landed up to 35.6 m off)."""
+    from bathyslam.io import open_path
+    from bathyslam.io.xtf import R2SONIC_BATHY
+
+    raw = (REAL / "0009_150708_R2Testing_0001.xtf").read_bytes()
+    offset, ends = 1024, []  # where a file cut just after a ping packet ends
+    while offset < len(raw):
+        kind = raw[offset + 2]
+        offset += int.from_bytes(raw[offset + 10:offset + 14], "little")
+        if kind == R2SONIC_BATHY:
+            ends.append(offset)
+    full = open_path(REAL / "0009_150708_R2Testing_0001.xtf")
+    worst = 0.0
+    for k in (len(ends) // 2, 2 * len(ends) // 3, 4 * len(ends) // 5):
+        path = tmp_path / f"cut{k}.xtf"
+        path.write_bytes(raw[:ends[k]])
+        cut = open_path(path)
+        index = np.searchsorted(full.ping_time_s, cut.ping_time_s)
+        assert np.allclose(full.ping_time_s[index], cut.ping_time_s)
+        moved = np.linalg.norm(cut.provided_poses[:, :2, 3] - full.provided_poses[index, :2, 3]
+                               + np.subtract(cut.meta["origin_m"], full.meta["origin_m"]), axis=1)
+        worst = max(worst, float(moved.max()))
+    assert worst < 0.2, worst

@@ -9,6 +9,7 @@ flagged "ignore" (bit 0 of the beam flags) are withheld: in the LAZ, in no grid.
 
 from __future__ import annotations
 
+import re
 import struct
 from pathlib import Path
 
@@ -49,8 +50,11 @@ def read_gsf(path: str | Path, crs: str = "auto") -> Survey:
             heads.append(ping["Heading_deg"])
         reader.closeFile()
     except (gsfu.GSFError, struct.error, IndexError, ValueError, KeyError, TypeError) as err:
-        raise SurveyFormatError(f"{path}: byte {offset}: not a readable GSF record "
-                                f"({type(err).__name__}: {err})"[:300]) from None
+        named = re.search(r"byte offset (\d+)", str(err))  # gsfu names the record it could not read
+        at = int(named.group(1)) if named else offset  # else: the last ping record read
+        why = " ".join(str(err).replace(f" in {path}", "").split())
+        raise SurveyFormatError(f"{path}: byte {at}: not a readable GSF record "
+                                f"({type(err).__name__}: {why})"[:300]) from None
     counts = np.array([len(b) for b in beams], dtype=np.int64)
     xyz = np.concatenate(beams) if beams else np.zeros((0, 3))
     t = np.array(times)
