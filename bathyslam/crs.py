@@ -60,8 +60,6 @@ class Georef:
         if not (-90 <= lat0 <= 90 and -180 <= lon0 <= 360):
             raise BathyslamError(f"first position lat {lat0}, lon {lon0} is not on the Earth")
         code = f"EPSG:{utm_epsg(lat0, lon0)}" if crs == "auto" else parse_crs(crs)
-        if crs != "auto":
-            _check_covers(code, lat0, lon0)
         e, n = _transformer("EPSG:4326", code).transform(lon0, lat0)
         return cls(code, (float(np.round(e)), float(np.round(n))))
 
@@ -98,7 +96,7 @@ class Georef:
 AREA_MARGIN_DEG = 1.0  # a survey may run a little past its CRS's stated area of use
 
 
-def _check_covers(code: str, lat: float, lon: float) -> None:
+def check_covers(code: str, lat: float, lon: float) -> None:
     """One line when a configured CRS is not meant for where the survey is (EPSG:3031, the
     Antarctic polar stereographic, for data off Belgium)."""
     from pyproj import CRS

@@ -544,13 +544,13 @@ def test_a_csv_with_a_byte_order_mark_and_quotes_reads_as_without(tmp_path, tiny
 
 def test_a_crs_not_meant_for_the_survey_or_a_compound_one_is_refused():
     """EPSG:3031 for data off Belgium and compound EPSG:7415 were taken without a word."""
-    from bathyslam.crs import Georef
+    from bathyslam.crs import Georef, check_covers
     from bathyslam.errors import BathyslamError
 
     belgium = (np.array([51.3685]), np.array([3.1393]))
     with pytest.raises(BathyslamError, match=r"EPSG:3031 \(WGS 84 / Antarctic Polar "
                                              r"Stereographic\) is for lat -90..-60"):
-        Georef.for_fixes(*belgium, "EPSG:3031")
+        check_covers("EPSG:3031", 51.3685, 3.1393)
     with pytest.raises(BathyslamError, match=r"compound CRS; give its horizontal part \(EPSG:28992\)"):
         Georef.for_fixes(*belgium, "EPSG:7415")
     assert Georef.for_fixes(*belgium, "EPSG:25831").crs == "EPSG:25831"

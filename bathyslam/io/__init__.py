@@ -149,12 +149,17 @@ def open_path(path: str | Path | list, fmt: str = "auto", *, crs: str = "auto",
               frame: str = "vehicle") -> Survey:
     """Open a survey file or folder, a glob or a list of line files (merged into one survey,
     all in the first file's CRS), choosing each reader from its path unless `fmt` is given."""
+    from bathyslam.crs import check_covers
+
     files = survey_paths(path)
     surveys: list[Survey] = []
     for f in files:
         label = surveys[0].meta.get("crs") if surveys else None
         surveys.append(read_path(f, detect_format(f) if fmt == "auto" else fmt,
                                  crs=label or crs, frame=frame))
+        where = surveys[0].meta.get("origin_wgs84")
+        if len(surveys) == 1 and crs != "auto" and where:  # the user's CRS: is it for here?
+            check_covers(surveys[0].meta["crs"], where["lat_deg"], where["lon_deg"])
     return surveys[0] if len(surveys) == 1 else merge_lines(surveys, files)
 
 
