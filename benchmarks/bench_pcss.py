@@ -2,7 +2,9 @@
 
     .venv/bin/python benchmarks/bench_pcss.py [--repeat 5]
 
-Submaps are real keyframes of the deep demo survey (8192 points, M = 100). The database
+Submaps are real keyframes of the deep demo survey (8192 points, M = 100). Feature maps are
+timed in one process and as a run makes them, 50 keyframes over 2 worker processes (wall
+time over keyframes; the workers forked warm, as a run's pool is). The database
 search times one query against 1,000 and 10,000 stored keyframes (real keyframes cycled,
 as many distinct pings) with exact scoring of every candidate and with retrieval top-10.
 Writes benchmarks/results/pcss_timing.md.
@@ -15,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bathyslam.compute import keep_freed_memory
+from bathyslam.compute import ProcessExecutor, keep_freed_memory
 from bathyslam.config import load_config
 from bathyslam.navigation import dead_reckon
 from bathyslam.pcss.detector import DescriptorIndex, PairScorer, descriptor
@@ -43,8 +45,16 @@ def main() -> None:
     for curvature in ("surface_variation", "quadric"):
         t = median_time(lambda: compute_maps(real[0].points, 100, curvature), args.repeat)
         rows.append(f"| features per keyframe, {curvature} (8192 points, M = 100, 1 process) | "
-                    f"{1000 * t:.0f} ms | < 120 ms |")
+                    f"{1000 * t:.1f} ms | < 40 ms |")
         print(rows[-1], flush=True)
+    pool = ProcessExecutor(2)
+    clouds = [k.points for k in real]
+    pool.map(compute_maps, clouds[:4])  # workers started and their kernels loaded
+    t = median_time(lambda: pool.map(compute_maps, clouds), args.repeat) / len(clouds)
+    pool.close()
+    rows.append(f"| features per keyframe, surface_variation, 2 workers (wall / keyframe) | "
+                f"{1000 * t:.1f} ms | <= 20 ms |")
+    print(rows[-1], flush=True)
     feats = [compute_maps(k.points, 100) for k in real]
     for search in ("grid", "exact"):
         t = median_time(lambda: [nearest_index(f.points, search) for f in feats[:20]], args.repeat) / 20

@@ -1,4 +1,4 @@
-"""The paper's six feature maps (III-C), batched in numpy over all points of a submap.
+"""The paper's six feature maps (III-C) of a submap, compiled with numba point by point.
 
 For each point p and its M nearest neighbours (p itself included, reference M = 100):
 - geometry quantity: distances from p to its M - 1 neighbours;
@@ -14,21 +14,21 @@ G_mu, G_var, N_mu, N_var, C_mu, C_var.
 from __future__ import annotations
 
 from dataclasses import dataclass
+import math
 from typing import TYPE_CHECKING
 
+import numba
 import numpy as np
-from scipy.sparse import csr_matrix
 
-from bathyslam.pcss.knn import NeighbourIndex
+from bathyslam.pcss.buckets import PlanBuckets
 
 if TYPE_CHECKING:
     from bathyslam.pcss.similarity import PlanCells
 
 MAP_NAMES = ("G_mu", "G_var", "N_mu", "N_var", "C_mu", "C_var")
-# the maps' statistics go in blocks of this many points, so that their (rows, M) temporaries
-# stay in cache: on 2 workers a keyframe took 1.0 ms less (median of 8, 53.0 against 54.1 ms),
-# with the same maps bit for bit
-STATS_ROWS = 256
+# where the cubic's arccos loses digits (its argument near 1: the two smallest eigenvalues
+# meet, a neighbourhood that is a line or a ball) eigh decides
+HARD_R = 1 - 1e-6
 
 
 @dataclass(frozen=True)
@@ -44,24 +44,6 @@ class FeatureMaps:
         return self.maps[:, MAP_NAMES.index(name)]
 
 
-def neighbourhood_covariance(points: np.ndarray, idx: np.ndarray) -> np.ndarray:
-    """The covariance (ddof = 0) of each point's neighbours `points[idx]` (idx (n, M)), as
-    its upper triangle (n, 6): xx, xy, xz, yy, yz, zz.
-
-    The means of x and of x x^T over each neighbourhood come from one sparse product (the
-    neighbourhood matrix times the points and their products), not from an (n, M, 3)
-    gather. Taken about the cloud's centre, E[x x^T] - E[x] E[x]^T cancels little: on the
-    demo's keyframes the maps agree with the centred (n, M, 3) computation to 1e-7 relative."""
-    n, M = idx.shape
-    q = points - points.mean(axis=0)
-    A = csr_matrix((np.full(idx.size, 1.0 / M), idx.ravel(), np.arange(0, idx.size + 1, M)),
-                   shape=(n, len(points)))
-    rows, cols = np.triu_indices(3)
-    moments = A @ np.column_stack([q, q[:, rows] * q[:, cols]])  # (n, 3 + 6)
-    mean = moments[:, :3]
-    return moments[:, 3:] - mean[:, rows] * mean[:, cols]
-
-
 def symmetric(c: np.ndarray) -> np.ndarray:
     """(n, 3, 3) matrices from their upper triangles (n, 6)."""
     rows, cols = np.triu_indices(3)
@@ -73,53 +55,144 @@ def symmetric(c: np.ndarray) -> np.ndarray:
 
 def smallest_eigenpair(c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Smallest eigenvalue (n,) and a unit eigenvector of it (n, 3) of symmetric 3x3
-    matrices given by their upper triangles (n, 6).
-
-    Closed form, 7x faster than np.linalg.eigh (the feature maps' second cost after the
-    kNN): the eigenvalue from the trigonometric solution of the characteristic cubic, the
-    vector as the longest cross product of two rows of C - lambda I. The arccos there
-    loses digits as its argument r nears 1, where the smallest eigenvalue meets the middle
-    one (a neighbourhood that is a line or a ball, not a plane); those rows (r > 1 - 1e-6,
-    or a matrix with one eigenvalue) are left to eigh."""
-    a00, a01, a02, a11, a12, a22 = c.T
-    mean = (a00 + a11 + a22) / 3
-    b00, b11, b22 = a00 - mean, a11 - mean, a22 - mean
-    p = np.sqrt((b00 * b00 + b11 * b11 + b22 * b22 + 2 * (a01 * a01 + a02 * a02 + a12 * a12)) / 6)
-    det = b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        r = det / (2 * p ** 3)
-    hard = ~(r < 1 - 1e-6)  # NaN where p = 0
-    low = mean + 2 * p * np.cos(np.arccos(np.clip(r, -1.0, 1.0)) / 3 + 2 * np.pi / 3)
-    rows = np.stack([np.stack([a00 - low, a01, a02], axis=1), np.stack([a01, a11 - low, a12], axis=1),
-                     np.stack([a02, a12, a22 - low], axis=1)], axis=1)  # (n, 3, 3)
-    cross = np.stack([np.cross(rows[:, 0], rows[:, 1]), np.cross(rows[:, 0], rows[:, 2]),
-                      np.cross(rows[:, 1], rows[:, 2])], axis=1)
-    length = np.sqrt(np.einsum("nki,nki->nk", cross, cross))
-    at = np.arange(len(c)), length.argmax(axis=1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        vector = cross[at] / length[at][:, None]
-    if hard.any():
-        w, v = np.linalg.eigh(symmetric(c[hard]))
-        low[hard], vector[hard] = w[:, 0], v[:, :, 0]
+    matrices given by their upper triangles (n, 6) (`_eigenpair` row by row)."""
+    c = np.ascontiguousarray(c, dtype=np.float64)
+    low, vector = np.empty(len(c)), np.empty((len(c), 3))
+    _eigenpairs(c, low, vector)
     return low, vector
 
 
-def normal_quantity(normals: np.ndarray, idx: np.ndarray, rows: slice = slice(None)) -> np.ndarray:
-    """1 - 2 arccos(|n . n_j|) / pi of each point's normal with its neighbours' (n, M - 1),
-    for the points `rows` (idx holds their neighbourhoods), one component at a time and in
-    place; np.take from contiguous columns with contiguous indices gathers 3x faster than
-    fancy indexing with a view of idx."""
-    j = np.ascontiguousarray(idx[:, 1:])
-    cos = np.zeros(j.shape)
-    for k in range(3):
-        c = np.ascontiguousarray(normals[:, k])
-        cos += np.take(c, j) * c[rows, None]
-    np.abs(cos, out=cos)
-    np.clip(cos, 0.0, 1.0, out=cos)
-    np.arccos(cos, out=cos)
-    cos *= -2.0 / np.pi
-    cos += 1.0
-    return cos
+@numba.njit(cache=True, nogil=True)
+def _eigenpairs(c, low, vector):
+    for i in range(c.shape[0]):
+        low[i] = _eigenpair(c[i], vector[i])
+
+
+@numba.njit(cache=True, nogil=True)
+def _eigenpair(c, vector):
+    """The smallest eigenvalue of the symmetric 3x3 matrix with upper triangle c (xx, xy,
+    xz, yy, yz, zz), its unit eigenvector written to `vector`. Closed form, 7x faster than
+    eigh: the eigenvalue from the trigonometric solution of the characteristic cubic, the
+    vector as the longest cross product of two rows of C - lambda I; eigh where the cubic
+    loses digits (r > HARD_R, or a matrix with one eigenvalue)."""
+    a00, a01, a02, a11, a12, a22 = c[0], c[1], c[2], c[3], c[4], c[5]
+    mean = (a00 + a11 + a22) / 3
+    b00, b11, b22 = a00 - mean, a11 - mean, a22 - mean
+    p = math.sqrt((b00 * b00 + b11 * b11 + b22 * b22 + 2 * (a01 * a01 + a02 * a02 + a12 * a12)) / 6)
+    det = b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02)
+    r = det / (2 * p ** 3) if p > 0 else np.nan
+    if not r < HARD_R:
+        m = np.array([[a00, a01, a02], [a01, a11, a12], [a02, a12, a22]])
+        w, v = np.linalg.eigh(m)
+        vector[:] = v[:, 0]
+        return w[0]
+    low = mean + 2 * p * math.cos(math.acos(max(r, -1.0)) / 3 + 2 * math.pi / 3)
+    r0x, r0y, r0z = a00 - low, a01, a02
+    r1x, r1y, r1z = a01, a11 - low, a12
+    r2x, r2y, r2z = a02, a12, a22 - low
+    best = -1.0
+    for u, v in ((0, 1), (0, 2), (1, 2)):
+        ux, uy, uz = (r0x, r0y, r0z) if u == 0 else (r1x, r1y, r1z)
+        vx, vy, vz = (r1x, r1y, r1z) if v == 1 else (r2x, r2y, r2z)
+        cx, cy, cz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+        length = math.sqrt(cx * cx + cy * cy + cz * cz)
+        if length > best:
+            best = length
+            vector[0], vector[1], vector[2] = cx, cy, cz
+    vector /= best
+    return low
+
+
+@numba.njit(cache=True, nogil=True)
+def _plane_fits(points, nbr, centre, cov, normals, curv, fit):
+    """Per point: the covariance (ddof = 0) of its neighbourhood nbr[i] as an upper
+    triangle, and with `fit`, its normal and surface variation lambda_min / trace.
+
+    Moments about the cloud's centre, E[x x^T] - E[x] E[x]^T, which cancels little: on the
+    demo's keyframes the maps agree with the centred two-pass computation to 1e-7."""
+    M = nbr.shape[1]
+    for i in range(points.shape[0]):
+        sx = sy = sz = sxx = sxy = sxz = syy = syz = szz = 0.0
+        for j in range(M):
+            p = nbr[i, j]
+            x, y, z = points[p, 0] - centre[0], points[p, 1] - centre[1], points[p, 2] - centre[2]
+            sx += x
+            sy += y
+            sz += z
+            sxx += x * x
+            sxy += x * y
+            sxz += x * z
+            syy += y * y
+            syz += y * z
+            szz += z * z
+        mx, my, mz = sx / M, sy / M, sz / M
+        c = cov[i]
+        c[0], c[1], c[2] = sxx / M - mx * mx, sxy / M - mx * my, sxz / M - mx * mz
+        c[3], c[4], c[5] = syy / M - my * my, syz / M - my * mz, szz / M - mz * mz
+        if fit:
+            low = _eigenpair(c, normals[i])
+            curv[i] = low / max(c[0] + c[3] + c[5], 1e-300)
+
+
+@numba.njit(cache=True, nogil=True)
+def _statistics(d2, nbr, normals, curv, maps):
+    """The six maps: per point the mean and variance (ddof = 1) of the distances and the
+    normal quantity over its M - 1 neighbours (nbr[i, 0] is itself) and of the curvature
+    over all M."""
+    M = nbr.shape[1]
+    buf = np.empty(M)
+    for i in range(nbr.shape[0]):
+        for j in range(1, M):
+            buf[j] = math.sqrt(d2[i, j])
+        maps[i, 0], maps[i, 1] = _mean_var(buf, 1, M)
+        nx, ny, nz = normals[i, 0], normals[i, 1], normals[i, 2]
+        for j in range(1, M):
+            p = nbr[i, j]
+            cos = min(abs(nx * normals[p, 0] + ny * normals[p, 1] + nz * normals[p, 2]), 1.0)
+            buf[j] = 1.0 - 2.0 * _acos(cos) / math.pi
+        maps[i, 2], maps[i, 3] = _mean_var(buf, 1, M)
+        for j in range(M):
+            buf[j] = curv[nbr[i, j]]
+        maps[i, 4], maps[i, 5] = _mean_var(buf, 0, M)
+
+
+@numba.njit(cache=True, nogil=True)
+def _mean_var(x, start, stop):
+    """Mean and variance (ddof = 1) of x[start:stop], in two passes as np.var."""
+    total = 0.0
+    for j in range(start, stop):
+        total += x[j]
+    mean = total / (stop - start)
+    dev = 0.0
+    for j in range(start, stop):
+        dev += (x[j] - mean) * (x[j] - mean)
+    return mean, dev / (stop - start - 1)
+
+
+# fdlibm's minimax rational approximation of asin (e_acos.c): acos within 1 ulp, 5x faster
+# than libm's, which the normal quantity calls M - 1 times a point
+_P = (1.66666666666666657415e-01, -3.25565818622400915405e-01, 2.01212532134862925881e-01,
+      -4.00555345006794114027e-02, 7.91534994289814532176e-04, 3.47933107596021167570e-05)
+_Q = (-2.40339491173441421878e+00, 2.02094576023350569471e+00, -6.88283971605453293030e-01,
+      7.70381505559019352791e-02)
+_PIO2_HI, _PIO2_LO = 1.57079632679489655800e+00, 6.12323399573676603587e-17
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _ratio(z):
+    p = z * (_P[0] + z * (_P[1] + z * (_P[2] + z * (_P[3] + z * (_P[4] + z * _P[5])))))
+    q = 1.0 + z * (_Q[0] + z * (_Q[1] + z * (_Q[2] + z * _Q[3])))
+    return p / q
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _acos(x):
+    """acos of x in [0, 1]."""
+    if x < 0.5:
+        return _PIO2_HI - (x - (_PIO2_LO - x * _ratio(x * x)))
+    z = (1.0 - x) * 0.5
+    s = math.sqrt(z)
+    return 2.0 * (s + s * _ratio(z))
 
 
 def quadric_curvature(points: np.ndarray, neighbourhoods: np.ndarray,
@@ -145,14 +218,6 @@ def quadric_curvature(points: np.ndarray, neighbourhoods: np.ndarray,
     return ((1 + d * d) * a + (1 + e * e) * b - 4 * a * b * c) / (1 + d * d + e * e) ** 1.5
 
 
-def _mean_var(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per row mean and variance (ddof = 1): np.var's own steps, with its mean shared."""
-    mean = q.mean(axis=1)
-    dev = q - mean[:, None]
-    dev *= dev
-    return mean, dev.sum(axis=1) / (q.shape[1] - 1)
-
-
 def feature_maps(points: np.ndarray, config=None) -> FeatureMaps:
     """The six feature maps of an (N, 3) cloud with a `PcssConfig` (default: the paper's
     settings, M = 100 and surface variation)."""
@@ -164,7 +229,9 @@ def feature_maps(points: np.ndarray, config=None) -> FeatureMaps:
 
 def compute_maps(points: np.ndarray, neighbours: int = 100,
                  curvature: str = "surface_variation") -> FeatureMaps:
-    """The six feature maps of a cloud (n, 3); one kNN query, everything else batched."""
+    """The six feature maps of a cloud (n, 3): the exact kNN from plan buckets, then the
+    plane fits and the statistics, all in the buckets' cell order (neighbours lie close in
+    memory), the maps put back in the cloud's order at the end."""
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points must be (N, 3), got {points.shape}")
@@ -173,20 +240,19 @@ def compute_maps(points: np.ndarray, neighbours: int = 100,
         raise ValueError(f"need at least 3 points for feature maps, got {len(points)}")
     if curvature not in ("surface_variation", "quadric"):
         raise ValueError(f"unknown curvature estimator {curvature!r}")
-    dist, idx = NeighbourIndex(points).query(points, k)
-    cov = neighbourhood_covariance(points, idx)
-    if curvature == "surface_variation":  # lambda_min / trace: only the smallest pair needed
-        low, normals = smallest_eigenpair(cov)
-        curv = low / np.maximum(cov[:, 0] + cov[:, 3] + cov[:, 5], 1e-300)
-    else:
+    buckets = PlanBuckets.of(points, k)
+    d2, nbr = buckets.knn(k)
+    pts = buckets.sorted_points
+    n = len(pts)
+    cov, normals, curv = np.empty((n, 6)), np.empty((n, 3)), np.empty(n)
+    sv = curvature == "surface_variation"
+    _plane_fits(pts, nbr, points.mean(axis=0), cov, normals, curv, sv)
+    if not sv:
         eigval, eigvec = np.linalg.eigh(symmetric(cov))
-        normals = eigvec[:, :, 0]
-        curv = quadric_curvature(points, points[idx], eigvec)
-    maps = np.empty((len(points), 6))
-    normals = np.asfortranarray(normals)  # its columns contiguous: normal_quantity copies none
-    for start in range(0, len(points), STATS_ROWS):
-        rows = slice(start, start + STATS_ROWS)
-        maps[rows, 0], maps[rows, 1] = _mean_var(dist[rows, 1:])
-        maps[rows, 2], maps[rows, 3] = _mean_var(normal_quantity(normals, idx[rows], rows))
-        maps[rows, 4], maps[rows, 5] = _mean_var(np.take(curv, idx[rows]))
-    return FeatureMaps(points=points, maps=maps)
+        normals = np.ascontiguousarray(eigvec[:, :, 0])
+        curv = quadric_curvature(pts, pts[nbr], eigvec)
+    maps = np.empty((n, 6))
+    _statistics(d2, nbr, normals, curv, maps)
+    out = np.empty_like(maps)
+    out[buckets.order] = maps
+    return FeatureMaps(points=points, maps=out)
