@@ -63,7 +63,7 @@ def brute_feature_maps(points: np.ndarray, M: int, curvature: str) -> np.ndarray
 
 @pytest.mark.parametrize("curvature", ["surface_variation", "quadric"])
 def test_feature_maps_match_brute_force(curvature):
-    pts = terrain_cloud(600, 1)  # statistics in blocks of 256 points: two whole and a part
+    pts = terrain_cloud(600, 1)
     fast = compute_maps(pts, neighbours=12, curvature=curvature).maps
     slow = brute_feature_maps(pts, 12, curvature)
     assert np.allclose(fast, slow, rtol=1e-6, atol=1e-9)

@@ -195,27 +195,74 @@ def _acos(x):
     return 2.0 * (s + s * _ratio(z))
 
 
-def quadric_curvature(points: np.ndarray, neighbourhoods: np.ndarray,
-                      eigvecs: np.ndarray) -> np.ndarray:
+@numba.njit(cache=True, nogil=True)
+def _quadrics(points, nbr, eigvecs, curv):
     """Paper Eq. (4): rho = ((1+d^2)a + (1+e^2)b - 4abc) / (1+d^2+e^2)^(3/2) per point,
-    with z = a x^2 + b y^2 + c xy + d x + e y + f fitted in the PCA frame (z = normal).
+    with z = a x^2 + b y^2 + c xy + d x + e y + f fitted over its neighbourhood nbr[i] in
+    its PCA frame eigvecs[i] (z = normal), by the normal equations.
 
     The normal is turned to point up; the formula as printed (its abc term) still depends on
     the signs of the tangent axes, so unlike surface variation it is not rotation invariant.
     """
-    # orient the frame: normal up (seabed seen from above), tangents right-handed about it
-    frame = eigvecs * np.where(eigvecs[:, 2:3, 0] < 0, -1.0, 1.0)[:, :, None]
-    frame[:, :, 1] = np.cross(frame[:, :, 0], frame[:, :, 2])
-    local = (neighbourhoods - points[:, None, :]) @ frame
-    x, y, z = local[..., 2], local[..., 1], local[..., 0]  # largest two spread, normal last
-    A = np.stack([x * x, y * y, x * y, x, y, np.ones_like(x)], axis=-1)
-    At = A.transpose(0, 2, 1)
-    AtA = At @ A
-    Atz = (At @ z[..., None])[..., 0]
-    scale = np.trace(AtA, axis1=1, axis2=2)[:, None, None] * 1e-12
-    coef = np.linalg.solve(AtA + scale * np.eye(6), Atz[..., None])[..., 0]
-    a, b, c, d, e = coef[:, 0], coef[:, 1], coef[:, 2], coef[:, 3], coef[:, 4]
-    return ((1 + d * d) * a + (1 + e * e) * b - 4 * a * b * c) / (1 + d * d + e * e) ** 1.5
+    M = nbr.shape[1]
+    AtA, Atz, row = np.empty((6, 6)), np.empty(6), np.empty(6)
+    frame = np.empty((3, 3))
+    for i in range(points.shape[0]):
+        # orient the frame: normal up (seabed seen from above), tangents right-handed about it
+        frame[:] = eigvecs[i] * (-1.0 if eigvecs[i, 2, 0] < 0 else 1.0)
+        frame[0, 1] = frame[1, 0] * frame[2, 2] - frame[2, 0] * frame[1, 2]  # normal x major
+        frame[1, 1] = frame[2, 0] * frame[0, 2] - frame[0, 0] * frame[2, 2]
+        frame[2, 1] = frame[0, 0] * frame[1, 2] - frame[1, 0] * frame[0, 2]
+        AtA[:] = 0.0
+        Atz[:] = 0.0
+        for j in range(M):
+            p = nbr[i, j]
+            dx, dy, dz = (points[p, 0] - points[i, 0], points[p, 1] - points[i, 1],
+                          points[p, 2] - points[i, 2])
+            z = dx * frame[0, 0] + dy * frame[1, 0] + dz * frame[2, 0]
+            y = dx * frame[0, 1] + dy * frame[1, 1] + dz * frame[2, 1]
+            x = dx * frame[0, 2] + dy * frame[1, 2] + dz * frame[2, 2]
+            row[0], row[1], row[2], row[3], row[4], row[5] = x * x, y * y, x * y, x, y, 1.0
+            for u in range(6):
+                Atz[u] += row[u] * z
+                for v in range(u, 6):
+                    AtA[u, v] += row[u] * row[v]
+        scale = (AtA[0, 0] + AtA[1, 1] + AtA[2, 2] + AtA[3, 3] + AtA[4, 4] + AtA[5, 5]) * 1e-12
+        for u in range(6):
+            AtA[u, u] += scale
+            for v in range(u):
+                AtA[u, v] = AtA[v, u]
+        a, b, c, d, e = _solve(AtA, Atz)[:5]
+        curv[i] = ((1 + d * d) * a + (1 + e * e) * b - 4 * a * b * c) / (1 + d * d + e * e) ** 1.5
+
+
+@numba.njit(cache=True, nogil=True)
+def _solve(A, b):
+    """x with A x = b for a small square A, by Gaussian elimination with partial pivoting
+    (LAPACK's gesv, without its call: 8,192 6x6 solves took 16 ms through np.linalg.solve);
+    A and b are overwritten."""
+    n = b.shape[0]
+    for col in range(n):
+        pivot = col
+        for r in range(col + 1, n):
+            if abs(A[r, col]) > abs(A[pivot, col]):
+                pivot = r
+        if pivot != col:
+            for c in range(n):
+                A[col, c], A[pivot, c] = A[pivot, c], A[col, c]
+            b[col], b[pivot] = b[pivot], b[col]
+        for r in range(col + 1, n):
+            f = A[r, col] / A[col, col]
+            for c in range(col + 1, n):
+                A[r, c] -= f * A[col, c]
+            b[r] -= f * b[col]
+    x = np.empty(n)
+    for r in range(n - 1, -1, -1):
+        total = b[r]
+        for c in range(r + 1, n):
+            total -= A[r, c] * x[c]
+        x[r] = total / A[r, r]
+    return x
 
 
 def feature_maps(points: np.ndarray, config=None) -> FeatureMaps:
@@ -248,9 +295,9 @@ def compute_maps(points: np.ndarray, neighbours: int = 100,
     sv = curvature == "surface_variation"
     _plane_fits(pts, nbr, points.mean(axis=0), cov, normals, curv, sv)
     if not sv:
-        eigval, eigvec = np.linalg.eigh(symmetric(cov))
+        eigvec = np.linalg.eigh(symmetric(cov))[1]
         normals = np.ascontiguousarray(eigvec[:, :, 0])
-        curv = quadric_curvature(pts, pts[nbr], eigvec)
+        _quadrics(pts, nbr, eigvec, curv)
     maps = np.empty((n, 6))
     _statistics(d2, nbr, normals, curv, maps)
     out = np.empty_like(maps)
