@@ -169,6 +169,7 @@ def test_non_rotation_and_far_poses_are_one_line_and_a_far_sounding_is_dropped(t
     ("empty soundings.csv", "soundings.csv: empty file"),
     ("empty navigation.csv", "navigation.csv: empty file"),
     ("text column in parquet", "navigation.parquet: column x_m is not numeric"),
+    ("header not in UTF-8", "navigation.csv: not a readable CSV table ('utf-8' codec"),
 ])
 def test_hostile_tables_are_one_line(tmp_path, case, fragment):
     import pyarrow as pa
@@ -183,6 +184,9 @@ def test_hostile_tables_are_one_line(tmp_path, case, fragment):
         (folder / "soundings.csv").write_text("")
     elif case == "empty navigation.csv":
         (folder / "navigation.csv").write_text("")
+    elif case == "header not in UTF-8":  # hypothesis found it: pyarrow decodes names lazily
+        raw = (folder / "navigation.csv").read_bytes()
+        (folder / "navigation.csv").write_bytes(b"\x80" + raw[1:])
     else:
         table = pyarrow.csv.read_csv(folder / "navigation.csv")
         table = table.set_column(1, "x_m", pa.array(["a"] * table.num_rows))

@@ -46,11 +46,11 @@ def read_columns(path: Path, required: tuple[str, ...], optional: tuple[str, ...
             import pyarrow.csv as pc
 
             table = pc.read_csv(path, parse_options=pc.ParseOptions(delimiter=","))
+        names = [n.strip() for n in table.column_names]  # a header not in UTF-8 fails here
     except Exception as err:  # pyarrow raises many types for a corrupt file
         why = " ".join(str(err).split())
         kind = "Parquet file" if parquet else "CSV table"
         raise SurveyFormatError(f"{path}: not a readable {kind} ({why})"[:300]) from None
-    names = [n.strip() for n in table.column_names]
     get = lambda name: table.column(names.index(name)).to_numpy(zero_copy_only=False)  # noqa: E731
     missing = [c for c in required if c not in names]
     if missing:
