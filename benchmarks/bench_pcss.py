@@ -16,10 +16,13 @@ import argparse
 from pathlib import Path
 
 import numpy as np
+import small_gicp
+from scipy.spatial import cKDTree
 
 from bathyslam.compute import ProcessExecutor, keep_freed_memory
 from bathyslam.config import load_config
 from bathyslam.navigation import dead_reckon
+from bathyslam.pcss.buckets import PlanBuckets
 from bathyslam.pcss.detector import DescriptorIndex, PairScorer, descriptor
 from bathyslam.pcss.features import compute_maps
 from bathyslam.pcss.similarity import nearest_index
@@ -46,6 +49,17 @@ def main() -> None:
         t = median_time(lambda: compute_maps(real[0].points, 100, curvature), args.repeat)
         rows.append(f"| features per keyframe, {curvature} (8192 points, M = 100, 1 process) | "
                     f"{1000 * t:.1f} ms | < 40 ms |")
+        print(rows[-1], flush=True)
+    # the maps' M = 100 self-kNN alone, by the compiled plan buckets and by the KD-trees
+    # that were measured for it (small_gicp's was the maps' kNN before the buckets)
+    knn = {"plan buckets (numba, the maps' own)": lambda p: PlanBuckets.of(p, 100).knn(100),
+           "small_gicp KdTree": lambda p: small_gicp.KdTree(
+               small_gicp.PointCloud(p), num_threads=1).batch_knn_search(p, 100),
+           "scipy cKDTree": lambda p: cKDTree(p).query(p, 100, workers=1)}
+    for name, search in knn.items():
+        t = median_time(lambda: [search(k.points) for k in real[:10]], args.repeat) / 10
+        rows.append(f"| M = 100 self-kNN per keyframe, {name} (1 process) | "
+                    f"{1000 * t:.1f} ms | - |")
         print(rows[-1], flush=True)
     pool = ProcessExecutor(2)
     clouds = [k.points for k in real]

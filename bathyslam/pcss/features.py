@@ -79,7 +79,8 @@ def _eigenpair(c, vector):
     mean = (a00 + a11 + a22) / 3
     b00, b11, b22 = a00 - mean, a11 - mean, a22 - mean
     p = math.sqrt((b00 * b00 + b11 * b11 + b22 * b22 + 2 * (a01 * a01 + a02 * a02 + a12 * a12)) / 6)
-    det = b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02)
+    det = (b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02)
+           + a02 * (a01 * a12 - b11 * a02))
     r = det / (2 * p ** 3) if p > 0 else np.nan
     if not r < HARD_R:
         m = np.array([[a00, a01, a02], [a01, a11, a12], [a02, a12, a22]])
