@@ -25,3 +25,8 @@ if ! .venv/bin/python -c "import open3d" >/dev/null 2>&1; then
   fi
   .venv/bin/python -c "import open3d"
 fi
+# numba compiles the feature maps' kernels on first use and caches them beside their module:
+# once here (about 6 s, then under 1 s), not in each worker of the first run
+.venv/bin/python -c "import numpy as np; from bathyslam.pcss.features import compute_maps
+cloud = np.random.default_rng(0).random((64, 3))
+compute_maps(cloud, 10, 'surface_variation'), compute_maps(cloud, 10, 'quadric')"
