@@ -17,7 +17,8 @@ import numba
 import numpy as np
 
 # cells of this fraction of the plan radius that holds k points on a flat cloud: smaller
-# cells fit the visited disc closer, more cells cost more bounds (measured below)
+# cells fit the visited disc closer, more cells cost more bounds (0.35 and 0.7 measured
+# no faster on demo keyframes)
 CELL_FRAC = 0.5
 # the fast path's band about the last query's k-th distance (relative): in cell order the
 # k-th distance changes by less than this from one query to the next for 90 % of them
@@ -109,16 +110,14 @@ def _gather(qx, qy, qz, radius, grid, xs, ys, zs, starts, cand_d, cand_s):
 def _knn(k, grid, order, starts, xs, ys, zs, guess):
     """The k nearest of each point in cell order: row t for the point at sorted position t,
     neighbours as sorted positions, itself first."""
-    m = xs.shape[0]
-    d2_out = np.empty((m, k))
-    id_out = np.empty((m, k), dtype=np.int64)
     n = xs.shape[0]
+    d2_out = np.empty((n, k))
+    id_out = np.empty((n, k), dtype=np.int64)
     cand_d, cand_s = np.empty(n), np.empty(n, dtype=np.int64)
     low_d, low_s = np.empty(n), np.empty(n, dtype=np.int64)
     band_d, band_s = np.empty(n), np.empty(n, dtype=np.int64)
     reach = guess
-    ids = np.arange(n)
-    for t in range(m):
+    for t in range(n):
         qx, qy, qz = xs[t], ys[t], zs[t]
         out_d, out_i = d2_out[t], id_out[t]
         # fast path: this query's k-th distance lies within BAND of the last one's; split the
@@ -134,12 +133,12 @@ def _knn(k, grid, order, starts, xs, ys, zs, guess):
             nb += (d >= low) & (d < high)
         if nl >= k:  # all k below the band: select among those
             kth = _select(low_d, low_s, nl, k - 1)
-            _emit(low_d, low_s, nl, k, kth, order, ids, out_d, out_i)
+            _emit(low_d, low_s, nl, k, kth, order, out_d, out_i)
         elif nl + nb >= k:  # the k-th in the band: select in it, take all below
             kth = _select(band_d, band_s, nb, k - 1 - nl)
             for u in range(nl):
-                out_d[u], out_i[u] = low_d[u], ids[low_s[u]]
-            _emit(band_d, band_s, nb, k - nl, kth, order, ids, out_d[nl:], out_i[nl:])
+                out_d[u], out_i[u] = low_d[u], low_s[u]
+            _emit(band_d, band_s, nb, k - nl, kth, order, out_d[nl:], out_i[nl:])
         else:  # fewer than k within the band: widen by the density seen, then as needed
             radius = reach * (1.0 + BAND) * max(1.2, np.sqrt(k / (nl + nb + 1.0)))
             while True:
@@ -151,7 +150,7 @@ def _knn(k, grid, order, starts, xs, ys, zs, guess):
                 if kth < radius * radius:  # every point left out is at least `radius` off
                     break
                 radius = np.sqrt(kth) * (1.0 + 1e-9) + 1e-9
-            _emit(cand_d, cand_s, count, k, kth, order, ids, out_d, out_i)
+            _emit(cand_d, cand_s, count, k, kth, order, out_d, out_i)
         reach = max(np.sqrt(kth), 1e-9 * grid[2])
         for u in range(k):  # itself first
             if out_i[u] == t:
@@ -189,7 +188,7 @@ def _select(d, s, n, k):
 
 
 @numba.njit(cache=True, nogil=True)
-def _emit(d, s, count, k, kth, order, ids, out_d, out_i):
+def _emit(d, s, count, k, kth, order, out_d, out_i):
     """Write the k nearest of candidates d[:count] after `_select` put the k smallest first
     and the k-th at d[k - 1]: those as they are unless another candidate ties the k-th;
     then those below it and, of the tied, the lower point indices (order[s])."""
@@ -198,18 +197,18 @@ def _emit(d, s, count, k, kth, order, ids, out_d, out_i):
         unique &= (d[t] != kth) | (t == k - 1)
     if unique:
         for t in range(k):
-            out_d[t], out_i[t] = d[t], ids[s[t]]
+            out_d[t], out_i[t] = d[t], s[t]
         return
     n = 0
     tied = np.empty(count, dtype=np.int64)
     ties = 0
     for t in range(count):
         if d[t] < kth:
-            out_d[n], out_i[n] = d[t], ids[s[t]]
+            out_d[n], out_i[n] = d[t], s[t]
             n += 1
         elif d[t] == kth:
             tied[ties] = s[t]
             ties += 1
     tied = tied[:ties][np.argsort(order[tied[:ties]])]
     for t in range(k - n):
-        out_d[n + t], out_i[n + t] = kth, ids[tied[t]]
+        out_d[n + t], out_i[n + t] = kth, tied[t]
