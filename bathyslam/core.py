@@ -36,15 +36,16 @@ from bathyslam.config import BathySlamConfig, keyframes_per_pass
 from bathyslam.batch import BatchModel
 from bathyslam.graph import Edge, GraphResult, PoseGraph, odometry_edges
 from bathyslam.heading import HeadingModel, HeadingTrack
-from bathyslam.journal import WindowJournal, WindowOutcome
+from bathyslam.journal import WindowJournal
 from bathyslam.loops import LoopRecord
 from bathyslam.navigation import DeadReckoning
 from bathyslam.pcss.detector import LoopDetector
 from bathyslam.pcss.features import FeatureMaps
 from bathyslam.pcss.place import PlaceMatch, PlaceSearch
-from bathyslam.registration import LoopVerifier
+from bathyslam.registration import LoopVerifier, Request
 from bathyslam.submaps import Keyframe, overlap_reach_m
 from bathyslam.uncertainty import PairSigma, RelativeSigma
+from bathyslam.window import Candidate, Detector, Judge, Measured, Verifier, pairs_of
 
 Progress = Callable[[int, int], None]
 MAX_DRIFT_KNOTS = 16  # the DVL scale's drift: each knot costs the batch solve a linearisation
@@ -131,7 +132,7 @@ class SlamCore:
     """Detector, verifier (None: loops are proposed, not closed) and pose graph, fed the
     keyframes of one survey in order by `run`."""
 
-    def __init__(self, *, detector: LoopDetector, verifier: LoopVerifier | None,
+    def __init__(self, *, detector: Detector, verifier: Verifier | None,
                  graph: PoseGraph, odometry: Odometry, window: int,
                  journal: WindowJournal | None = None, place: PlaceSearch | None = None) -> None:
         self.detector, self.verifier, self.graph, self.place = detector, verifier, graph, place
@@ -144,11 +145,11 @@ class SlamCore:
     @classmethod
     def from_config(cls, config: BathySlamConfig, *, odometry: Odometry,
                     crop_of: Callable[[int], np.ndarray], close_loops: bool = True,
-                    cache_folder: Path | None = None, detector: LoopDetector | None = None,
+                    cache_folder: Path | None = None, detector: Detector | None = None,
                     journal: WindowJournal | None = None) -> "SlamCore":
         """The stages as `config` sets them; `crop_of(k)` is keyframe k's full crop in its
         DR body frame, for verification (off when `close_loops` is False or in the config);
-        `detector` replaces the PCSS one (anything with its interface); `journal` keeps
+        `detector` replaces the PCSS one (a `window.Detector`); `journal` keeps
         each window's measurements, replayed instead of computed where it has them."""
         config = config.resolved()
         d = config.submaps.crop_half_size_m
@@ -203,13 +204,10 @@ class SlamCore:
                 progress(stop, n)
         with self._timed("graph"):
             result = self.graph.solve()
-        limit, reach = self.graph.cfg.reject_weight, self.graph.support_keyframes
-        for k, weight, kept, lone in zip(factors, result.loop_weights, result.kept, result.lone):
-            records[k] = replace(records[k], weight=float(weight)) if kept else replace(
-                records[k], weight=float(weight), verdict="dropped",
-                reason=(f"graph: lone (no kept loop joins keyframes within {reach} of both its "
-                        "ends)") if lone else
-                f"graph: robust weight {weight:.3f} < {limit} (disagrees with the rest)")
+        why = self.graph.drop_reasons(result)
+        for k, weight, reason in zip(factors, result.loop_weights, why):
+            records[k] = replace(records[k], weight=float(weight)) if reason is None else replace(
+                records[k], weight=float(weight), verdict="dropped", reason=reason)
         return SlamResult(loops=tuple(records), graph=result, odometry=self.odometry.edges,
                           absolute=self.graph.absolute, batch=self.graph.batch,
                           start=self.graph.start, fixes=self.graph.fixes,
@@ -219,109 +217,108 @@ class SlamCore:
 
     def _window(self, start: int, stop: int, pings: np.ndarray, pool: Executor
                 ) -> list[LoopRecord]:
-        """Keyframes start..stop-1: join the graph, search, score, verify, update."""
-        P = self.odometry.poses
+        """Keyframes start..stop-1: join the graph, search, measure (or replay the journal),
+        judge, add the accepted loops and update."""
+        est = self._joined(start, stop)
+        correction = est @ self._dr_inv[:stop]  # DR frame -> the estimate, per keyframe
+        found, far = self._search(start, stop, est[:, :2, 3])
+        window = start // self.window
+        measured = self.journal.load(window, found, far) if self.journal is not None else None
+        if measured is None:
+            measured = self._measure(found, far, pool, est=est, correction=correction)
+            if self.journal is not None:
+                self.journal.save(window, measured)
+        judge = Judge(threshold=self.detector.threshold, verifying=self.verifier is not None,
+                      pings=pings, xy=est[:, :2, 3], dr_xy=self.odometry.poses[:, :2, 3])
+        records = [judge(m) for m in measured]
+        with self._timed("graph"):
+            for r in records:
+                if r.verdict == "accepted":
+                    v = r.verification
+                    self.graph.add_loop(Edge(r.match, r.query, v.T, v.covariance))
+                    self.bound.add_loop(r.match, r.query,
+                                        float(np.sqrt(v.covariance[3, 3] + v.covariance[4, 4])))
+            self.graph.update()
+            self._estimate = self.graph.estimate()
+        return records
+
+    def _joined(self, start: int, stop: int) -> np.ndarray:
+        """Keyframes start..stop-1 join the graph with their odometry; the poses (stop, 4, 4)
+        the window searches from (`_predicted`)."""
         with self._timed("graph"):
             for k in range(start, stop):
-                self.graph.add_keyframe(P[k], self.odometry.edges[k - 1] if k else None)
-        est = self._predicted(start, stop)
-        xy = est[:, :2, 3]
-        correction = est @ self._dr_inv[:stop]  # DR frame -> the estimate, per keyframe
+                self.graph.add_keyframe(self.odometry.poses[k],
+                                        self.odometry.edges[k - 1] if k else None)
+        return self._predicted(start, stop)
+
+    def _search(self, start: int, stop: int, xy: np.ndarray
+                ) -> tuple[list[Candidate], list[Candidate]]:
+        """The window's candidates: those the detector's gate admits around each query's
+        plan position `xy`, and (with the place search) those just past it."""
         base = max(start - 1, 0)
         from_base = self.bound.from_keyframe(base, stop)
         dr = self.odometry.sigma_m
+        found: list[Candidate] = []
+        far: list[Candidate] = []
         with self._timed("search"):
-            found, far = [], []  # (match, query, gate m): the detector's; past its gate
             queries = np.arange(start, stop)
             via_base = dr(np.full(len(queries), base), queries)  # each query's DR sigma from base
             for q, q_base in zip(queries.tolist(), via_base.tolist()):
                 def relative(ids: np.ndarray, q: int = q, q_base: float = q_base) -> np.ndarray:
                     return np.minimum(dr(ids, q), q_base + from_base[ids])
                 ids, gate = self.detector.candidates(q, xy, relative)
-                found += [(int(i), q, float(g)) for i, g in zip(ids, gate)]
+                found += [Candidate(query=q, match=int(i), gate_m=float(g))
+                          for i, g in zip(ids, gate)]
                 if self.place is not None:
                     ids, gate = self.detector.beyond(q, xy, relative, sigmas=self.place.gate_sigmas,
                                                      limit=self.place.candidates)
-                    far += [(int(i), q, float(g)) for i, g in zip(ids, gate)]
-            pairs = np.array([f[:2] for f in found], dtype=np.int64).reshape(-1, 2)
-        window = start // self.window
-        outcome = self.journal.load(window, pairs) if self.journal is not None else None
-        gates = {f[:2]: f[2] for f in far}
-        if outcome is not None and any(tuple(p) not in gates
-                                       for p in outcome.pairs[len(found):].tolist()):
-            outcome = None  # a journal of other proposals
-        if outcome is None:
-            outcome = self._measure(found, far, pairs, pool, est=est, correction=correction)
-            if self.journal is not None:
-                self.journal.save(window, outcome)
-        found = found + [(i, q, gates[i, q]) for i, q in outcome.pairs[len(found):].tolist()]
-        sims, verified = outcome.similarities, outcome.verified
-        records, n_gated = [], len(pairs)
-        for k, ((i, q, gate), sim) in enumerate(zip(found, sims)):
-            v, place = verified.get(k), outcome.place.get(k)
-            if not self.detector.is_loop(sim) and place is None:
-                verdict, reason = "no loop", f"Gamma {sim.gamma:.3f} <= {self.detector.cfg.score_threshold}"
-            elif v is None:
-                verdict, reason = "not verified", ("verification off" if self.verifier is None else
-                                                   f"over verification.max_per_query for keyframe {q}")
-            else:
-                verdict, reason = ("accepted" if v.accepted else "rejected"), v.reason
-                if v.accepted:
-                    self.graph.add_loop(Edge(i, q, v.T, v.covariance))
-                    self.bound.add_loop(i, q, float(np.sqrt(v.covariance[3, 3] + v.covariance[4, 4])))
-            records.append(LoopRecord(
-                query=q, match=i, query_ping=int(pings[q]), match_ping=int(pings[i]),
-                similarity=sim, distance_m=float(np.linalg.norm(xy[i] - xy[q])),
-                dr_distance_m=float(np.linalg.norm(P[i, :2, 3] - P[q, :2, 3])), gate_m=gate,
-                verdict=verdict, reason=reason, verification=v,
-                place_score=None if place is None else place.score, past_gate=k >= n_gated))
-        with self._timed("graph"):
-            self.graph.update()
-            self._estimate = self.graph.estimate()
-        return records
+                    far += [Candidate(query=q, match=int(i), gate_m=float(g), past_gate=True)
+                            for i, g in zip(ids, gate)]
+        return found, far
 
-    def _measure(self, found: list[tuple[int, int, float]], far: list[tuple[int, int, float]],
-                 pairs: np.ndarray, pool: Executor, *, est: np.ndarray, correction: np.ndarray
-                 ) -> WindowOutcome:
-        """Score the window's pairs, add the place search's proposals among those PCSS left
-        and those `far` past the gate (scored by PCSS too, appended to the pairs), and verify
-        both (the proposals from their place match), on the executor."""
+    def _measure(self, found: list[Candidate], far: list[Candidate], pool: Executor, *,
+                 est: np.ndarray, correction: np.ndarray) -> list[Measured]:
+        """Score the window's candidates, add the place search's proposals among those PCSS
+        left and among `far` (scored by PCSS too, appended), and verify both (the proposals
+        from their place match), on the executor."""
         with self._timed("search"):
-            sims = self.detector.score(pairs, pool, correction)
-            is_loop = np.array([self.detector.is_loop(s) for s in sims], dtype=bool)
-            place, extra = {}, []
+            sims = self.detector.score(pairs_of(found), pool, correction)
+            measured = [Measured(candidate=c, similarity=s) for c, s in zip(found, sims)]
+            loops = [k for k, s in enumerate(sims) if s.gamma > self.detector.threshold]
             if self.place is not None:
-                unseen = list(np.flatnonzero(~is_loop))
+                unseen = sorted(set(range(len(found))) - set(loops))
                 proposed = self.place.propose([found[k] for k in unseen] + far,
                                               correction=correction)
-                place = {int(unseen[c]): m for c, m in proposed.items() if c < len(unseen)}
-                for c in sorted(c for c in proposed if c >= len(unseen)):
-                    place[len(found) + len(extra)] = proposed[c]
-                    extra.append(far[c - len(unseen)])
+                for c in sorted(proposed):
+                    if c < len(unseen):
+                        measured[unseen[c]] = replace(measured[unseen[c]], place=proposed[c])
+                extra = [c for c in sorted(proposed) if c >= len(unseen)]
                 if extra:
-                    sims = sims + self.detector.score(
-                        np.array([e[:2] for e in extra], dtype=np.int64), pool, correction)
-        entries = found + extra
-        loops = list(np.flatnonzero(is_loop))
+                    more = [far[c - len(unseen)] for c in extra]
+                    sims = self.detector.score(pairs_of(more), pool, correction)
+                    measured += [Measured(candidate=m, similarity=s, place=proposed[c])
+                                 for m, s, c in zip(more, sims, extra)]
+        if self.verifier is None:
+            return measured
         xy = est[:, :2, 3]
-        used = [np.linalg.norm(xy[found[k][0]] - xy[found[k][1]]) / found[k][2] for k in loops]
-        chosen = (self.verifier.select([found[k][1] for k in loops], [found[k][0] for k in loops],
-                                       used)
-                  if self.verifier is not None else [])
-        chosen = [int(loops[c]) for c in chosen]
-        seeded = sorted(place) if self.verifier is not None else []
-        verified = {}
-        if chosen or seeded:
-            with self._timed("verification"):
-                shifts = [found[k][2] - np.sqrt(2) * self.detector.half_size_m for k in chosen]
-                shifts += [self.place.seed_shift_m for _ in seeded]
-                seeds = [None] * len(chosen) + [self._seed(entries[k][:2], place[k], correction)
-                                                 for k in seeded]
-                out = self.verifier.verify([entries[k][:2] for k in chosen + seeded], poses=est,
-                                           max_shift_m=shifts, seeds=seeds, pool=pool)
-                verified = dict(zip(chosen + seeded, out))
-        pairs = np.array([e[:2] for e in entries], dtype=np.int64).reshape(-1, 2)
-        return WindowOutcome(pairs=pairs, similarities=list(sims), verified=verified, place=place)
+        distances = [np.linalg.norm(xy[found[k].match] - xy[found[k].query]) for k in loops]
+        chosen = [loops[c] for c in self.verifier.select([found[k] for k in loops], distances)]
+        seeded = [k for k, m in enumerate(measured) if m.place is not None]
+        if not chosen and not seeded:
+            return measured
+        with self._timed("verification"):
+            reach = np.sqrt(2) * self.detector.half_size_m
+            requests = [Request(match=found[k].match, query=found[k].query,
+                                max_shift_m=found[k].gate_m - reach) for k in chosen]
+            requests += [Request(match=measured[k].candidate.match,
+                                 query=measured[k].candidate.query,
+                                 max_shift_m=self.place.seed_shift_m,
+                                 seed=self._seed(measured[k].candidate.pair, measured[k].place,
+                                                 correction)) for k in seeded]
+            out = self.verifier.verify(requests, poses=est, pool=pool)
+        for k, v in zip(chosen + seeded, out):
+            measured[k] = replace(measured[k], verification=v)
+        return measured
 
     def _seed(self, pair: tuple[int, int], match: PlaceMatch, correction: np.ndarray
               ) -> np.ndarray:

@@ -280,6 +280,15 @@ class PoseGraph:
                            loop_weights=out.loop_weights, kept=out.kept, lone=out.lone,
                            heading=out.heading, calibration=out.calibration, fixes=outcomes)
 
+    def drop_reasons(self, result: GraphResult) -> list[str | None]:
+        """Per loop factor, in the order added: why the solve disowned it, or None if kept."""
+        return [None if kept else
+                f"graph: lone (no kept loop joins keyframes within {self.support_keyframes} of "
+                "both its ends)" if lone else
+                f"graph: robust weight {weight:.3f} < {self.cfg.reject_weight} (disagrees with "
+                "the rest)"
+                for weight, kept, lone in zip(result.loop_weights, result.kept, result.lone)]
+
     def write_g2o(self, path: Path, result: GraphResult) -> Path:
         """graph.g2o of the solved graph: the odometry as the batch solve took it (with the
         heading states' correction of each edge's yaw, where there are any), the loops

@@ -7,8 +7,8 @@ from __future__ import annotations
 
 import logging
 import zipfile
-from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -16,22 +16,12 @@ from bathyslam.outputs import atomic_path
 from bathyslam.pcss.place import PlaceMatch
 from bathyslam.pcss.similarity import Similarity
 from bathyslam.registration import Verification
+from bathyslam.window import Candidate, Measured, pairs_of
 
 log = logging.getLogger(__name__)
 
 _FLOATS = ("overlap", "fitness", "rmse_m", "correction_m", "seconds")
 _PLACE_FLOATS = ("score", "ncc", "yaw", "overlap")
-
-
-@dataclass(frozen=True)
-class WindowOutcome:
-    """One window's measurements: its scored pairs [match, query], their similarities and,
-    by index into the pairs, the verifications that ran."""
-
-    pairs: np.ndarray  # (n, 2)
-    similarities: list[Similarity]
-    verified: dict[int, Verification]
-    place: dict[int, PlaceMatch] = field(default_factory=dict)  # the place search's proposals
 
 
 class WindowJournal:
@@ -44,31 +34,38 @@ class WindowJournal:
     def _path(self, window: int) -> Path:
         return self.folder / f"window-{window:06d}.npz"
 
-    def save(self, window: int, outcome: WindowOutcome) -> None:
-        ids = sorted(outcome.verified)
-        vs = [outcome.verified[k] for k in ids]
-        arrays = {"pairs": outcome.pairs,
-                  "gamma": np.array([s.gamma for s in outcome.similarities], dtype=np.float64),
-                  "S": np.array([s.S for s in outcome.similarities], dtype=np.float64).reshape(-1, 6),
+    def save(self, window: int, measured: Sequence[Measured]) -> None:
+        """The window's measurements: their pairs [match, query], similarities, and by index
+        into the pairs the registrations that ran and the place matches."""
+        ids = [k for k, m in enumerate(measured) if m.verification is not None]
+        vs = [measured[k].verification for k in ids]
+        sims = [m.similarity for m in measured]
+        arrays = {"pairs": pairs_of([m.candidate for m in measured]),
+                  "gamma": np.array([s.gamma for s in sims], dtype=np.float64),
+                  "S": np.array([s.S for s in sims], dtype=np.float64).reshape(-1, 6),
                   "index": np.array(ids, dtype=np.int64),
                   "accepted": np.array([v.accepted for v in vs], dtype=bool),
                   "reason": np.array([v.reason for v in vs], dtype=str),
                   "T": np.array([v.T for v in vs], dtype=np.float64).reshape(-1, 4, 4),
-                  "covariance": np.array([v.covariance for v in vs], dtype=np.float64).reshape(-1, 6, 6),
+                  "covariance": np.array([v.covariance for v in vs],
+                                         dtype=np.float64).reshape(-1, 6, 6),
                   "degenerate": np.array([v.degenerate for v in vs], dtype=np.int64),
                   **{f: np.array([getattr(v, f) for v in vs], dtype=np.float64) for f in _FLOATS}}
-        places = sorted(outcome.place)
-        ms = [outcome.place[k] for k in places]
+        places = [k for k, m in enumerate(measured) if m.place is not None]
+        ms = [measured[k].place for k in places]
         arrays |= {"place_index": np.array(places, dtype=np.int64),
-                   "place_shift_m": np.array([m.shift_m for m in ms], dtype=np.float64).reshape(-1, 2),
+                   "place_shift_m": np.array([m.shift_m for m in ms],
+                                             dtype=np.float64).reshape(-1, 2),
                    **{f"place_{f}": np.array([getattr(m, f) for m in ms], dtype=np.float64)
                       for f in _PLACE_FLOATS}}
         with atomic_path(self._path(window)) as tmp:
             np.savez(tmp, **arrays)
 
-    def load(self, window: int, pairs: np.ndarray) -> WindowOutcome | None:
-        """The window's saved outcome if it is there, whole, and for these pairs (then
-        perhaps more: the place search's proposals past the gate, appended)."""
+    def load(self, window: int, found: Sequence[Candidate], far: Sequence[Candidate] = ()
+             ) -> list[Measured] | None:
+        """The window's saved measurements if they are there, whole, and for the candidates
+        `found` (then perhaps more: the place search's proposals among `far`, past the gate,
+        appended)."""
         path = self._path(window)
         if not path.is_file():
             return None
@@ -84,10 +81,15 @@ class WindowJournal:
                                         **{f: float(a[f"place_{f}"][n]) for f in _PLACE_FLOATS})
                      for n, k in enumerate(a["place_index"])}
             saved = a["pairs"].reshape(-1, 2)
-            same = np.array_equal(saved[:len(pairs)], pairs) and len(sims) == len(saved)
+            beyond = {c.pair: c for c in far}
+            extra = [beyond.get((int(i), int(q))) for i, q in saved[len(found):]]
+            same = (np.array_equal(saved[:len(found)], pairs_of(found)) and len(sims) == len(saved)
+                    and None not in extra)
         except (OSError, ValueError, EOFError, KeyError, IndexError, zipfile.BadZipFile):
             same = False
         if not same:
-            log.warning("%s: damaged or from other pairs; computing the window again", path)
+            log.warning("%s: damaged or from other candidates; computing the window again", path)
             return None
-        return WindowOutcome(pairs=saved, similarities=sims, verified=verified, place=place)
+        return [Measured(candidate=c, similarity=s, verification=verified.get(k),
+                         place=place.get(k))
+                for k, (c, s) in enumerate(zip([*found, *extra], sims))]

@@ -18,7 +18,7 @@ import time
 import uuid
 from dataclasses import dataclass
 from functools import partial
-from typing import Callable, Hashable
+from typing import TYPE_CHECKING, Callable, Hashable, Sequence
 
 import numpy as np
 from scipy import fft as sp_fft
@@ -27,6 +27,9 @@ from bathyslam.compute import Recent
 from bathyslam.config import VerificationConfig
 from bathyslam.extras import require
 from bathyslam.geometry import extent, height_grid, transform
+
+if TYPE_CHECKING:
+    from bathyslam.window import Candidate
 
 _NORMAL_NEIGHBOURS = 10
 
@@ -45,6 +48,18 @@ class Verification:
     correction_m: float  # horizontal distance between the measured and the DR translation
     degenerate: int  # number of inflated directions
     seconds: float
+
+
+@dataclass(frozen=True)
+class Request:
+    """A loop to register: keyframe `query`'s crop onto keyframe `match`'s, the coarse step
+    searching `max_shift_m` around where the estimate puts it, or, with `seed` (a world
+    transform: a place match), around where the seed moves it."""
+
+    match: int
+    query: int
+    max_shift_m: float
+    seed: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -415,39 +430,42 @@ class LoopVerifier:
                     ) -> "LoopVerifier":
         return cls(cfg, half_size_m=half_size_m, crop_of=crop_of, pass_keyframes=pass_keyframes)
 
-    def select(self, queries: list[int], matches: list[int], used: list[float]) -> list[int]:
-        """Indices of the proposals to register, in input order: per query, those that use
-        least of their gate (`used`: distance / gate) first, at most `max_per_query` (0: all)
-        and at most `per_pass` (0: all) whose matches lie within `pass_keyframes` - 1
-        keyframes of each other (one pass over the query's crop)."""
+    def select(self, candidates: Sequence["Candidate"], distance_m: Sequence[float]
+               ) -> list[int]:
+        """Indices of the candidates to register, in input order: per query, those that use
+        least of their gate (`distance_m`, each pair's in the estimate, over its gate) first,
+        at most `max_per_query` (0: all) and at most `per_pass` (0: all) whose matches lie
+        within `pass_keyframes` - 1 keyframes of each other (one pass over the query's
+        crop)."""
         cap, per_pass, r = self.cfg.max_per_query, self.cfg.per_pass, self.pass_keyframes
+        used = [d / c.gate_m for c, d in zip(candidates, distance_m)]
         by_query: dict[int, list[int]] = {}
-        for n, q in enumerate(queries):
-            by_query.setdefault(q, []).append(n)
+        for n, c in enumerate(candidates):
+            by_query.setdefault(c.query, []).append(n)
         chosen = []
         for ns in by_query.values():
             picked: list[int] = []
             for n in sorted(ns, key=lambda n: used[n]):
                 if cap and len(picked) == cap:
                     break
-                if per_pass and sum(abs(matches[m] - matches[n]) < r for m in picked) >= per_pass:
+                if per_pass and sum(abs(candidates[m].match - candidates[n].match) < r
+                                    for m in picked) >= per_pass:
                     continue
                 picked.append(n)
             chosen += picked
         return sorted(chosen)
 
-    def verify(self, pairs: list[tuple[int, int]], *, poses: np.ndarray,
-               max_shift_m: list[float], seeds: list[np.ndarray | None] | None = None,
-               pool) -> list[Verification]:
-        """Register each (i, j) pair: keyframe j's crop onto keyframe i's, each placed by
-        `poses` (keyframes, 4, 4: body -> the search frame), or, where `seeds` has a world
-        transform, j's moved on by it (a place match). Runs on `pool` (any
+    def verify(self, requests: Sequence[Request], *, poses: np.ndarray, pool
+               ) -> list[Verification]:
+        """Register each request: keyframe `query`'s crop onto keyframe `match`'s, each placed
+        by `poses` (keyframes, 4, 4: body -> the search frame), the query's moved on by the
+        request's `seed` where it has one (a place match). Runs on `pool` (any
         `compute.executor`)."""
         held = pool.hold(self._crops)
         crops = {k: pool.shared((self._key, k), partial(operator.getitem, held, k))
-                 for k in {k for pair in pairs for k in pair}}
-        seeds = seeds or [None] * len(pairs)
-        items = [((crops[i], poses[i], (self._key, i)),  # plain tuples: a cluster resolves
-                  (crops[j], poses[j] if S is None else S @ poses[j], (self._key, j)),  # the
-                  shift) for (i, j), shift, S in zip(pairs, max_shift_m, seeds)]  # crops in them
+                 for k in {k for r in requests for k in (r.match, r.query)}}
+        items = [((crops[r.match], poses[r.match], (self._key, r.match)),  # plain tuples: a
+                  (crops[r.query], poses[r.query] if r.seed is None else r.seed @ poses[r.query],
+                   (self._key, r.query)),  # cluster resolves the crops in them
+                  r.max_shift_m) for r in requests]
         return pool.map(partial(_verify_item, cfg=self.cfg, half_size_m=self.half_size_m), items)

@@ -148,20 +148,36 @@ def test_bad_clouds_are_refused_or_score_lowest():
 
 
 def test_the_journal_keeps_a_windows_place_proposals(tmp_path):
-    """`run --resume` replays the place search's proposals as saved, not recomputed."""
-    from bathyslam.journal import WindowJournal, WindowOutcome
+    """`run --resume` replays the place search's proposals as saved, not recomputed, in the
+    npz columns journals have always had."""
+    from bathyslam.journal import WindowJournal
     from bathyslam.pcss.place import PlaceMatch
     from bathyslam.pcss.similarity import Similarity
+    from bathyslam.window import Candidate, Measured
 
-    pairs = np.array([[0, 5], [1, 5], [2, 6]])
+    found = [Candidate(query=5, match=0, gate_m=40.0), Candidate(query=5, match=1, gate_m=41.0)]
+    far = [Candidate(query=6, match=2, gate_m=90.0, past_gate=True),
+           Candidate(query=6, match=3, gate_m=95.0, past_gate=True)]
     sims = [Similarity(gamma=float(k), S=np.full(6, k / 6)) for k in range(3)]
-    place = {1: PlaceMatch(score=31.5, ncc=0.8, yaw=np.radians(5), shift_m=np.array([12.5, -6.25]),
-                           overlap=0.7)}
+    match = PlaceMatch(score=31.5, ncc=0.8, yaw=np.radians(5), shift_m=np.array([12.5, -6.25]),
+                       overlap=0.7)
+    measured = [Measured(candidate=c, similarity=s) for c, s in zip(found + far[:1], sims)]
+    measured[1] = Measured(candidate=found[1], similarity=sims[1], place=match)
     journal = WindowJournal(tmp_path)
-    journal.save(3, WindowOutcome(pairs=pairs, similarities=sims, verified={}, place=place))
-    back = journal.load(3, pairs)
-    assert back.verified == {} and list(back.place) == [1]
-    m = back.place[1]
+    journal.save(3, measured)
+    with np.load(tmp_path / "window-000003.npz") as z:
+        assert set(z.files) == {"pairs", "gamma", "S", "index", "accepted", "reason", "T",
+                                "covariance", "degenerate", "overlap", "fitness", "rmse_m",
+                                "correction_m", "seconds", "place_index", "place_shift_m",
+                                "place_score", "place_ncc", "place_yaw", "place_overlap"}
+        np.testing.assert_array_equal(z["pairs"], [[0, 5], [1, 5], [2, 6]])
+    back = journal.load(3, found, far)
+    assert [m.candidate for m in back] == found + far[:1]  # the proposal past the gate too
+    assert [m.verification for m in back] == [None] * 3
+    assert [m.place is None for m in back] == [True, False, True]
+    m = back[1].place
     assert (m.score, m.ncc, m.yaw, m.overlap) == (31.5, 0.8, np.radians(5), 0.7)
     np.testing.assert_array_equal(m.shift_m, [12.5, -6.25])
-    assert [s.gamma for s in back.similarities] == [0.0, 1.0, 2.0]
+    assert [m.similarity.gamma for m in back] == [0.0, 1.0, 2.0]
+    assert journal.load(3, found, far[1:]) is None  # the saved proposal is not among these
+    assert journal.load(3, found[::-1], far) is None  # other candidates

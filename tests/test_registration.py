@@ -193,6 +193,13 @@ def test_voxel_keys_are_the_occupied_voxels():
     assert len(np.intersect1d(ka, kb, assume_unique=True)) == len(sa & sb)
 
 
+def _candidates(queries, matches):
+    """Candidates with a gate of 1 m: the distance given `select` is the share of it used."""
+    from bathyslam.window import Candidate
+
+    return [Candidate(query=q, match=m, gate_m=1.0) for q, m in zip(queries, matches)]
+
+
 @pytest.mark.parametrize("cap", [0, 1, 3])
 def test_select_keeps_per_query_the_proposals_using_least_of_their_gate(cap):
     rng = np.random.default_rng(cap)
@@ -200,7 +207,7 @@ def test_select_keeps_per_query_the_proposals_using_least_of_their_gate(cap):
     used = rng.random(40).tolist()
     verifier = LoopVerifier(VerificationConfig(max_per_query=cap), half_size_m=10.0,
                             crop_of=lambda k: np.zeros((0, 3)))
-    chosen = verifier.select(queries, [100 * q for q in queries], used)
+    chosen = verifier.select(_candidates(queries, [100 * q for q in queries]), used)
     brute = []  # slow version: for each proposal, count its query's proposals ranked before it
     for n, q in enumerate(queries):
         before = sum(1 for m, p in enumerate(queries) if p == q and (used[m], m) < (used[n], n))
@@ -218,7 +225,7 @@ def test_select_keeps_per_pass_the_proposals_using_least_of_their_gate(per_pass,
     r = 6  # keyframes of a pass
     verifier = LoopVerifier(VerificationConfig(max_per_query=cap, per_pass=per_pass),
                             half_size_m=10.0, crop_of=lambda k: np.zeros((0, 3)), pass_keyframes=r)
-    chosen = set(verifier.select(queries, matches, used))
+    chosen = set(verifier.select(_candidates(queries, matches), used))
 
     def before(m, n):  # m ranks before n in n's query
         return queries[m] == queries[n] and (used[m], m) < (used[n], n)

@@ -139,8 +139,10 @@ def detector_table(run: Run, prep: Prepared, pairs: np.ndarray, pool, quick: boo
 
 
 class FixedProposals:
-    """A detector for the SLAM core that proposes given pairs whatever the estimate (one
-    method's top candidates), gated as PCSS's are and scored with that method's score."""
+    """A `window.Detector` that proposes given pairs whatever the estimate (one method's top
+    candidates), gated as PCSS's are and scored with that method's score, every one a loop."""
+
+    threshold = -np.inf
 
     def __init__(self, proposals: dict[tuple[int, int], float], cfg: PcssConfig,
                  half_size_m: float) -> None:
@@ -156,12 +158,14 @@ class FixedProposals:
         ids = np.array(self.by_query.get(q, []), dtype=np.int64)
         return ids, np.sqrt(2) * self.half_size_m + self.cfg.gate_sigmas * sigma_m(ids)
 
-    def score(self, pairs: np.ndarray, pool=None, transform=None, progress=None) -> list[Similarity]:
+    def beyond(self, q: int, xy: np.ndarray, sigma_m, *, sigmas: float, limit: int
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """None: the proposals are all there is."""
+        return np.zeros(0, dtype=np.int64), np.zeros(0)
+
+    def score(self, pairs: np.ndarray, pool=None, transform=None) -> list[Similarity]:
         return [Similarity(gamma=self.proposals[(int(i), int(q))], S=np.zeros(6))
                 for i, q in pairs]
-
-    def is_loop(self, sim: Similarity) -> bool:
-        return True
 
 
 def _slam_row(run: Run, prep: Prepared, pool, *, name: str, detector=None) -> dict:

@@ -393,8 +393,10 @@ class LoopDetector:
                         transform=transform, shared_as=self._key)
         return [Similarity(gamma=float(s.sum()), S=s) for s in S]
 
-    def is_loop(self, sim: Similarity) -> bool:
-        return sim.gamma > self.cfg.score_threshold
+    @property
+    def threshold(self) -> float:
+        """A pair is a loop when its Gamma passes this."""
+        return self.cfg.score_threshold
 
 
 def detect(keyframes: list[Keyframe], features: Sequence[FeatureMaps], cfg: PcssConfig,

@@ -16,13 +16,16 @@ computed once (`PlaceGrid`), so a pair costs a few small inverse FFTs.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 from scipy import fft, ndimage
 
 from bathyslam.config import PcssConfig, PlaceConfig
 from bathyslam.geometry import height_grid
+
+if TYPE_CHECKING:
+    from bathyslam.window import Candidate
 
 _R_MAX = 1.0 - 1e-6  # NCC clipped below 1 so that its Fisher z stays finite (in float32)
 
@@ -256,17 +259,17 @@ class PlaceSearch:
         """The keyframes' crops in the DR frame (grids made on first use)."""
         self.scorer = PlaceScorer(clouds, self.cfg, half_size_m=self.half_size_m)
 
-    def propose(self, candidates: Sequence[tuple[int, int, float]], *, correction: np.ndarray
+    def propose(self, candidates: Sequence["Candidate"], *, correction: np.ndarray
                 ) -> dict[int, PlaceMatch]:
-        """{index into `candidates` (match, query, gate m): match} of the proposals; a match
-        must place the query's crop within the pair's gate of where the estimate does
-        (`correction`: keyframes' DR -> estimate)."""
+        """{index into `candidates`: match} of the proposals; a match must place the query's
+        crop within the pair's gate of where the estimate does (`correction`: keyframes' DR
+        -> estimate)."""
         best: dict[int, list[tuple[float, int, PlaceMatch]]] = {}
-        for k, (i, q, gate) in enumerate(candidates):
-            relative = np.linalg.solve(correction[i], correction[q])
-            m = self.scorer.match(int(i), int(q), relative=relative, within_m=float(gate))
+        for k, c in enumerate(candidates):
+            relative = np.linalg.solve(correction[c.match], correction[c.query])
+            m = self.scorer.match(c.match, c.query, relative=relative, within_m=c.gate_m)
             if m.score > self.threshold:
-                best.setdefault(int(q), []).append((-m.score, k, m))
+                best.setdefault(c.query, []).append((-m.score, k, m))
         return {k: m for found in best.values() for _, k, m in sorted(found)[:self.top_k]}
 
     @property
