@@ -82,22 +82,28 @@ def simulate(config: Path = typer.Argument(..., metavar="CONFIG",
     if cfg.simulation is None:
         raise BathyslamError(f"{config}: no `simulation` section to simulate from")
     with console.status("simulating survey (terrain, trajectory, MBES, sensors)..."):
-        survey = run_simulation(cfg.simulation, cfg.seed, name=cfg.name).survey
+        sim = run_simulation(cfg.simulation, cfg.seed, name=cfg.name)
+        survey = sim.survey
+    if fmt is not SimFormat.bathyslam:
+        from bathyslam.navigation import dead_reckon
+
+        with console.status("dead reckoning ..."):
+            navigation = dead_reckon(survey, cfg.navigation).poses
     if fmt is SimFormat.auvlib:
         from bathyslam.sim.export import export_auvlib
 
-        with console.status("dead reckoning and writing .cereal ..."):
-            path, truth = export_auvlib(survey, cfg.navigation, output, cfg.name)
+        with console.status("writing .cereal ..."):
+            path, truth = export_auvlib(survey, sim.truth, navigation, output, cfg.name)
         console.print(f"ground truth in {truth}")
     elif fmt is SimFormat.gsf:
         from bathyslam.sim.export import export_gsf
 
-        with console.status("dead reckoning and writing GSF line files ..."):
-            files, truth = export_gsf(survey, cfg.navigation, output, cfg.name)
+        with console.status("writing GSF line files ..."):
+            files, truth = export_gsf(survey, sim.truth, navigation, output, cfg.name)
         path = Path(output)
         console.print(f"{len(files)} GSF line files; ground truth in {truth}")
     else:
-        path = write_survey(survey, output)
+        path = write_survey(survey, output, sim.truth)
     console.print(f"wrote {path} ({survey.n_pings} pings, {survey.n_soundings} soundings)")
 
 
@@ -174,19 +180,21 @@ def info(path: Path = typer.Argument(..., metavar="PATH",
     Example: python -m bathyslam info runs/sim --json"""
     import json
 
-    from bathyslam.io import open_path, open_survey
+    from bathyslam.dataset import carried_truth, open_survey
+    from bathyslam.io import open_path
     from bathyslam.summary import survey_summary
 
     if path.suffix in (".yaml", ".yml"):
         cfg = _load(path, overrides)
         with console.status("opening survey..."):
-            survey = open_survey(cfg)
+            survey, truth = open_survey(cfg)
     elif overrides:
         raise BathyslamError(f"--set applies to a config; {path} is a survey (give a .yaml "
                              "naming it, or drop --set)")
     else:
         survey = open_path(path)
-    summary = survey_summary(survey)
+        truth = carried_truth(path, "auto", survey)
+    summary = survey_summary(survey, truth)
     if as_json:
         console.print_json(json.dumps(summary))
     else:
@@ -404,7 +412,7 @@ def benchmark_cmd(configs: List[Path] = typer.Argument(..., metavar="CONFIG...",
     MapClosures baselines need the `baselines` extra (pip install 'bathyslam[baselines]').
 
     Example: python -m bathyslam benchmark configs/synthetic.yaml configs/synthetic_shallow.yaml --quick"""
-    from bathyslam.evaluation.benchmark import benchmark
+    from bathyslam.benchmark import benchmark
 
     cfgs = [_load(c, overrides) for c in configs]
     out_dir = output or Path("runs") / f"benchmark-{datetime.now():%Y%m%d-%H%M%S}"
@@ -434,12 +442,12 @@ def dump_config_cmd(config: Path = typer.Argument(..., metavar="CONFIG",
     cfg = _load(config, overrides)
     named = cfg.dataset.format == "synthetic" or cfg.dataset.path is not None
     if named and (not cfg.scales_resolved or cfg.dataset.format == "auto"):
-        from bathyslam.io import open_survey
+        from bathyslam.dataset import open_survey
         from bathyslam.scales import for_survey
 
         try:
             with err_console.status("reading the survey for the values in effect ..."):
-                cfg, line = for_survey(cfg, open_survey(cfg))
+                cfg, line = for_survey(cfg, open_survey(cfg).survey)
         except BathyslamError as err:  # the config is still worth seeing: "auto" stays
             line = f"auto values left auto: {' '.join(str(err).split())}"
         if line:

@@ -31,9 +31,10 @@ import numpy as np
 
 from bathyslam.absolute import Absolute, Fix, StartPrior, keyframe_fixes
 from bathyslam.calibration import CalibrationPrior, drift_knots, track_directions
+from bathyslam.candidates import Candidate, pairs_of
 from bathyslam.compute import Executor, SerialExecutor
-from bathyslam.config import BathySlamConfig, keyframes_per_pass
 from bathyslam.batch import BatchModel
+from bathyslam.config import BathySlamConfig, keyframes_per_pass
 from bathyslam.graph import Edge, GraphResult, PoseGraph, odometry_edges
 from bathyslam.heading import HeadingModel, HeadingTrack
 from bathyslam.journal import WindowJournal
@@ -45,7 +46,7 @@ from bathyslam.pcss.place import PlaceMatch, PlaceSearch
 from bathyslam.registration import LoopVerifier, Request
 from bathyslam.submaps import Keyframe, overlap_reach_m
 from bathyslam.uncertainty import PairSigma, RelativeSigma
-from bathyslam.window import Candidate, Detector, Judge, Measured, Verifier, pairs_of
+from bathyslam.window import Detector, Judge, Measured, Verifier
 
 Progress = Callable[[int, int], None]
 MAX_DRIFT_KNOTS = 16  # the DVL scale's drift: each knot costs the batch solve a linearisation

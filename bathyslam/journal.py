@@ -16,7 +16,8 @@ from bathyslam.outputs import atomic_path
 from bathyslam.pcss.place import PlaceMatch
 from bathyslam.pcss.similarity import Similarity
 from bathyslam.registration import Verification
-from bathyslam.window import Candidate, Measured, pairs_of
+from bathyslam.candidates import Candidate, pairs_of
+from bathyslam.window import Measured
 
 log = logging.getLogger(__name__)
 

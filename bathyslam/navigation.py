@@ -256,14 +256,14 @@ START_FIX_S = 10.0  # a fix this close to the first ping in time is where dead r
 
 
 def _initial_position(survey: Survey) -> np.ndarray:
+    """Where dead reckoning starts: the navigation the file carries, a fix at the first
+    ping, or else the origin at the first depth reading."""
     z0 = float(survey.depth.z_m[0]) if survey.depth is not None else 0.0
     fixes = survey.fixes
     if survey.provided_poses is not None:
         return survey.provided_poses[0, :3, 3].copy()
     if fixes is not None and abs(fixes.t_s[0] - survey.ping_time_s[0]) <= START_FIX_S:
         return np.array([*fixes.xy_m[0], z0])
-    if survey.true_poses is not None:
-        return survey.true_poses[0, :3, 3].copy()
     return np.array([0.0, 0.0, z0])
 
 

@@ -29,7 +29,7 @@ from bathyslam.errors import BathyslamError, Interrupted
 from bathyslam.evaluation.evaluator import LoopTruth, RunEvaluator
 from bathyslam.evaluation.loops import plot_pr
 from bathyslam.geometry import transform
-from bathyslam.io import input_fingerprint, open_survey
+from bathyslam.dataset import Opened, input_fingerprint, open_survey
 from bathyslam.journal import WindowJournal
 from bathyslam.loop_table import write_loops_csv
 from bathyslam.loops import LoopRecord, counts, rejection_reasons
@@ -142,12 +142,13 @@ def _warn_past_gate(loops: list[LoopRecord], cfg: BathySlamConfig) -> None:
                 "understated (navigation.provided_sigma_frac, or the DR noise settings)",
                 len(loops), sigmas, cfg.pcss.gate_sigmas, kept)
 
-def _mappable(survey: Survey) -> Survey:
-    """The survey, unless none of its pings has a sounding (one line)."""
+def _mappable(opened: Opened) -> Opened:
+    """The survey as opened, unless none of its pings has a sounding (one line)."""
+    survey = opened.survey
     if survey.n_soundings == 0 and survey.n_pings >= 2:
         raise BathyslamError(f"{survey.meta.get('source', 'the survey')}: none of its "
                              f"{survey.n_pings} pings has a sounding; nothing to map")
-    return survey
+    return opened
 
 
 def _why_no_loops(prep: Prepared, loops: list[LoopRecord], cfg: BathySlamConfig) -> str:
@@ -198,19 +199,22 @@ class Run:
     def d(self) -> float:
         return self.config.submaps.crop_half_size_m
 
-    def prepare(self, survey: Survey | None = None) -> Prepared:
-        """Stages survey (`survey` if it was read already), navigation and submaps; the
-        config's "auto" scales are set from the survey first (`scales.for_survey`)."""
+    def prepare(self, opened: Opened | None = None) -> Prepared:
+        """Stages survey (`opened` if it was read already), navigation and submaps; the
+        config's "auto" scales are set from the survey first (`scales.for_survey`). With
+        truth, the evaluator gets it; the stages do not."""
         with self.log.stage("survey") as entry:
-            data = _mappable(open_survey(self.config)) if survey is None else survey
+            data, truth = _mappable(open_survey(self.config)) if opened is None else opened
             self.config, line = for_survey(self.config, data)
             if line:
                 self.log.say(line)
             cfg = self.config
-            self.report["survey"] = survey_summary(data, threads=local_workers(cfg.compute))
+            self.report["survey"] = survey_summary(data, truth,
+                                                   threads=local_workers(cfg.compute))
             entry.update(pings=data.n_pings, soundings=data.n_soundings)
-            if data.true_poses is not None:
-                write_tum(self.folder.path("trajectory_truth.tum"), data.ping_time_s, data.true_poses)
+            if truth is not None:
+                write_tum(self.folder.path("trajectory_truth.tum"), data.ping_time_s,
+                          truth.poses)
         with self.log.stage("navigation") as entry:
             dr = dead_reckon(data, cfg.navigation)
             write_tum(self.folder.path("trajectory_dr.tum"), data.ping_time_s, dr.poses)
@@ -231,8 +235,8 @@ class Run:
                     f"{cfg.submaps.min_points} soundings each ({skipped} had fewer); the map is "
                     f"the dead-reckoned one")
         prep = Prepared(survey=data, dr=dr, keyframes=keyframes, world_dr=world)
-        if data.true_poses is not None:
-            self.evaluator = RunEvaluator(cfg, data.true_poses, prep.pings)
+        if truth is not None:
+            self.evaluator = RunEvaluator(cfg, truth.poses, prep.pings)
             self.report["evaluation"]["navigation"] = self.evaluator.drift(dr.poses, dr.distance_m)
         return prep
 
@@ -392,8 +396,8 @@ class Run:
         data = prep.survey
         with self.log.stage("visualisation") as entry:
             traj = {"dr": prep.dr.poses[:, :3, 3], "optimised": mapped.poses[:, :3, 3]}
-            if data.true_poses is not None:
-                traj["truth"] = data.true_poses[:, :3, 3]
+            if self.evaluator is not None:
+                traj["truth"] = self.evaluator.truth[:, :3, 3]
             scene = Scene(before=prep.world_dr, after=mapped.world, ping_offsets=data.ping_offsets,
                           ping_time_s=data.ping_time_s, trajectories=traj,
                           keyframe_pings=prep.pings, keyframe_dr=prep.dr.poses[prep.pings],
@@ -433,15 +437,15 @@ def run(config: BathySlamConfig, run_dir: Path, visualise: bool = True,
     on SIGINT, with what was finished."""
     last = STAGES.index(stop_after) if stop_after else len(STAGES) - 1
     close = last >= STAGES.index("graph")
-    survey = _mappable(open_survey(config))  # first: config.yaml holds the scales in effect
-    config, line = for_survey(config, survey)
+    opened = _mappable(open_survey(config))  # first: config.yaml holds the scales in effect
+    config, line = for_survey(config, opened.survey)
     with RunFolder(Path(run_dir), config_text=dump_config(config), resume=resume,
                    inputs=input_fingerprint(config)) as folder:
         r = Run(config, folder, notify)
         if line:
             r.log.say(line)
         try:
-            prep = r.prepare(survey)
+            prep = r.prepare(opened)
             with executor(config.compute) as pool:
                 result = r.slam(prep, pool, close_loops=close)
                 poses = r.corrected(prep, result) if close else None

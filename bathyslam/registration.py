@@ -18,18 +18,17 @@ import time
 import uuid
 from dataclasses import dataclass
 from functools import partial
-from typing import TYPE_CHECKING, Callable, Hashable, Sequence
+from typing import Callable, Hashable, Sequence
 
 import numpy as np
 from scipy import fft as sp_fft
 
+from bathyslam.candidates import Candidate
 from bathyslam.compute import Recent
 from bathyslam.config import VerificationConfig
 from bathyslam.extras import require
 from bathyslam.geometry import extent, height_grid, transform
 
-if TYPE_CHECKING:
-    from bathyslam.window import Candidate
 
 _NORMAL_NEIGHBOURS = 10
 
@@ -430,7 +429,7 @@ class LoopVerifier:
                     ) -> "LoopVerifier":
         return cls(cfg, half_size_m=half_size_m, crop_of=crop_of, pass_keyframes=pass_keyframes)
 
-    def select(self, candidates: Sequence["Candidate"], distance_m: Sequence[float]
+    def select(self, candidates: Sequence[Candidate], distance_m: Sequence[float]
                ) -> list[int]:
         """Indices of the candidates to register, in input order: per query, those that use
         least of their gate (`distance_m`, each pair's in the estimate, over its gate) first,

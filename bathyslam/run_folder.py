@@ -121,7 +121,7 @@ class RunFolder:
         self._old = parent / f".{name}.old"
         self._lock = FolderLock(self.final)
         self.config_text, self.resume = config_text, resume
-        self.inputs = inputs or {}  # `io.input_fingerprint`: the files the run reads
+        self.inputs = inputs or {}  # `dataset.input_fingerprint`: the files the run reads
 
     def __enter__(self) -> "RunFolder":
         self.open()

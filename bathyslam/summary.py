@@ -12,6 +12,7 @@ from bathyslam.clock import is_posix, iso_times
 from bathyslam.crs import Georef
 from bathyslam.geometry import track_length
 from bathyslam.survey import Survey
+from bathyslam.truth import Truth
 
 
 
@@ -19,8 +20,10 @@ def _rate(t: np.ndarray) -> float:
     return float(1.0 / np.median(np.diff(t))) if len(t) > 1 else float("nan")
 
 
-def survey_summary(survey: Survey, *, threads: int = 1) -> dict[str, Any]:
-    """Plain numbers describing a survey (JSON-friendly), keyed by what they mean; the
+def survey_summary(survey: Survey, truth: Truth | None = None, *, threads: int = 1
+                   ) -> dict[str, Any]:
+    """Plain numbers describing a survey (JSON-friendly), keyed by what they mean; the track
+    and extent come from its `truth` where known, else from its own navigation; the
     soundings' extent is found on `threads` threads."""
     beams = survey.beams_per_ping()
     t = survey.ping_time_s
@@ -34,7 +37,7 @@ def survey_summary(survey: Survey, *, threads: int = 1) -> dict[str, Any]:
         "start_time_s": float(t[0]) if len(t) else float("nan"),
         "duration_s": float(t[-1] - t[0]) if len(t) else 0.0,
         "ping_rate_hz": _rate(t),
-        "ground_truth": survey.true_poses is not None,
+        "ground_truth": truth is not None,
         "provided_navigation": survey.provided_poses is not None,
         "crs": survey.meta.get("crs"),
         "origin_m": survey.meta.get("origin_m", [0.0, 0.0]),
@@ -55,9 +58,9 @@ def survey_summary(survey: Survey, *, threads: int = 1) -> dict[str, Any]:
     for key in ("byte_order", "datagrams", "depth_datagrams"):
         if key in survey.meta:
             out[key] = survey.meta[key]
-    poses = survey.true_poses if survey.true_poses is not None else survey.provided_poses
+    poses = truth.poses if truth is not None else survey.provided_poses
     if poses is not None and len(poses):
-        out["poses_from"] = "ground truth" if survey.true_poses is not None else "provided navigation"
+        out["poses_from"] = "ground truth" if truth is not None else "provided navigation"
         out["track_length_m"] = track_length(poses[:, :3, 3])
         if len(t) > 1 and t[-1] > t[0]:
             out["mean_speed_mps"] = out["track_length_m"] / float(t[-1] - t[0])

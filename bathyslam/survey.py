@@ -100,7 +100,6 @@ class Survey:
     attitude: AttitudeData | None = None
     fixes: FixData | None = None
     provided_poses: np.ndarray | None = None  # (P, 4, 4) navigation carried by the file
-    true_poses: np.ndarray | None = None  # (P, 4, 4) ground truth, when known
     ping_file: np.ndarray | None = None  # (P,) int, index into meta["files"] (many line files)
     beam: np.ndarray | None = None  # (N,) int32 beam number of each sounding, as the file has it
     withheld: Withheld | None = None  # soundings the file flagged, for the LAZ only
@@ -132,7 +131,7 @@ class Survey:
 
         return Survey(ping_time_s=self.ping_time_s[pings], soundings=self.soundings[index],
                       ping_offsets=np.r_[0, np.cumsum(counts)].astype(np.int64),
-                      provided_poses=pick(self.provided_poses), true_poses=pick(self.true_poses),
+                      provided_poses=pick(self.provided_poses),
                       ping_file=pick(self.ping_file),
                       beam=None if self.beam is None else self.beam[index],
                       withheld=None if self.withheld is None
@@ -230,25 +229,8 @@ def validate(s: Survey) -> None:
     for a in range(0, s.soundings.shape[0], 1 << 22):  # in blocks: no N x 3 temporary
         if not np.isfinite(s.soundings[a:a + (1 << 22)]).all():
             _fail(name, "soundings contain NaN or inf")
-    for label in ("provided_poses", "true_poses"):
-        poses = getattr(s, label)
-        if poses is None:
-            continue
-        if poses.dtype.kind != "f" or poses.shape != (p, 4, 4):
-            _fail(name, f"{label} must be ({p}, 4, 4) real numbers, got {poses.shape} {poses.dtype}")
-        if not np.all(np.isfinite(poses)):
-            _fail(name, f"{label} contain NaN or inf")
-        far = np.abs(poses[:, :3, 3]).max(axis=1) > MAX_COORDINATE_M
-        if far.any():
-            k = int(np.argmax(far))
-            _fail(name, f"{label}: ping {k} lies {np.abs(poses[k, :3, 3]).max():.3g} m out, "
-                        f"beyond any place on Earth")
-        R = poses[:, :3, :3]
-        bad = np.abs(np.einsum("pji,pjk->pik", R, R) - np.eye(3)).max(axis=(1, 2)) > 1e-4
-        bad |= np.linalg.det(R) < 0
-        if bad.any():
-            _fail(name, f"{label}: ping {int(np.argmax(bad))} has no rotation (not orthonormal "
-                        "with determinant 1)")
+    if s.provided_poses is not None:
+        check_poses(s.provided_poses, p, f"survey {name}: provided_poses")
     if s.ping_file is not None and s.ping_file.shape != (p,):
         _fail(name, f"ping_file must be ({p},), got {s.ping_file.shape}")
     if s.beam is not None and s.beam.shape != (s.soundings.shape[0],):
@@ -284,3 +266,24 @@ def validate(s: Survey) -> None:
             _fail(name, f"{group}.t_s goes back in time at sample {back[0] + 1} ({t[back[0]]:.3f} "
                         f"-> {t[back[0] + 1]:.3f} s; {len(back)} such steps): the {group} "
                         f"samples must be in time order")
+
+
+def check_poses(poses: np.ndarray, p: int, label: str) -> None:
+    """Raise SurveyFormatError (`label`: what and where) unless `poses` are (p, 4, 4) finite
+    rigid transforms on the Earth."""
+    def fail(problem: str) -> None:
+        raise SurveyFormatError(f"{label}: {problem}")
+
+    if poses.dtype.kind != "f" or poses.shape != (p, 4, 4):
+        fail(f"must be ({p}, 4, 4) real numbers, got {poses.shape} {poses.dtype}")
+    if not np.all(np.isfinite(poses)):
+        fail("contain NaN or inf")
+    far = np.abs(poses[:, :3, 3]).max(axis=1) > MAX_COORDINATE_M
+    if far.any():
+        k = int(np.argmax(far))
+        fail(f"ping {k} lies {np.abs(poses[k, :3, 3]).max():.3g} m out, beyond any place on Earth")
+    R = poses[:, :3, :3]
+    bad = np.abs(np.einsum("pji,pjk->pik", R, R) - np.eye(3)).max(axis=(1, 2)) > 1e-4
+    bad |= np.linalg.det(R) < 0
+    if bad.any():
+        fail(f"ping {int(np.argmax(bad))} has no rotation (not orthonormal with determinant 1)")

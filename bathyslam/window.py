@@ -11,6 +11,7 @@ from typing import Callable, Protocol, Sequence
 
 import numpy as np
 
+from bathyslam.candidates import Candidate
 from bathyslam.compute import Executor
 from bathyslam.loops import LoopRecord, Verdict
 from bathyslam.pcss.features import FeatureMaps
@@ -21,28 +22,6 @@ from bathyslam.submaps import Keyframe
 
 Progress = Callable[[int, int], None]
 SigmaOf = Callable[[np.ndarray], np.ndarray]  # keyframe ids -> sigma (m) relative to a query
-
-
-@dataclass(frozen=True)
-class Candidate:
-    """A pair the window scores: earlier keyframe `match`, later `query`, the distance
-    `gate_m` the search allowed between them; `past_gate` if only the place search's wider
-    gate let it in."""
-
-    query: int
-    match: int
-    gate_m: float
-    past_gate: bool = False
-
-    @property
-    def pair(self) -> tuple[int, int]:
-        """(match, query), the order the detector and the verifier take pairs in."""
-        return self.match, self.query
-
-
-def pairs_of(candidates: Sequence[Candidate]) -> np.ndarray:
-    """(n, 2) keyframe ids [match, query]."""
-    return np.array([c.pair for c in candidates], dtype=np.int64).reshape(-1, 2)
 
 
 @dataclass(frozen=True)

@@ -47,7 +47,7 @@ def main() -> None:
         a_dr, a_opt = rep.ate_m.dr, rep.ate_m.optimised
         c_b, c_a = rep.consistency_m.dr, rep.consistency_m.optimised
         loops = result.kept_factors()
-        truth, pings = prep.survey.true_poses, prep.pings
+        truth, pings = r.evaluator.truth, prep.pings
         cov = np.median([e.covariance for e in loops], axis=0)
         bad = false_loops(truth[pings, :2, 3], round(0.2 * len(loops)), r.d, cov,
                           np.random.default_rng(0))

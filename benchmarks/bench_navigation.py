@@ -29,7 +29,8 @@ def main() -> None:
     for name, path in SURVEYS.items():
         for quality in ("good", "poor"):
             cfg = load_config(ROOT / path, [f"simulation.sensors.quality={quality}"])
-            survey = simulate(cfg.simulation, cfg.seed).survey
+            sim = simulate(cfg.simulation, cfg.seed)
+            survey = sim.survey
             t0 = time.perf_counter()
             dr = dead_reckon(survey, cfg.navigation)
             t1 = time.perf_counter()
@@ -37,7 +38,7 @@ def main() -> None:
             t2 = time.perf_counter()
             for method, poses, secs in (("Madgwick + EKF", dr.poses, t1 - t0),
                                         ("DVL + gyro integration", plain, t2 - t1)):
-                m = drift_metrics(poses, survey.true_poses, dr.distance_m)
+                m = drift_metrics(poses, sim.truth.poses, dr.distance_m)
                 rows.append(f"| {name} | {quality} | {method} | {m['final_drift_pct']:.3f} | "
                             f"{m['max_drift_pct']:.3f} | {m['heading_error_mean_deg']:.2f} / "
                             f"{m['heading_error_max_deg']:.2f} | {secs:.1f} |")

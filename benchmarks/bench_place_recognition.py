@@ -71,12 +71,13 @@ def prepare(family: str, name: str, path: str, spacing: float, per_class: int) -
     if name == "bag":
         overrides.append(f"simulation.terrain.grid_path={BAG}")
     cfg = load_config(ROOT / path, overrides)
-    survey = simulate(cfg.simulation, cfg.seed).survey
+    sim = simulate(cfg.simulation, cfg.seed)
+    survey = sim.survey
     dr = dead_reckon(survey, cfg.navigation)
     kfs, _ = build_keyframes(survey, dr.poses, dr.distance_m, cfg.submaps, cfg.seed,
                                  breaks=dr.jumps)
     pings = np.array([k.ping for k in kfs])
-    pairs, labels = balanced_pairs(survey.true_poses[pings, :2, 3], pings,
+    pairs, labels = balanced_pairs(sim.truth.poses[pings, :2, 3], pings,
                                    cfg.submaps.crop_half_size_m, cfg.pcss.exclude_recent_pings,
                                    np.random.default_rng([cfg.seed, 8]), max_per_class=per_class)
     return Case(family, name, cfg.submaps.crop_half_size_m, kfs, pairs, labels)

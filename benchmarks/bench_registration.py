@@ -56,8 +56,8 @@ def main() -> None:
     for name, path in (("deep", "configs/synthetic.yaml"), ("shallow", "configs/synthetic_shallow.yaml")):
         cfg = load_config(ROOT / path)
         d = cfg.submaps.crop_half_size_m
-        survey = simulate(cfg.simulation, cfg.seed).survey
-        truth = survey.true_poses
+        sim = simulate(cfg.simulation, cfg.seed)
+        survey, truth = sim.survey, sim.truth.poses
         dr = dead_reckon(survey, cfg.navigation)
         world = survey.world_soundings(dr.poses)
         kfs, _ = build_keyframes(survey, dr.poses, dr.distance_m, cfg.submaps, cfg.seed, world=world,

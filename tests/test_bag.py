@@ -51,7 +51,7 @@ def _bag_config(**trajectory):
 def test_the_bag_family_puts_a_survey_on_the_real_seabed():
     cfg = _bag_config(n_lines=2, line_length_m=300.0, cross_line_headings_deg=[])
     result = simulate(cfg.simulation, 1)
-    p = result.survey.true_poses[:, :2, 3]
+    p = result.truth.poses[:, :2, 3]
     assert result.terrain.covers(p[:, 0], p[:, 1]).all()
     grid = read_bag(BAG)
     assert result.terrain.heights.shape == grid.heights.shape

@@ -10,7 +10,7 @@ from bathyslam.graph import Edge, PoseGraph
 from bathyslam.pcss.similarity import Similarity
 from bathyslam.registration import Request, Verification
 from bathyslam.submaps import Keyframe
-from bathyslam.window import Candidate
+from bathyslam.candidates import Candidate
 
 HALF = 20.0  # the crops' half size (m)
 

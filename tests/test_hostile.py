@@ -147,12 +147,12 @@ def test_non_rotation_and_far_poses_are_one_line_and_a_far_sounding_is_dropped(t
     from bathyslam.survey import Survey
 
     s = tiny_deep.survey
-    poses = s.true_poses.copy()
+    poses = tiny_deep.truth.poses.copy()
     poses[3, :3, :3] *= 2.0
     with pytest.raises(SurveyFormatError, match="ping 3 has no rotation"):
         Survey(ping_time_s=s.ping_time_s, soundings=s.soundings, ping_offsets=s.ping_offsets,
                provided_poses=poses)
-    poses = s.true_poses.copy()
+    poses = tiny_deep.truth.poses.copy()
     poses[7, 0, 3] = 1e300
     with pytest.raises(SurveyFormatError, match="ping 7 lies 1e\\+300 m out"):
         Survey(ping_time_s=s.ping_time_s, soundings=s.soundings, ping_offsets=s.ping_offsets,
@@ -213,7 +213,7 @@ def test_damaged_npz_and_table_files_never_raise_anything_else(tmp_path, tiny_de
         path = write_survey(small, tmp_path / "s.npz")
     else:
         folder = tmp_path / "table"
-        write_table(folder, small, small.true_poses)
+        write_table(folder, small, tiny_deep.truth.poses[:30])
         path = folder / kind
     raw = path.read_bytes()
     cut = data.draw(st.integers(0, len(raw)))
@@ -535,7 +535,7 @@ def test_a_csv_with_a_byte_order_mark_and_quotes_reads_as_without(tmp_path, tiny
     from bathyslam.io.table import read_table, write_table
 
     survey = tiny_deep.survey
-    plain = write_table(tmp_path / "plain", survey, survey.true_poses)
+    plain = write_table(tmp_path / "plain", survey, tiny_deep.truth.poses)
     odd = tmp_path / "odd"
     odd.mkdir()
     for name in ("navigation.csv", "soundings.csv"):

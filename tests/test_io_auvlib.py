@@ -55,11 +55,11 @@ def test_round_trip(small):
 
 def test_simulated_survey_round_trip(tiny_deep, tmp_path):
     s = tiny_deep.survey
-    path = write_survey_auvlib(s, tmp_path / "sim.cereal", s.true_poses)
+    path = write_survey_auvlib(s, tmp_path / "sim.cereal", tiny_deep.truth.poses)
     back = open_path(path)
     assert np.array_equal(back.ping_offsets, s.ping_offsets)
     assert np.allclose(back.soundings, s.soundings, atol=1e-9)
-    assert np.allclose(back.provided_poses, s.true_poses, atol=1e-12)
+    assert np.allclose(back.provided_poses, tiny_deep.truth.poses, atol=1e-12)
 
 
 def _corrupt(path, data, tmp_path, name):

@@ -19,22 +19,27 @@ def short(tiny_clean):
     n = 40
     end = s.ping_offsets[n]
     return Survey(ping_time_s=s.ping_time_s[:n] + 1.6e9, soundings=s.soundings[:end],
-                  ping_offsets=s.ping_offsets[:n + 1], true_poses=s.true_poses[:n],
-                  meta={"name": "short"})
+                  ping_offsets=s.ping_offsets[:n + 1], meta={"name": "short"})
 
 
-def test_seaward_round_trip(short, tmp_path):
-    folder = write_seaward(tmp_path / "site", short, short.true_poses)
+@pytest.fixture(scope="module")
+def short_poses(tiny_clean):
+    """The true poses of `short`'s pings: the navigation its files are written with."""
+    return tiny_clean["shallow"].truth.poses[:40]
+
+
+def test_seaward_round_trip(short, short_poses, tmp_path):
+    folder = write_seaward(tmp_path / "site", short, short_poses)
     assert detect_format(folder) == "seaward"
     s = read_seaward(folder)
     assert np.allclose(s.ping_time_s, short.ping_time_s, atol=1e-6)
     assert np.array_equal(s.ping_offsets, short.ping_offsets)
     assert np.allclose(s.soundings, short.soundings, atol=1e-6)  # ASCII PCD precision
-    assert np.allclose(s.provided_poses, short.true_poses, atol=1e-6)
+    assert np.allclose(s.provided_poses, short_poses, atol=1e-6)
 
 
-def test_seaward_interpolates_and_drops_pings_outside_odometry(short, tmp_path):
-    folder = write_seaward(tmp_path / "site", short, short.true_poses)
+def test_seaward_interpolates_and_drops_pings_outside_odometry(short, short_poses, tmp_path):
+    folder = write_seaward(tmp_path / "site", short, short_poses)
     lines = (folder / "odom.csv").read_text().splitlines()
     # keep every other odometry row and drop the last five: pings get interpolated poses
     kept = [lines[0]] + lines[1:-5:2]
@@ -42,7 +47,7 @@ def test_seaward_interpolates_and_drops_pings_outside_odometry(short, tmp_path):
     s = read_seaward(folder)
     assert s.meta["dropped"]["outside_odometry"] == 5
     assert s.n_pings == 35
-    err = np.linalg.norm(s.provided_poses[:, :3, 3] - short.true_poses[:35, :3, 3], axis=1)
+    err = np.linalg.norm(s.provided_poses[:, :3, 3] - short_poses[:35, :3, 3], axis=1)
     assert err.max() < 0.05  # linear interpolation over 0.4 s of boat motion
 
 
@@ -78,8 +83,8 @@ def test_pcd_reader_matches_open3d_and_checks_the_row_count(tmp_path):
             read_pcd(tmp_path / "bad.pcd")
 
 
-def test_seaward_errors(short, tmp_path):
-    folder = write_seaward(tmp_path / "site", short, short.true_poses)
+def test_seaward_errors(short, short_poses, tmp_path):
+    folder = write_seaward(tmp_path / "site", short, short_poses)
     odom = (folder / "odom.csv").read_text().splitlines()
     shifted = [odom[0]] + [",".join([str(int(r.split(",")[0]) + 10**12)] + r.split(",")[1:2]
                                     + [str(int(r.split(",")[2]) + 10**12)] + r.split(",")[3:])
@@ -98,21 +103,21 @@ def test_seaward_errors(short, tmp_path):
 
 
 @pytest.mark.parametrize("fmt", ["csv", "parquet"])
-def test_table_round_trip(short, tmp_path, fmt):
-    folder = write_table(tmp_path / fmt, short, short.true_poses, fmt=fmt)
+def test_table_round_trip(short, short_poses, tmp_path, fmt):
+    folder = write_table(tmp_path / fmt, short, short_poses, fmt=fmt)
     assert detect_format(folder) == "table"
     s = read_table(folder)
     assert np.array_equal(s.ping_time_s, short.ping_time_s)
     assert np.array_equal(s.ping_offsets, short.ping_offsets)
     assert np.array_equal(s.soundings, short.soundings)
-    assert np.allclose(s.provided_poses, short.true_poses, atol=1e-12)
+    assert np.allclose(s.provided_poses, short_poses, atol=1e-12)
     assert open_path(folder).n_soundings == short.n_soundings
 
 
-def test_table_world_frame_and_time_keys(short, tmp_path):
+def test_table_world_frame_and_time_keys(short, short_poses, tmp_path):
     folder = tmp_path / "world"
-    write_table(folder, short, short.true_poses)
-    world = short.world_soundings(short.true_poses)
+    write_table(folder, short, short_poses)
+    world = short.world_soundings(short_poses)
     t = short.ping_time_s[short.ping_index()]
     np.savetxt(folder / "soundings.csv", np.column_stack([t, world]), delimiter=",",
                header="t_s,x_m,y_m,z_m", comments="", fmt="%.17g")
@@ -120,8 +125,8 @@ def test_table_world_frame_and_time_keys(short, tmp_path):
     assert np.allclose(s.soundings, short.soundings, atol=1e-9)
 
 
-def test_table_errors(short, tmp_path):
-    folder = write_table(tmp_path / "t", short, short.true_poses)
+def test_table_errors(short, short_poses, tmp_path):
+    folder = write_table(tmp_path / "t", short, short_poses)
     nav = (folder / "navigation.csv").read_text()
     (folder / "navigation.csv").write_text(nav.replace("heading_rad", "yaw"))
     with pytest.raises(SurveyFormatError, match="missing column.*heading_rad"):
@@ -140,8 +145,9 @@ def test_table_errors(short, tmp_path):
         read_table(folder)
 
 
-def test_seaward_odometry_without_header_or_with_repeated_stamps_warns(short, tmp_path, caplog):
-    folder = write_seaward(tmp_path / "site", short, short.true_poses)
+def test_seaward_odometry_without_header_or_with_repeated_stamps_warns(short, short_poses, tmp_path,
+                                                                      caplog):
+    folder = write_seaward(tmp_path / "site", short, short_poses)
     lines = (folder / "odom.csv").read_text().splitlines()
     (folder / "odom.csv").write_text("\n".join(lines[1:]) + "\n")  # no header row
     s = read_seaward(folder)

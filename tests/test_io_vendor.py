@@ -242,10 +242,11 @@ def test_gsf_keeps_the_soundings_where_the_navigation_put_them(tmp_path, tiny_cl
     s = tiny_clean["shallow"].survey.ping_subset(np.arange(60))
     s = _posix_times(s)
     georef = Georef.for_fixes(np.array([51.37]), np.array([3.14]))
-    path = write_gsf(tmp_path / "a.gsf", s, s.true_poses, georef)
+    poses = tiny_clean["shallow"].truth.poses[:60]
+    path = write_gsf(tmp_path / "a.gsf", s, poses, georef)
     back = read_gsf(path, crs=georef.crs)
     shift = np.array(back.meta["origin_m"]) - np.array(georef.origin_m)
-    a = s.world_soundings(s.true_poses)
+    a = s.world_soundings(poses)
     b = back.world_soundings(back.provided_poses)
     b[:, :2] += shift
     assert back.n_soundings == s.n_soundings

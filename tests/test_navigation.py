@@ -22,14 +22,16 @@ NEAR_NOISE_FREE = {"gyro_noise_dps": 1e-4, "gyro_bias_dps": 0.0, "accel_noise_mp
 
 
 def _survey(seed=3, **sensors):
+    """The config, the tiny deep survey with these sensor settings, and its true poses."""
     cfg = tiny_config("deep", seed=seed, sensors=sensors)
-    return cfg, simulate(cfg.simulation, cfg.seed).survey
+    sim = simulate(cfg.simulation, cfg.seed)
+    return cfg, sim.survey, sim.truth.poses
 
 
 def test_noise_free_sensors_reproduce_the_truth():
-    cfg, s = _survey(**NEAR_NOISE_FREE)
+    cfg, s, T = _survey(**NEAR_NOISE_FREE)
     dr = dead_reckon(s, cfg.navigation)
-    m = drift_metrics(dr.poses, s.true_poses, dr.distance_m)
+    m = drift_metrics(dr.poses, T, dr.distance_m)
     assert m["max_drift_pct"] < 0.1
     assert m["heading_error_max_deg"] < 0.5
     assert dr.mode == "filter"
@@ -38,9 +40,9 @@ def test_noise_free_sensors_reproduce_the_truth():
 
 @pytest.mark.parametrize("seed", [1, 2, 3, 4])
 def test_covariance_is_consistent_with_the_actual_error(seed):
-    cfg, s = _survey(seed=seed, quality="poor")
+    cfg, s, T = _survey(seed=seed, quality="poor")
     dr = dead_reckon(s, cfg.navigation)
-    err = dr.poses[:, :3, 3] - s.true_poses[:, :3, 3]
+    err = dr.poses[:, :3, 3] - T[:, :3, 3]
     nees = []
     for k in range(s.n_pings // 4, s.n_pings, 20):
         R = dr.poses[k, :3, :3]
@@ -51,7 +53,7 @@ def test_covariance_is_consistent_with_the_actual_error(seed):
 
 
 def test_covariances_are_symmetric_positive_definite_and_grow():
-    cfg, s = _survey()
+    cfg, s, T = _survey()
     dr = dead_reckon(s, cfg.navigation)
     C = dr.covariances
     assert np.allclose(C, np.swapaxes(C, 1, 2))
@@ -61,7 +63,7 @@ def test_covariances_are_symmetric_positive_definite_and_grow():
 
 
 def test_relative_covariance_grows_with_separation_and_is_not_constant():
-    cfg, s = _survey()
+    cfg, s, T = _survey()
     dr = dead_reckon(s, cfg.navigation)
     near = dr.relative_covariance(100, 110)
     far = dr.relative_covariance(100, 400)
@@ -75,7 +77,7 @@ def test_relative_covariance_grows_with_separation_and_is_not_constant():
 def test_relative_covariance_without_the_scale_error_leaves_out_only_it():
     """What the batch solve carries as one variable is sigma_s^2 D D^T, D the horizontal
     displacement (world), rotated into the later pose's frame: nothing else changes."""
-    cfg, s = _survey()
+    cfg, s, T = _survey()
     dr = dead_reckon(s, cfg.navigation)
     D = dr.poses[400, :3, 3] - dr.poses[100, :3, 3]
     D[2] = 0.0
@@ -88,7 +90,7 @@ def test_relative_covariance_without_the_scale_error_leaves_out_only_it():
 
 
 def test_vectorised_gate_sigma_matches_the_full_covariance():
-    cfg, s = _survey()
+    cfg, s, T = _survey()
     dr = dead_reckon(s, cfg.navigation)
     i = np.array([0, 50, 200, 399])
     fast = dr.relative_horizontal_sigma(i, 400)
@@ -97,7 +99,7 @@ def test_vectorised_gate_sigma_matches_the_full_covariance():
 
 
 def test_dvl_dropout_is_bridged_with_growing_uncertainty():
-    cfg, s = _survey()
+    cfg, s, T = _survey()
     dvl = s.dvl
     valid = dvl.valid.copy()
     t = dvl.t_s
@@ -117,30 +119,30 @@ def test_dvl_dropout_is_bridged_with_growing_uncertainty():
 
 
 def test_filter_beats_plain_integration():
-    cfg, s = _survey(quality="poor")
+    cfg, s, T = _survey(quality="poor")
     dr = dead_reckon(s, cfg.navigation)
-    ekf = drift_metrics(dr.poses, s.true_poses, dr.distance_m)
-    plain = drift_metrics(integrate_dvl_gyro(s), s.true_poses, dr.distance_m)
+    ekf = drift_metrics(dr.poses, T, dr.distance_m)
+    plain = drift_metrics(integrate_dvl_gyro(s), T, dr.distance_m)
     assert ekf["max_error_m"] < plain["max_error_m"]
 
 
 def test_depth_is_absolute_only_where_a_sensor_measures_it():
-    cfg, s = _survey()
+    cfg, s, T = _survey()
     nav = cfg.navigation
     assert dead_reckon(s, nav).absolute_sigmas[1] == pytest.approx(
         np.hypot(nav.depth_sigma_m, nav.depth_bias_sigma_m))
     assert dead_reckon(Survey(**{**vars(s), "depth": None}), nav).absolute_sigmas[1] is None
-    provided = Survey(**{**vars(s), "imu": None, "dvl": None, "provided_poses": s.true_poses})
+    provided = Survey(**{**vars(s), "imu": None, "dvl": None, "provided_poses": T})
     assert dead_reckon(provided, nav).absolute_sigmas[1] == nav.provided_sigma_z_m
 
 
 def test_provided_mode_uses_the_poses_and_a_distance_model():
-    _, s = _survey()
-    provided = Survey(**{**vars(s), "imu": None, "dvl": None, "provided_poses": s.true_poses})
+    _, s, T = _survey()
+    provided = Survey(**{**vars(s), "imu": None, "dvl": None, "provided_poses": T})
     cfg = NavigationConfig(provided_sigma_frac=0.02)
     dr = dead_reckon(provided, cfg)
     assert dr.mode == "provided"
-    assert np.array_equal(dr.poses, s.true_poses)
+    assert np.array_equal(dr.poses, T)
     k = s.n_pings - 1
     sigma_h = np.sqrt(dr.relative_covariance(0, k)[3, 3] + dr.relative_covariance(0, k)[4, 4])
     assert sigma_h == pytest.approx(np.sqrt(2) * 0.02 * dr.distance_m[k], rel=0.2)
@@ -199,9 +201,9 @@ def test_sparse_pings_changing_speed_are_not_jumps():
 
 
 def test_a_jump_widens_every_relative_covariance_across_it():
-    _, s = _survey()
+    _, s, T = _survey()
     cfg = NavigationConfig(provided_sigma_frac=0.01)
-    provided = Survey(**{**vars(s), "imu": None, "dvl": None, "provided_poses": s.true_poses.copy()})
+    provided = Survey(**{**vars(s), "imu": None, "dvl": None, "provided_poses": T.copy()})
     smooth = dead_reckon(provided, cfg)
     provided.provided_poses[201:, :2, 3] += [6.0, 8.0]  # a 10 m fix between pings 200 and 201
     dr = dead_reckon(provided, cfg)

@@ -47,14 +47,14 @@ def drifted_survey(folder: Path, jump_m: float = TURN_JUMP_M) -> Path:
     undistorted. The cross line's revisits of the first line are further off in DR than
     the crops are wide."""
     cfg = config_from_dict(SMALL)
-    survey = simulate(cfg.simulation, cfg.seed).survey
-    T = survey.true_poses
+    sim = simulate(cfg.simulation, cfg.seed)
+    survey, T = sim.survey, sim.truth.poses
     yaw = np.unwrap(np.arctan2(T[:, 1, 0], T[:, 0, 0]))
     turns = np.r_[0.0, np.cumsum(np.abs(np.diff(yaw)))] / np.pi
     nav = T.copy()
     nav[:, :2, 3] += jump_m * turns[:, None] * [np.cos(np.pi / 6), np.sin(np.pi / 6)]
     return write_survey(replace(survey, imu=None, dvl=None, depth=None, provided_poses=nav),
-                        folder / "survey.npz")
+                        folder / "survey.npz", sim.truth)
 
 
 def drifted_config(path: Path):
@@ -147,7 +147,7 @@ def test_the_online_search_closes_revisits_dead_reckoning_put_beyond_the_crop(sm
     no ground: the detector in the DR frame proposes few of them; the core, searching where
     the loops found so far have moved the estimate, closes nearly all, correctly."""
     prep, res, d = small_run.prep, small_run.result, small_run.run.d
-    truth, P = prep.survey.true_poses[prep.pings], prep.dr.poses[prep.pings]
+    truth, P = small_run.run.evaluator.truth[prep.pings], prep.dr.poses[prep.pings]
 
     def far(i: int, q: int) -> bool:
         dr_error = np.linalg.solve(P[i], P[q]) - np.linalg.solve(truth[i], truth[q])
@@ -179,7 +179,7 @@ def test_the_place_search_closes_revisits_pcss_cannot_see(tmp_path):
                                "pcss": {**SMALL["pcss"], "place_search": True}})
     done = _run(config, tmp_path / "run")
     prep, d, cfg = done.prep, done.run.d, done.run.config.pcss
-    truth, P = prep.survey.true_poses[prep.pings], prep.dr.poses[prep.pings]
+    truth, P = done.run.evaluator.truth[prep.pings], prep.dr.poses[prep.pings]
     placed = [r for r in done.result.loops if r.place_score is not None]
     closed = [r for r in placed if r.verdict == "accepted"]
     assert len(closed) >= 2 and all(r.place_score > cfg.place_threshold for r in placed)
@@ -240,7 +240,7 @@ def test_records_carry_every_verdict_consistently(small_run):
 
 def test_twenty_percent_false_loops_leave_the_ate_within_ten_percent(small_run):
     prep, res = small_run.prep, small_run.result
-    truth, pings, d = prep.survey.true_poses, prep.pings, small_run.run.d
+    truth, pings, d = small_run.run.evaluator.truth, prep.pings, small_run.run.d
     loops = res.kept_factors()
     cov = np.median([e.covariance for e in loops], axis=0)
     bad = false_loops(truth[pings, :2, 3], max(1, round(0.2 * len(loops))), d, cov,

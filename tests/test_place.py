@@ -153,7 +153,8 @@ def test_the_journal_keeps_a_windows_place_proposals(tmp_path):
     from bathyslam.journal import WindowJournal
     from bathyslam.pcss.place import PlaceMatch
     from bathyslam.pcss.similarity import Similarity
-    from bathyslam.window import Candidate, Measured
+    from bathyslam.candidates import Candidate
+    from bathyslam.window import Measured
 
     found = [Candidate(query=5, match=0, gate_m=40.0), Candidate(query=5, match=1, gate_m=41.0)]
     far = [Candidate(query=6, match=2, gate_m=90.0, past_gate=True),

@@ -116,7 +116,7 @@ def test_line_files_across_a_utm_zone_boundary_share_the_first_files_crs(tmp_pat
     halves = np.array_split(np.arange(survey.n_pings), 2)
     files = []
     for k, pings in enumerate(halves):
-        poses = survey.true_poses[pings].copy()
+        poses = tiny_deep.truth.poses[pings].copy()
         poses[:, 0, 3] += 2000.0 * k  # the second line 2 km east: past 6 E
         files.append(write_gsf(tmp_path / f"line{k}.gsf", survey.ping_subset(pings), poses,
                                georef))

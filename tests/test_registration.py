@@ -195,7 +195,7 @@ def test_voxel_keys_are_the_occupied_voxels():
 
 def _candidates(queries, matches):
     """Candidates with a gate of 1 m: the distance given `select` is the share of it used."""
-    from bathyslam.window import Candidate
+    from bathyslam.candidates import Candidate
 
     return [Candidate(query=q, match=m, gate_m=1.0) for q, m in zip(queries, matches)]
 

@@ -152,7 +152,7 @@ def test_resume_refuses_when_the_survey_file_was_replaced(tmp_path):
     """kill -9, replace the survey by another, --resume: it once finished with a mix of the
     two surveys; the input fingerprint (size, time, first and last MiB) now refuses."""
     from bathyslam.config import config_from_dict
-    from bathyslam.io import input_fingerprint
+    from bathyslam.dataset import input_fingerprint
 
     survey = tmp_path / "line.all"
     survey.write_bytes(b"a" * 3_000_000)

@@ -31,7 +31,7 @@ def test_same_seed_same_bytes_other_seed_other_survey(tmp_path):
 def test_noise_free_soundings_lie_on_the_terrain(tiny_clean, preset):
     result = tiny_clean[preset]
     s = result.survey
-    world = s.world_soundings(s.true_poses)
+    world = s.world_soundings(result.truth.poses)
     err = world[:, 2] - result.terrain.height(world[:, 0], world[:, 1])
     assert s.n_soundings > 1000
     assert np.abs(err).max() < 1e-3
@@ -43,7 +43,7 @@ def test_noise_free_soundings_lie_on_the_terrain(tiny_clean, preset):
 
 def test_artefacts_move_soundings_off_the_terrain(tiny_deep):
     s = tiny_deep.survey
-    world = s.world_soundings(s.true_poses)
+    world = s.world_soundings(tiny_deep.truth.poses)
     err = world[:, 2] - tiny_deep.terrain.height(world[:, 0], world[:, 1])
     assert np.abs(err).max() > 1.0  # spikes
     stats = s.meta["mbes_stats"]
@@ -98,17 +98,17 @@ def test_accelerometer_and_dvl_integrate_to_true_motion(noise_free):
     assert np.allclose(np.linalg.norm(imu.mag_ut, axis=1), 50.0)
 
 
-def test_true_poses_match_the_motion(noise_free):
+def test_the_truth_is_the_motion_at_the_pings(noise_free):
     s, motion = noise_free.survey, noise_free.motion
-    assert np.allclose(s.true_poses, motion.poses(s.ping_time_s))
-    R = s.true_poses[:, :3, :3]
+    assert np.allclose(noise_free.truth.poses, motion.poses(s.ping_time_s))
+    R = noise_free.truth.poses[:, :3, :3]
     assert np.allclose(R @ np.swapaxes(R, 1, 2), np.eye(3), atol=1e-12)
 
 
 def test_trajectory_has_lines_cross_lines_and_turns():
     cfg = tiny_config("deep", trajectory={"cross_line_headings_deg": [90.0, 45.0]})
     result = simulate(cfg.simulation, 1)
-    _, _, yaw = matrix_to_euler(result.survey.true_poses[:, :3, :3])
+    _, _, yaw = matrix_to_euler(result.truth.poses[:, :3, :3])
     rate = np.abs(np.gradient(np.unwrap(yaw), result.survey.ping_time_s))
     straight = yaw[rate < 1e-3]
     course = np.degrees(wrap_angle(2 * straight)) / 2  # direction-free, in (-90, 90]
@@ -116,7 +116,7 @@ def test_trajectory_has_lines_cross_lines_and_turns():
         near = np.abs(wrap_angle(np.radians(2 * (course - heading)))) < np.radians(4)
         assert near.mean() > 0.05, heading
     assert (rate > 0.01).mean() > 0.05  # turns between the lines
-    speed = np.linalg.norm(np.diff(result.survey.true_poses[:, :3, 3], axis=0), axis=1)
+    speed = np.linalg.norm(np.diff(result.truth.poses[:, :3, 3], axis=0), axis=1)
     assert speed.std() > 0.01  # speed varies
 
 
@@ -148,10 +148,10 @@ def test_depth_ranges_match_the_presets(tiny_clean):
 
 def test_auv_keeps_altitude_and_boat_stays_at_surface(tiny_clean):
     deep = tiny_clean["deep"]
-    p = deep.survey.true_poses[:, :3, 3]
+    p = deep.truth.poses[:, :3, 3]
     altitude = p[:, 2] - deep.terrain.height(p[:, 0], p[:, 1])
     assert 30 < altitude.min() and altitude.max() < 90
-    boat = tiny_clean["shallow"].survey.true_poses[:, 2, 3]
+    boat = tiny_clean["shallow"].truth.poses[:, 2, 3]
     assert np.abs(boat).max() < 0.5
 
 

@@ -59,7 +59,7 @@ def test_lexicographic_order_and_unique_rows_match_lexsort(n, levels, seed):
 
 def test_build_keyframes_is_seeded_and_skips_thin_crops(tiny_deep):
     s = tiny_deep.survey
-    poses = s.true_poses
+    poses = tiny_deep.truth.poses
     dist = np.r_[0, np.cumsum(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1))]
     cfg = SubmapConfig(keyframe_spacing_m=100, crop_half_size_m=100, n_points=2048)
     a, skipped = build_keyframes(s, poses, dist, cfg, seed=1)
@@ -77,7 +77,7 @@ def test_build_keyframes_is_seeded_and_skips_thin_crops(tiny_deep):
 def test_world_soundings_place_each_ping_by_its_pose(tiny_deep):
     """Each ping placed by its R p + t (to 1e-9 m); the same bits on any threads and block."""
     s = tiny_deep.survey
-    poses = s.true_poses
+    poses = tiny_deep.truth.poses
     o = s.ping_offsets
     slow = np.concatenate([s.soundings[o[k]:o[k + 1]] @ poses[k, :3, :3].T + poses[k, :3, 3]
                            for k in range(s.n_pings)])
@@ -95,7 +95,7 @@ def test_world_extent_is_the_box_of_the_world_soundings(tiny_deep):
     counts[7:14] = 0
     holed = replace(s, soundings=s.soundings[keep],
                     ping_offsets=np.r_[0, np.cumsum(counts)].astype(np.int64))
-    poses = s.true_poses
+    poses = tiny_deep.truth.poses
     box = extent(holed.world_soundings(poses))
     assert np.array_equal(holed.world_extent(poses), box)
     assert np.array_equal(holed.world_extent(poses, 7, threads=3), box)
@@ -108,7 +108,7 @@ def test_submaps_stop_at_the_navigation_jumps(tiny_deep):
     assert ping_window(44, 10, 100, np.array([44])) == (34, 45)
     assert ping_window(5, 10, 8, np.array([2])) == (3, 8)
     s = tiny_deep.survey
-    poses = s.true_poses
+    poses = tiny_deep.truth.poses
     cfg = SubmapConfig(keyframe_spacing_m=100, crop_half_size_m=100, half_window_pings=60)
     world = s.world_soundings(poses)
     k = 200
@@ -137,7 +137,7 @@ def test_crops_from_the_pings_boxes_are_the_whole_windows_crops(tiny_deep, shape
     """Looking only at the pings whose box meets the crop gives the crop of the whole window,
     with empty pings and pings that leave and re-enter the crop among them."""
     s = tiny_deep.survey
-    poses, offsets = s.true_poses, s.ping_offsets.copy()
+    poses, offsets = tiny_deep.truth.poses, s.ping_offsets.copy()
     world = s.world_soundings(poses)
     counts = np.diff(offsets)
     counts[100:110] = 0  # ten empty pings: their soundings dropped

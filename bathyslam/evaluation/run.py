@@ -16,7 +16,7 @@ from bathyslam.config import load_config
 from bathyslam.errors import BathyslamError
 from bathyslam.evaluation.trajectory import trajectory_metrics
 from bathyslam.geometry import travelled
-from bathyslam.io import open_survey
+from bathyslam.dataset import open_survey
 from bathyslam.mapping import consistency, survey_lines
 from bathyslam.outputs import write_json
 from bathyslam.run_folder import FolderLock, require_complete
@@ -79,7 +79,7 @@ def _metrics(run_dir: Path) -> dict:
     d = config.submaps.crop_half_size_m
     _, dr = read_tum(_require(run_dir / "trajectory_dr.tum"))
     _, opt = read_tum(_require(run_dir / "trajectory_optimized.tum"))
-    survey = open_survey(config)
+    survey = open_survey(config).survey
     if not len(dr) == len(opt) == survey.n_pings:
         raise BathyslamError(f"{run_dir}: trajectories have {len(dr)} / {len(opt)} poses but the "
                              f"survey has {survey.n_pings} pings")

@@ -1,8 +1,8 @@
 """Survey readers and writers, one module per format, behind one registry.
 
-`open_survey(config)` returns a `Survey` for any configured dataset; `open_path(path)` guesses
-the format from the path alone (used by `info`), and merges a folder, glob or list of line
-files into one survey. Every survey comes out in its local frame (`localise`, or the vendor
+`open_path(path)` reads a survey file or folder, guessing the format from the path unless
+told, and merges a folder, glob or list of line files into one survey (`dataset.open_survey`
+opens the survey a config describes). Every survey comes out in its local frame (`localise`, or the vendor
 readers' own projection) with soundings beyond `MAX_RANGE_M` dropped and counted. Reader
 modules are imported lazily.
 """
@@ -17,7 +17,6 @@ from pathlib import Path
 
 import numpy as np
 
-from bathyslam.config import BathySlamConfig
 from bathyslam.errors import BathyslamError
 from bathyslam.survey import Survey, Withheld, sounding_index
 
@@ -125,26 +124,6 @@ def localise(survey: Survey, crs: str = "auto") -> Survey:
     return replace(survey, provided_poses=poses, meta=meta)
 
 
-def attach_truth(survey: Survey, truth_path: Path) -> Survey:
-    """Add the true poses of a bathyslam-format truth survey, matched by ping time."""
-    from bathyslam.io.native import read_survey
-
-    truth = read_survey(truth_path)
-    if truth.true_poses is None:
-        raise BathyslamError(f"{truth_path}: has no true poses")
-    true_poses = truth.true_poses.copy()
-    true_poses[:, :2, 3] -= survey.meta.get("origin_m", (0.0, 0.0))  # into the survey's frame
-    after = np.clip(np.searchsorted(truth.ping_time_s, survey.ping_time_s), 1, truth.n_pings - 1)
-    nearer_before = (np.abs(truth.ping_time_s[after - 1] - survey.ping_time_s)
-                     < np.abs(truth.ping_time_s[after] - survey.ping_time_s))
-    k = np.where(nearer_before | (truth.n_pings == 1), after - 1, after)  # the nearest time
-    matched = np.abs(truth.ping_time_s[k] - survey.ping_time_s) < 5e-4
-    if not matched.all():
-        raise BathyslamError(f"{truth_path}: no true pose for ping time "
-                             f"{survey.ping_time_s[np.argmax(~matched)]:.3f} s")
-    return replace(survey, true_poses=true_poses[k])
-
-
 def open_path(path: str | Path | list, fmt: str = "auto", *, crs: str = "auto",
               frame: str = "vehicle") -> Survey:
     """Open a survey file or folder, a glob or a list of line files (merged into one survey,
@@ -240,62 +219,3 @@ def _merged_withheld(surveys: list[Survey], order: np.ndarray) -> Withheld | Non
                     soundings=np.concatenate([w.soundings for w, _ in parts]),
                     beam=np.concatenate([w.beam for w, _ in parts]),
                     reason=np.concatenate([w.reason for w, _ in parts]))
-
-
-def open_survey(config: BathySlamConfig) -> Survey:
-    """The survey a config describes: simulated, or read with the configured reader (many
-    line files merged into one survey)."""
-    ds = config.dataset
-    if ds.format == "synthetic":
-        from bathyslam.sim.simulate import simulate
-
-        survey = localise(simulate(config.simulation, config.seed, name=config.name).survey)
-        return attach_fixes(survey, ds.fixes) if ds.fixes is not None else survey
-    if ds.path is None or ds.path == []:
-        src = config._source or "the config"
-        raise BathyslamError(f"{src}: dataset.path is not set (edit it or pass --set dataset.path=...)")
-    survey = open_path(ds.path, ds.format, crs=ds.crs, frame=ds.frame)
-    if ds.fixes is not None:
-        survey = attach_fixes(survey, ds.fixes)
-    return attach_truth(survey, ds.truth) if ds.truth is not None else survey
-
-
-def input_fingerprint(config: BathySlamConfig) -> dict[str, list]:
-    """What identifies the files a config reads (survey, fixes, truth): per file its size,
-    modification time and a SHA-1 of its first and last MiB (fast on a 10 GB file); a folder
-    by its files' names, sizes and times. `run --resume` refuses when it changed."""
-    ds = config.dataset
-    if ds.format == "synthetic" and ds.fixes is None:
-        return {}
-    paths = [] if ds.format == "synthetic" else survey_paths(ds.path)
-    paths += [Path(p) for p in (ds.fixes, ds.truth) if p is not None]
-    out: dict[str, list] = {}
-    for root in paths:
-        files = sorted(p for p in Path(root).rglob("*") if p.is_file()) if Path(root).is_dir() \
-            else [Path(root)]
-        for f in files:
-            st = f.stat()
-            out[str(f.resolve())] = [st.st_size, st.st_mtime_ns, _ends_sha1(f, st.st_size)]
-    return out
-
-
-def _ends_sha1(path: Path, size: int, block: int = 1 << 20) -> str:
-    import hashlib
-
-    h = hashlib.sha1()
-    with open(path, "rb") as fh:
-        h.update(fh.read(block))
-        if size > block:
-            fh.seek(max(block, size - block))
-            h.update(fh.read(block))
-    return h.hexdigest()
-
-
-def attach_fixes(survey: Survey, path: Path) -> Survey:
-    """The survey with the fixes of a CSV file (`io.fixes`) instead of its own; how many fell
-    outside its pings' time span in meta["fixes_dropped"]."""
-    from bathyslam.io.fixes import read_fixes
-
-    fixes, dropped = read_fixes(path, survey)
-    return replace(survey, fixes=fixes, meta={**survey.meta, "fixes_file": str(path),
-                                              "fixes_dropped": dropped})

@@ -19,6 +19,7 @@ from bathyslam.errors import SurveyFormatError
 from bathyslam.io import survey_name
 from bathyslam.survey import (AttitudeData, DepthData, DvlData, FixData, ImuData, Survey,
                               Withheld)
+from bathyslam.truth import Truth
 
 FORMAT_NAME = "bathyslam-survey"
 FORMAT_VERSION = 1
@@ -27,11 +28,14 @@ _GROUPS = {"imu": ImuData, "dvl": DvlData, "depth": DepthData, "attitude": Attit
            "fixes": FixData, "withheld": Withheld}
 
 
-def survey_arrays(survey: Survey) -> dict[str, np.ndarray]:
-    """Flatten a survey into named arrays (groups as `imu.t_s`, ...)."""
+def survey_arrays(survey: Survey, truth: Truth | None = None) -> dict[str, np.ndarray]:
+    """Flatten a survey (and its truth, as `true_poses`) into named arrays (groups as
+    `imu.t_s`, ...)."""
     arrays = {"ping_time_s": survey.ping_time_s, "soundings": survey.soundings,
               "ping_offsets": survey.ping_offsets}
-    for label in ("provided_poses", "true_poses", "ping_file", "beam"):
+    if truth is not None:
+        arrays["true_poses"] = truth.poses
+    for label in ("provided_poses", "ping_file", "beam"):
         if getattr(survey, label) is not None:
             arrays[label] = getattr(survey, label)
     for group in _GROUPS:
@@ -57,14 +61,15 @@ def write_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
         tmp.unlink(missing_ok=True)
 
 
-def write_survey(survey: Survey, path: str | Path) -> Path:
-    """Write `survey` to `path` (a folder gets `survey.npz` inside it); returns the file."""
+def write_survey(survey: Survey, path: str | Path, truth: Truth | None = None) -> Path:
+    """Write `survey` (and `truth`, if given) to `path` (a folder gets `survey.npz` inside
+    it); returns the file."""
     path = Path(path)
     if path.suffix != ".npz":
         path.mkdir(parents=True, exist_ok=True)
         path = path / SURVEY_FILE
     meta = dict(survey.meta, format=FORMAT_NAME, version=FORMAT_VERSION)
-    arrays = survey_arrays(survey)
+    arrays = survey_arrays(survey, truth)
     arrays["meta"] = np.array(json.dumps(meta, sort_keys=True))
     write_npz_atomic(path, arrays)
     return path
@@ -77,7 +82,13 @@ def resolve(path: str | Path) -> Path:
 
 
 def read_survey(path: str | Path) -> Survey:
-    """Read a survey written by `write_survey`; raises SurveyFormatError naming the file."""
+    """Read a survey written by `write_survey`, without its truth; raises SurveyFormatError
+    naming the file."""
+    return read_with_truth(path)[0]
+
+
+def read_with_truth(path: str | Path) -> tuple[Survey, Truth | None]:
+    """A survey written by `write_survey` and the ground truth it carries (or None)."""
     path = resolve(path)
     if not path.exists():
         raise SurveyFormatError(f"{path}: file not found")
@@ -107,6 +118,15 @@ def read_survey(path: str | Path) -> Survey:
                 groups[group] = cls(**{k.split(".", 1)[1]: arrays.pop(k) for k in keys})
         meta = {k: v for k, v in meta.items() if k not in ("format", "version")}
         meta.setdefault("name", survey_name(path))
-        return Survey(**arrays, **groups, meta=meta)
+        true_poses = arrays.pop("true_poses", None)
+        survey = Survey(**arrays, **groups, meta=meta)
     except (TypeError, ValueError, IndexError) as err:
         raise SurveyFormatError(f"{path}: unexpected or missing members ({err})"[:300]) from None
+    try:
+        truth = None if true_poses is None else Truth(poses=true_poses)
+    except SurveyFormatError as err:
+        raise SurveyFormatError(f"{path}: {err}") from None
+    if truth is not None and len(truth.poses) != survey.n_pings:
+        raise SurveyFormatError(f"{path}: true_poses has {len(truth.poses)} poses for "
+                                f"{survey.n_pings} pings")
+    return survey, truth

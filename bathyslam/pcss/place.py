@@ -16,16 +16,15 @@ computed once (`PlaceGrid`), so a pair costs a few small inverse FFTs.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Sequence
+from typing import Sequence
 
 import numpy as np
 from scipy import fft, ndimage
 
+from bathyslam.candidates import Candidate
 from bathyslam.config import PcssConfig, PlaceConfig
 from bathyslam.geometry import height_grid
 
-if TYPE_CHECKING:
-    from bathyslam.window import Candidate
 
 _R_MAX = 1.0 - 1e-6  # NCC clipped below 1 so that its Fisher z stays finite (in float32)
 
@@ -259,7 +258,7 @@ class PlaceSearch:
         """The keyframes' crops in the DR frame (grids made on first use)."""
         self.scorer = PlaceScorer(clouds, self.cfg, half_size_m=self.half_size_m)
 
-    def propose(self, candidates: Sequence["Candidate"], *, correction: np.ndarray
+    def propose(self, candidates: Sequence[Candidate], *, correction: np.ndarray
                 ) -> dict[int, PlaceMatch]:
         """{index into `candidates`: match} of the proposals; a match must place the query's
         crop within the pair's gate of where the estimate does (`correction`: keyframes' DR

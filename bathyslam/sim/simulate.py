@@ -15,13 +15,16 @@ from bathyslam.sim.sensors import (simulate_depth, simulate_dvl, simulate_fixes,
 from bathyslam.sim.terrain import Terrain, make_terrain
 from bathyslam.sim.trajectory import Motion, route_bounds, simulate_motion
 from bathyslam.survey import Survey
+from bathyslam.truth import Truth
 
 
 @dataclass(frozen=True)
 class SimulationResult:
-    """The survey plus what only a simulator knows (the seabed and the continuous motion)."""
+    """The survey plus what only a simulator knows (the true poses of its pings, the seabed
+    and the continuous motion)."""
 
     survey: Survey
+    truth: Truth
     terrain: Terrain
     motion: Motion
 
@@ -59,12 +62,12 @@ def simulate(cfg: SimulationConfig, seed: int, name: str = "synthetic") -> Simul
         attitude=(simulate_ins(cfg.sensors, motion, rng_ins) if cfg.sensors.heading_source == "ins"
                   else None),
         fixes=simulate_fixes(cfg.fixes, motion, ping_time_s, rng_fixes),
-        true_poses=motion.poses(ping_time_s),
         meta={"name": name, "source": "bathyslam simulator", "seed": seed,
               "vertical_reference": "sea surface (simulated)",
               "simulation": cfg.model_dump(mode="json"), "mbes_stats": stats},
     )
-    return SimulationResult(survey=survey, terrain=terrain, motion=motion)
+    return SimulationResult(survey=survey, truth=Truth(poses=motion.poses(ping_time_s)),
+                            terrain=terrain, motion=motion)
 
 
 def _check_on_grid(terrain: Terrain, track_xy: np.ndarray, cfg: SimulationConfig) -> None:
