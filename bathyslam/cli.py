@@ -218,17 +218,8 @@ def run(config: Path = ConfigArgument,
     continues with --resume.
 
     Example: python -m bathyslam run configs/synthetic.yaml -o runs/demo --set seed=3"""
-    from bathyslam.pipeline import run as run_pipeline
-
-    cfg = _load(config, overrides)
-    if resume and output is None:
-        raise BathyslamError("--resume needs -o/--output: the folder of the run to continue")
-    run_dir = output or cfg.output.root / f"{cfg.name}-{datetime.now():%Y%m%d-%H%M%S}"
-    again = ["run", str(config), "-o", str(run_dir), *_sets(overrides),
-             *(["--no-viz"] if no_viz else []), "--resume"]
-    report = _with_status(cfg, run_dir, lambda notify: run_pipeline(
-        cfg, Path(run_dir), visualise=not no_viz, notify=notify, resume=resume), again)
-    _print_run(cfg, report, run_dir)
+    run_dir = _pipeline("run", config, output, overrides, resume, visualise=not no_viz,
+                        flags=["--no-viz"] if no_viz else [])
     if view and not no_viz:
         from bathyslam.viz import spawn_viewer, viewer_available
 
@@ -385,17 +376,29 @@ def loops(config: Path = ConfigArgument,
     """Survey -> DR -> keyframes -> PCSS detection: loops.csv, PR curve and AP (with truth).
 
     Example: python -m bathyslam loops configs/synthetic_shallow.yaml -o runs/loops"""
+    _pipeline("loops", config, output, overrides, resume, visualise=False,
+              stop_after="detection")
+
+
+def _pipeline(command: str, config: Path, output: Optional[Path],
+              overrides: Optional[List[str]], resume: bool, *, visualise: bool,
+              stop_after: str | None = None, flags: list[str] = ()) -> Path:
+    """`run` and `loops`: the pipeline into a run folder (default:
+    runs/<config name>[-loops]-<date>-<time>) under a status line, then its tables; returns
+    the folder. `flags` are the command's options a `--resume` must repeat."""
     from bathyslam.pipeline import run as run_pipeline
 
     cfg = _load(config, overrides)
     if resume and output is None:
         raise BathyslamError("--resume needs -o/--output: the folder of the run to continue")
-    run_dir = output or cfg.output.root / f"{cfg.name}-loops-{datetime.now():%Y%m%d-%H%M%S}"
-    again = ["loops", str(config), "-o", str(run_dir), *_sets(overrides), "--resume"]
+    stem = cfg.name if command == "run" else f"{cfg.name}-{command}"
+    run_dir = Path(output or cfg.output.root / f"{stem}-{datetime.now():%Y%m%d-%H%M%S}")
+    again = [command, str(config), "-o", str(run_dir), *_sets(overrides), *flags, "--resume"]
     report = _with_status(cfg, run_dir, lambda notify: run_pipeline(
-        cfg, Path(run_dir), visualise=False, notify=notify, stop_after="detection",
+        cfg, run_dir, visualise=visualise, notify=notify, stop_after=stop_after,
         resume=resume), again)
     _print_run(cfg, report, run_dir)
+    return run_dir
 
 
 @app.command("benchmark")

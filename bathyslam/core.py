@@ -1,5 +1,5 @@
 """The SLAM core: keyframes in, loops searched where the current estimate puts them, iSAM2
-updated as they arrive (DESIGN.md: detection, verification, pose graph).
+updated as they arrive (docs/design.md: detection, verification, pose graph).
 
 Keyframes come in survey order, in windows of `graph.window_keyframes`. For each window:
 its keyframes join the graph with their odometry factors and are placed by composing that

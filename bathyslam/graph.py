@@ -45,7 +45,7 @@ class Edge:
     covariance: np.ndarray  # (6, 6) [rot, trans]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class GraphResult:
     """Optimised keyframe poses and how the solve went."""
 
@@ -264,7 +264,8 @@ class PoseGraph:
         n = len(self.initial)
         if n == 0:  # no keyframes (a survey too short or too sparse): nothing to solve
             none, no = np.zeros((0, 4, 4)), np.zeros(0, dtype=bool)
-            return GraphResult(none, none, 0.0, 0.0, np.zeros(0), no, no)
+            return GraphResult(poses=none, online_poses=none, initial_error=0.0, final_error=0.0,
+                               loop_weights=np.zeros(0), kept=no, lone=no)
         online = self._isam.calculateEstimate()
         out = solve_batch(self._parts(), online, support_keyframes=self.support_keyframes)
         poses = _poses(out.values, n)

@@ -1,4 +1,4 @@
-"""The corrected map (DESIGN.md, Pose graph and Evaluation): every ping's pose from the
+"""The corrected map (docs/design.md, Pose graph and Evaluation): every ping's pose from the
 keyframe corrections, re-georeferenced soundings, map consistency error and depth images.
 
 A ping between keyframes a and b is carried from each by its DR motion (C_a T_dr, C_b T_dr

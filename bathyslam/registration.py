@@ -1,4 +1,4 @@
-"""Loop verification (DESIGN.md, Verification): register two keyframes' full crops, accept
+"""Loop verification (docs/design.md, Verification): register two keyframes' full crops, accept
 or reject the loop, and give the loop factor's relative pose and 6x6 covariance.
 
 Coarse: a masked normalised cross-correlation of the two crops' height grids finds the
@@ -33,7 +33,7 @@ from bathyslam.geometry import extent, height_grid, transform
 _NORMAL_NEIGHBOURS = 10
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class Verification:
     """Outcome of registering keyframe j (source) onto keyframe i (target)."""
 
@@ -83,6 +83,17 @@ def overlapping(ref_shape: tuple[int, int], mov_shape: tuple[int, int],
                                        for (lo, hi), (r0, r1) in zip(lags, reach)]
 
 
+def ncc_terms(n: np.ndarray, sf: np.ndarray, sg: np.ndarray, sff: np.ndarray, sgg: np.ndarray,
+              sfg: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """From the sums over each overlap (its count n, of f, g, f^2, g^2 and f g): the
+    co-moment, the root of the product of the two moments (the NCC is their ratio), and the
+    count kept at least 1 (a divisor)."""
+    safe = np.maximum(n, 1.0)
+    var_f = np.maximum(sff - sf * sf / safe, 0.0)
+    var_g = np.maximum(sgg - sg * sg / safe, 0.0)
+    return sfg - sf * sg / safe, np.sqrt(var_f * var_g), safe
+
+
 def masked_ncc(ref: np.ndarray, ref_mask: np.ndarray, mov: np.ndarray, mov_mask: np.ndarray,
                lags: tuple[tuple[int, int], tuple[int, int]] | None = None
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -114,11 +125,8 @@ def masked_ncc(ref: np.ndarray, ref_mask: np.ndarray, mov: np.ndarray, mov_mask:
     n = np.round(xcorr(F_m, G_m))
     sf, sg = xcorr(F_f, G_m), xcorr(F_m, G_g)
     sff, sgg, sfg = xcorr(F_ff, G_m), xcorr(F_m, G_gg), xcorr(F_f, G_g)
-    safe = np.maximum(n, 1.0)
-    var_f = np.maximum(sff - sf * sf / safe, 0.0)
-    var_g = np.maximum(sgg - sg * sg / safe, 0.0)
-    den = np.sqrt(var_f * var_g)
-    ncc = np.where(den > 1e-12 * np.maximum(sff, 1.0), (sfg - sf * sg / safe) / np.maximum(den, 1e-300), 0.0)
+    cov, den, safe = ncc_terms(n, sf, sg, sff, sgg, sfg)
+    ncc = np.where(den > 1e-12 * np.maximum(sff, 1.0), cov / np.maximum(den, 1e-300), 0.0)
     return ncc, n, (sf - sg) / safe
 
 
@@ -334,9 +342,10 @@ def verify(target: PlacedCrop, source: PlacedCrop, max_shift_m: float, *,
 
     def result(accepted, reason, T, cov=none, al=None, degenerate=0):
         corr = float(np.linalg.norm(T[:2, 3] - T_dr[:2, 3]))
-        return Verification(accepted, reason, T, cov, al.overlap if al else 0.0,
-                            al.fitness if al else 0.0, al.rmse_m if al else np.inf, corr,
-                            degenerate, time.perf_counter() - start)
+        return Verification(accepted=accepted, reason=reason, T=T, covariance=cov,
+                            overlap=al.overlap if al else 0.0, fitness=al.fitness if al else 0.0,
+                            rmse_m=al.rmse_m if al else np.inf, correction_m=corr,
+                            degenerate=degenerate, seconds=time.perf_counter() - start)
 
     coarse = coarse_offset(target.world(), source.world(), cell, max_shift_m, cfg.min_overlap)
     if coarse is None:

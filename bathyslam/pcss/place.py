@@ -24,6 +24,7 @@ from scipy import fft, ndimage
 from bathyslam.candidates import Candidate
 from bathyslam.config import PcssConfig, PlaceConfig
 from bathyslam.geometry import height_grid
+from bathyslam.registration import ncc_terms
 
 
 _R_MAX = 1.0 - 1e-6  # NCC clipped below 1 so that its Fisher z stays finite (in float32)
@@ -175,14 +176,11 @@ def _best_shift(A: np.ndarray, B: np.ndarray, need: float, allowed: np.ndarray |
                       A[1] * B[1]])
     n, sf, sg, sff, sgg, sfg = fft.irfft2(prods, s=(F, F), axes=(-2, -1))
     n = np.round(n)
-    safe = np.maximum(n, 1.0)
-    var_f = np.maximum(sff - sf * sf / safe, 0.0)
-    var_g = np.maximum(sgg - sg * sg / safe, 0.0)
-    den = np.sqrt(var_f * var_g)
+    cov, den, _ = ncc_terms(n, sf, sg, sff, sgg, sfg)
     ok = (n >= need) & (den > 1e-12)
     if allowed is not None:
         ok &= allowed
-    ncc = np.clip((sfg - sf * sg / safe) / np.maximum(den, 1e-30), -_R_MAX, _R_MAX)
+    ncc = np.clip(cov / np.maximum(den, 1e-30), -_R_MAX, _R_MAX)
     # significance of the correlation (Fisher z times sqrt(n - 3)): a peak NCC over few cells
     # is weaker evidence than the same NCC over many
     z = np.where(ok, np.arctanh(ncc) * np.sqrt(np.maximum(n - 3.0, 0.0)), -np.inf)
