@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -28,7 +27,9 @@ from bathyslam.pcss.detector import FeatureCache, detect, score_pairs
 from bathyslam.pcss.features import MAP_NAMES
 from bathyslam.pcss.place import PlaceScorer
 from bathyslam.pcss.similarity import Similarity
-from bathyslam.pipeline import Prepared, Run
+from bathyslam.dataset import open_survey
+from bathyslam.evaluation.evaluator import RunEvaluator
+from bathyslam.pipeline import Notify, Prepared, Run
 from bathyslam.submaps import build_keyframes
 
 # PCSS ablations that re-weigh the six S of the configured run: name -> maps summed into Gamma
@@ -41,7 +42,6 @@ MAP_SUBSETS = {
 }
 QUICK_PAIRS, FULL_PAIRS = 30, 400
 SINGLE_PING_M = 30  # a single ping's crop holds tens of points (< M = 100); pings with fewer score -inf
-Notify = Callable[[str, "dict | None"], None]
 
 
 def _pcss_scores(keyframes, pcss_cfg, pairs, pool, feats=None):
@@ -168,7 +168,8 @@ class FixedProposals:
                 for i, q in pairs]
 
 
-def _slam_row(run: Run, prep: Prepared, pool, *, name: str, detector=None) -> dict:
+def _slam_row(run: Run, prep: Prepared, evaluator: RunEvaluator, pool, *, name: str,
+              detector=None) -> dict:
     """One method's loops through the SLAM core (verification, graph) and the map, in a run
     folder of its own; ATE and consistency. A method's fixed proposals go through alone
     (without the core's place search)."""
@@ -176,25 +177,23 @@ def _slam_row(run: Run, prep: Prepared, pool, *, name: str, detector=None) -> di
         "pcss": run.config.pcss.model_copy(update={"place_search": False})})
     row = Run(config, run.run_dir / name)
     result = row.slam(prep, pool, detector=detector)
-    poses = row.corrected(prep, result)
-    row.mapping(prep, poses)
-    traj = run.evaluator.trajectories(prep.dr.poses, poses, prep.dr.distance_m,
-                                      result.graph.poses)
-    mp, graph = row.log.stages["mapping"], row.log.stages["graph"]
+    mapped = row.mapping(prep, row.corrected(prep, result))
     return {"loops_proposed": int(sum(r.is_loop for r in result.loops)),
-            "loops_kept": graph["loops_kept"],
-            "ate_rmse_m": traj["optimised"]["ate_rmse_m"],
-            "consistency_mean_m": mp["after"]["consistency_mean_m"],
-            "dr_ate_rmse_m": traj["dr"]["ate_rmse_m"],
-            "dr_consistency_mean_m": mp["before"]["consistency_mean_m"]}
+            "loops_kept": int(result.graph.kept.sum()),
+            "ate_rmse_m": evaluator.ate_rmse_m(mapped.poses),
+            "consistency_mean_m": mapped.after.mean_m,
+            "dr_ate_rmse_m": evaluator.ate_rmse_m(prep.dr.poses),
+            "dr_consistency_mean_m": mapped.before.mean_m}
 
 
-def slam_table(run: Run, prep: Prepared, pool, quick: bool) -> dict[str, dict]:
+def slam_table(run: Run, prep: Prepared, evaluator: RunEvaluator, pool, quick: bool
+               ) -> dict[str, dict]:
     """The SLAM core as it runs (PCSS, searching in its current estimate), then every
     method (PCSS too) given the same DR-frame candidates and proposing its top ones, as
     many as PCSS proposes there (the strongest 20 with --quick), through the same core."""
     cfg = run.config
-    rows = {} if quick else {"PCSS, online search": _slam_row(run, prep, pool, name="slam-online")}
+    rows = {} if quick else {"PCSS, online search": _slam_row(run, prep, evaluator, pool,
+                                                                 name="slam-online")}
     features = pool.map(FeatureCache(cfg.pcss), [kf.points for kf in prep.keyframes])
     dr = prep.dr
     cand = detect(prep.keyframes, features, cfg.resolved().pcss,
@@ -218,7 +217,7 @@ def slam_table(run: Run, prep: Prepared, pool, quick: bool) -> dict[str, dict]:
         top = ranked[scores[ranked] > 0] if name != "PCSS" else ranked  # 0: the method found nothing
         proposals = {(int(pairs[k, 0]), int(pairs[k, 1])): float(scores[k]) for k in top}
         slug = name.split(" ")[0].lower()
-        rows[name] = _slam_row(run, prep, pool, name=f"slam-{slug}",
+        rows[name] = _slam_row(run, prep, evaluator, pool, name=f"slam-{slug}",
                                detector=FixedProposals(proposals, cfg.pcss, run.d))
     return rows
 
@@ -233,13 +232,15 @@ def benchmark(configs: list[BathySlamConfig], out_dir: Path, quick: bool = False
         name = config.name
         config = config.model_copy(update={"mapping": config.mapping.model_copy(
             update={"write_ply": False})})  # keeps the name; the PLY maps are not needed here
-        run = Run(config, out_dir / name, notify)
-        prep = run.prepare()
-        if run.evaluator is None:
+        opened = open_survey(config)
+        if opened.truth is None:
             results["surveys"][name] = {"error": "no ground truth: the protocol needs it"}
             continue
+        run = Run(config, out_dir / name, notify)
+        prep = run.prepare(opened)
+        evaluator = RunEvaluator(run.config, opened.truth.poses, prep.pings)
         rng = np.random.default_rng([config.seed, 8])
-        pairs, labels = balanced_pairs(run.evaluator.truth[prep.pings, :2, 3], prep.pings, run.d,
+        pairs, labels = balanced_pairs(opened.truth.poses[prep.pings, :2, 3], prep.pings, run.d,
                                        config.pcss.exclude_recent_pings, rng,
                                        max_per_class=QUICK_PAIRS if quick else FULL_PAIRS)
         if not len(pairs):
@@ -249,7 +250,7 @@ def benchmark(configs: list[BathySlamConfig], out_dir: Path, quick: bool = False
             continue
         with executor(config.compute) as pool:
             methods = detector_table(run, prep, pairs, pool, quick)
-            slam = slam_table(run, prep, pool, quick)
+            slam = slam_table(run, prep, evaluator, pool, quick)
         curves = {k: (m["scores"], labels) for k, m in methods.items() if "scores" in m}
         plot_pr(curves, out_dir / f"pr_{name}.png", f"loop detection on {name}, paper protocol")
         free = {k: (m["free_scores"], labels) for k, m in methods.items() if "scores" in m}

@@ -241,13 +241,13 @@ def _with_status(cfg, run_dir: Path, work, again: list[str]):
 
     try:
         with console.status(f"running {cfg.name} into {run_dir} ...") as status:
-            def notify(stage: str, entry: dict | None) -> None:
-                if entry is None:
-                    status.update(f"{stage} ...")
-                elif "said" in entry:
-                    console.log(entry["said"], markup=False, highlight=False)
+            def notify(event) -> None:
+                if event.kind == "running":
+                    status.update(f"{event.text} ...")
+                elif event.kind == "said":
+                    console.log(event.text, markup=False, highlight=False)
                 else:
-                    console.log(f"{stage} done in {entry['seconds']:.1f} s")
+                    console.log(f"{event.text} done in {event.seconds:.1f} s")
 
             return work(notify)
     except Interrupted as err:
@@ -420,9 +420,9 @@ def benchmark_cmd(configs: List[Path] = typer.Argument(..., metavar="CONFIG...",
     cfgs = [_load(c, overrides) for c in configs]
     out_dir = output or Path("runs") / f"benchmark-{datetime.now():%Y%m%d-%H%M%S}"
     with console.status("benchmark ...") as status:
-        def notify(stage: str, entry: dict | None) -> None:
-            if entry is None:
-                status.update(f"{stage} ...")
+        def notify(event) -> None:
+            if event.kind == "running":
+                status.update(f"{event.text} ...")
 
         command = "python -m bathyslam benchmark " + " ".join(
             [*map(str, configs), *_sets(overrides), *(["--quick"] if quick else [])])

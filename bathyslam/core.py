@@ -107,6 +107,17 @@ class Odometry:
 
 
 @dataclass(frozen=True)
+class CoreSeconds:
+    """Where the core's time went: feature maps, search (candidates and Gamma), verification
+    and the graph (iSAM2 and the final solve)."""
+
+    features: float
+    search: float
+    verification: float
+    graph: float
+
+
+@dataclass(frozen=True)
 class SlamResult:
     """What the core found: every scored pair's record, the solved graph and its factors,
     the feature maps (for evaluation) and the seconds spent per step."""
@@ -120,7 +131,7 @@ class SlamResult:
     fixes: tuple[Fix, ...]  # the fixes' factors
     loop_factors: tuple[Edge, ...]  # in the order of the records that are factors
     features: list[FeatureMaps]
-    seconds: dict[str, float]  # features, search (candidates and Gamma), verification, graph
+    seconds: CoreSeconds
     windows: int
     estimates: tuple[tuple[int, np.ndarray], ...] = ()  # per window: (keyframes so far, the
     #   iSAM2 estimate of their poses then, float32 (n, 4, 4)): the SLAM as it ran, for replay
@@ -213,7 +224,7 @@ class SlamCore:
                           absolute=self.graph.absolute, batch=self.graph.batch,
                           start=self.graph.start, fixes=self.graph.fixes,
                           loop_factors=tuple(self.graph.loops), features=features,
-                          seconds={k: round(v, 3) for k, v in self.seconds.items()},
+                          seconds=CoreSeconds(**{k: round(v, 3) for k, v in self.seconds.items()}),
                           windows=windows, estimates=tuple(estimates))
 
     def _window(self, start: int, stop: int, pings: np.ndarray, pool: Executor

@@ -72,10 +72,15 @@ class Consistency:
     cells: np.ndarray  # (C,) ids of the cells seen by >= 2 lines
     spread: np.ndarray  # (C,) std of the lines' mean depths there (m)
 
+    @property
+    def mean_m(self) -> float:
+        """The consistency error: the mean spread over the multi-line cells (NaN: none)."""
+        return float(self.spread.mean()) if len(self.spread) else float("nan")
+
     def metrics(self) -> dict:
         """Mean and RMS spread over the multi-line cells, and how many there are."""
         empty = len(self.spread) == 0
-        return {"consistency_mean_m": float("nan") if empty else float(self.spread.mean()),
+        return {"consistency_mean_m": self.mean_m,
                 "consistency_rms_m": float("nan") if empty else float(np.sqrt(np.mean(self.spread**2))),
                 "cells_multi_line": int(len(self.cells))}
 

@@ -18,7 +18,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from functools import partial
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator, Literal
 
 import numpy as np
 
@@ -41,6 +41,9 @@ from bathyslam.products import products_entry, vertical_of, write_products
 from bathyslam.report import RunReport
 from bathyslam.run_folder import PlainFolder, RunFolder
 from bathyslam.scales import for_survey
+from bathyslam.stats import (DetectionStats, GraphStats, MappingStats, NavigationStats,
+                             Stats, SubmapStats, SurveyStats, VerificationStats,
+                             VisualisationStats)
 from bathyslam.submaps import Keyframe, build_keyframes
 from bathyslam.summary import survey_summary
 from bathyslam.survey import Survey
@@ -51,44 +54,85 @@ log = logging.getLogger(__name__)
 
 STAGES = ("survey", "navigation", "submaps", "detection", "verification", "graph", "evaluation",
           "mapping", "visualisation")
-Notify = Callable[[str, "dict | None"], None]
+@dataclass(frozen=True)
+class Event:
+    """What a run tells whoever watches it: a stage (or a step's progress) `running`, a stage
+    `done` after `seconds`, or a line `said` (e.g. the scales chosen)."""
+
+    text: str
+    kind: Literal["running", "done", "said"]
+    seconds: float | None = None
+
+
+Notify = Callable[[Event], None]
+
+
+@dataclass(frozen=True)
+class StageEntry:
+    """A stage as report.json's `stages` has it: running or done, its seconds, its stats."""
+
+    status: Literal["running", "done"]
+    seconds: float = 0.0
+    stats: Stats | None = None
+
+    def as_json(self) -> dict[str, Any]:
+        return {"status": self.status, "seconds": self.seconds,
+                **(self.stats.entry() if self.stats is not None else {})}
+
+
+class Timed:
+    """A stage's slot while it runs: the body sets `stats`."""
+
+    stats: Stats | None = None
 
 
 class StageLog:
-    """Times each stage, records what it produced and tells `notify` as stages start/end."""
+    """Times each stage, keeps its statistics and tells `notify` as stages start and end."""
 
     def __init__(self, notify: Notify | None = None) -> None:
-        self.stages: dict[str, dict[str, Any]] = {}
-        self.notify = notify or (lambda name, entry: None)
+        self.stages: dict[str, StageEntry] = {}
+        self.notify = notify or (lambda event: None)
         self.current: str | None = None  # the stage running now, for an interruption's message
 
     def finished(self) -> list[str]:
-        return [name for name, e in self.stages.items() if e.get("status") == "done"]
+        return [name for name, e in self.stages.items() if e.status == "done"]
+
+    def stats(self, name: str) -> Stats | None:
+        """A finished stage's statistics (None: not run)."""
+        entry = self.stages.get(name)
+        return None if entry is None else entry.stats
 
     def running(self, name: str) -> None:
+        """Stage (or step) `name` starts."""
         self.current = name
-        self.notify(name, None)
+        self.notify(Event(name, "running"))
+
+    def start(self, name: str) -> None:
+        """Stage `name` starts, its place in the report kept from here (`record` ends it)."""
+        self.stages.setdefault(name, StageEntry(status="running"))
+        self.running(name)
 
     @contextmanager
-    def stage(self, name: str) -> Iterator[dict[str, Any]]:
-        entry: dict[str, Any] = {"status": "running"}
-        self.stages[name] = entry
-        self.running(name)
+    def stage(self, name: str) -> Iterator[Timed]:
+        slot = Timed()
+        self.start(name)
         start = time.perf_counter()
-        yield entry
-        entry["seconds"] = round(time.perf_counter() - start, 3)
-        entry["status"] = "done"
-        self.notify(name, entry)
+        yield slot
+        self.record(name, time.perf_counter() - start, slot.stats)
 
     def say(self, line: str) -> None:
         """A line for whoever watches the run (the CLI prints it), e.g. the scales chosen."""
-        self.notify(line, {"said": line})
+        self.notify(Event(line, "said"))
 
-    def record(self, name: str, seconds: float, **facts: Any) -> None:
-        """A stage timed elsewhere (the SLAM core interleaves detection, verification, graph)."""
-        entry = {"status": "done", "seconds": round(seconds, 3), **facts}
-        self.stages[name] = entry
-        self.notify(name, entry)
+    def record(self, name: str, seconds: float, stats: Stats | None = None) -> None:
+        """Stage `name` done in `seconds` (timed here, or elsewhere: the SLAM core interleaves
+        detection, verification and graph)."""
+        self.stages[name] = StageEntry(status="done", seconds=round(seconds, 3), stats=stats)
+        self.notify(Event(name, "done", round(seconds, 3)))
+
+    def as_json(self) -> dict[str, dict[str, Any]]:
+        """report.json's `stages`: built here, from the stages' statistics, and nowhere else."""
+        return {name: e.as_json() for name, e in self.stages.items()}
 
     def progress(self, stage: str, what: str) -> Callable[[int, int], None]:
         """A (done, total) callback that tells `notify` the count, elapsed time and ETA."""
@@ -97,7 +141,7 @@ class StageLog:
         def report(k: int, n: int) -> None:
             elapsed = time.perf_counter() - start
             eta = f", ETA {elapsed / k * (n - k):.0f} s" if k else ""
-            self.notify(f"{stage}: {what} {k:,}/{n:,} ({elapsed:.0f} s{eta})", None)
+            self.notify(Event(f"{stage}: {what} {k:,}/{n:,} ({elapsed:.0f} s{eta})", "running"))
         return report
 
 
@@ -203,37 +247,37 @@ class Run:
         """Stages survey (`opened` if it was read already), navigation and submaps; the
         config's "auto" scales are set from the survey first (`scales.for_survey`). With
         truth, the evaluator gets it; the stages do not."""
-        with self.log.stage("survey") as entry:
-            data, truth = _mappable(open_survey(self.config)) if opened is None else opened
+        with self.log.stage("survey") as stage:
+            data, truth = _mappable(opened or open_survey(self.config))
             self.config, line = for_survey(self.config, data)
             if line:
                 self.log.say(line)
             cfg = self.config
             self.report["survey"] = survey_summary(data, truth,
                                                    threads=local_workers(cfg.compute))
-            entry.update(pings=data.n_pings, soundings=data.n_soundings)
+            stage.stats = SurveyStats(pings=data.n_pings, soundings=data.n_soundings)
             if truth is not None:
                 write_tum(self.folder.path("trajectory_truth.tum"), data.ping_time_s,
                           truth.poses)
-        with self.log.stage("navigation") as entry:
+        with self.log.stage("navigation") as stage:
             dr = dead_reckon(data, cfg.navigation)
             write_tum(self.folder.path("trajectory_dr.tum"), data.ping_time_s, dr.poses)
-            entry.update(mode=dr.mode, distance_m=round(float(dr.distance_m[-1]), 2),
-                         jumps=len(dr.jumps), largest_jump_m=round(float(dr.jump_sizes_m.max(
-                             initial=0.0)), 2))
-        with self.log.stage("submaps") as entry:
+            stage.stats = NavigationStats(
+                mode=dr.mode, distance_m=round(float(dr.distance_m[-1]), 2), jumps=len(dr.jumps),
+                largest_jump_m=round(float(dr.jump_sizes_m.max(initial=0.0)), 2))
+        with self.log.stage("submaps") as stage:
             threads = local_workers(cfg.compute)
             world = data.world_soundings(dr.poses, threads=threads)
             keyframes, skipped = build_keyframes(data, dr.poses, dr.distance_m, cfg.submaps,
                                                  cfg.seed, world=world, breaks=dr.jumps,
                                                  threads=threads)
-            entry.update(keyframes=len(keyframes), skipped_too_few_points=skipped)
-            if len(keyframes) < 2:
-                entry["no_loops_because"] = (
-                    f"{len(keyframes)} keyframe(s): {dr.distance_m[-1]:.0f} m of track, "
-                    f"keyframes every {cfg.submaps.keyframe_spacing_m:g} m need "
-                    f"{cfg.submaps.min_points} soundings each ({skipped} had fewer); the map is "
-                    f"the dead-reckoned one")
+            why = None if len(keyframes) >= 2 else (
+                f"{len(keyframes)} keyframe(s): {dr.distance_m[-1]:.0f} m of track, "
+                f"keyframes every {cfg.submaps.keyframe_spacing_m:g} m need "
+                f"{cfg.submaps.min_points} soundings each ({skipped} had fewer); the map is "
+                f"the dead-reckoned one")
+            stage.stats = SubmapStats(keyframes=len(keyframes), skipped_too_few_points=skipped,
+                                      no_loops_because=why)
         prep = Prepared(survey=data, dr=dr, keyframes=keyframes, world_dr=world)
         if truth is not None:
             self.evaluator = RunEvaluator(cfg, truth.poses, prep.pings)
@@ -263,43 +307,20 @@ class Run:
         result = core.run(prep.keyframes, pool, progress=self.log.progress("slam", "keyframe"),
                           feature_progress=self.log.progress("detection", "feature maps"))
         s, loops, n_kf = result.seconds, result.loops, len(prep.keyframes)
-        n = counts(loops)
         top_k, per_query = search_caps(cfg)
-        self.log.record("detection", s["features"] + s["search"], feature_seconds=s["features"],
-                        retrieval_top_k=top_k,
-                        pairs_scored=len(loops), loops=len(loops) - n["no loop"],
-                        pairs_per_keyframe=round(len(loops) / max(n_kf, 1), 2),
-                        windows=result.windows,
-                        place_proposals=sum(r.place_score is not None for r in loops),
-                        place_past_gate=sum(r.past_gate for r in loops))
+        self.log.record("detection", s.features + s.search,
+                        DetectionStats.of(result, keyframes=n_kf, retrieval_top_k=top_k))
+        n = counts(loops)
         closed = n["accepted"] + n["dropped"] if core.verifier is not None else 0
         if n_kf >= 2 and closed == 0 and (core.verifier is not None or n["no loop"] == len(loops)):
             self.report["no_loops_because"] = _why_no_loops(prep, loops, cfg)
-        verified = [r for r in loops if r.verification is not None]
-        if core.verifier is not None:  # verification on
-            self.log.record("verification", s["verification"], max_per_query=per_query,
-                            verified=len(verified),
-                            accepted=n["accepted"] + n["dropped"], rejected=n["rejected"],
-                            reasons=rejection_reasons(loops),
-                            seconds_per_loop=round(s["verification"] / len(verified), 4)
-                            if verified else 0.0)
         if core.verifier is None:
             return result  # loops proposed, not closed: the graph is the DR chain
+        self.log.record("verification", s.verification,
+                        VerificationStats.of(result, max_per_query=per_query))
         _warn_past_gate([r for r in loops if r.past_gate and r.is_factor], cfg)
-        g, absolute = result.graph, result.absolute
-        self.log.record("graph", s["graph"], keyframes=n_kf, odometry_factors=len(result.odometry),
-                        tilt_factor_sigma_deg=(None if absolute.tilt_rad is None
-                                               else float(np.degrees(absolute.tilt_rad))),
-                        depth_factor_sigma_m=absolute.depth_m,
-                        loop_factors=len(g.loop_weights), loops_dropped=int(np.sum(~g.kept)),
-                        loops_lone=int(np.sum(g.lone)),
-                        loops_kept=int(np.sum(g.kept)), initial_error=g.initial_error,
-                        final_error=g.final_error,
-                        loops_down_weighted=int(np.sum(g.loop_weights[g.kept] < 0.5)),
-                        heading=None if g.heading is None else g.heading.summary(),
-                        calibration=None if g.calibration is None else g.calibration.summary(),
-                        fixes=[f.summary() for f in g.fixes])
-        core.graph.write_g2o(self.folder.path("graph.g2o"), g)
+        self.log.record("graph", s.graph, GraphStats.of(result))
+        core.graph.write_g2o(self.folder.path("graph.g2o"), result.graph)
         return result
 
     @staticmethod
@@ -319,34 +340,36 @@ class Run:
         `alongside`, not the time they ran beside it."""
         cfg, data, dr = self.config.mapping, prep.survey, prep.dr
         with ThreadPoolExecutor(2) as side:
-            with self.log.stage("mapping") as entry:
-                cell = cfg.cell_frac * self.d  # the consistency grid's
-                lines = survey_lines(dr.poses, dr.distance_m, cfg, self.d) \
-                    if data.ping_file is None else data.ping_file  # line files: one line each
-                fields = SoundingFields.of(data, lines)  # once for both maps: 0.3 GiB at 100 %
-                files = [side.submit(self._write_map, "before", data, prep.world_dr, dr.poses,
-                                     fields)]
-                write_tum(self.folder.path("trajectory_optimized.tum"), data.ping_time_s, poses)
-                files.append(side.submit(write_track, self.folder.path, data, dr.poses, poses,
-                                         lines))
-                world = data.world_soundings(poses, threads=local_workers(self.config.compute))
-                files.append(side.submit(self._write_map, "after", data, world, poses, fields,
-                                         laz=cfg.write_laz))
-                before = consistency(prep.world_dr, lines, data.ping_offsets, cell)
-                after = consistency(world, lines, data.ping_offsets, cell)
-                grids = map_grids(prep.world_dr, world, before, after)
-                plot_maps(grids, before, after, self.folder.path("map_before_after.png"),
-                          title=f"{self.config.name}: map before and after loop closure")
-                entry.update(survey_lines=int(lines.max()) + 1, cell_m=cell,
-                             before=before.metrics(), after=after.metrics())
+            self.log.start("mapping")
+            start = time.perf_counter()
+            cell = cfg.cell_frac * self.d  # the consistency grid's
+            lines = survey_lines(dr.poses, dr.distance_m, cfg, self.d) \
+                if data.ping_file is None else data.ping_file  # line files: one line each
+            fields = SoundingFields.of(data, lines)  # once for both maps: 0.3 GiB at 100 %
+            files = [side.submit(self._write_map, "before", data, prep.world_dr, dr.poses,
+                                 fields)]
+            write_tum(self.folder.path("trajectory_optimized.tum"), data.ping_time_s, poses)
+            files.append(side.submit(write_track, self.folder.path, data, dr.poses, poses,
+                                     lines))
+            world = data.world_soundings(poses, threads=local_workers(self.config.compute))
+            files.append(side.submit(self._write_map, "after", data, world, poses, fields,
+                                     laz=cfg.write_laz))
+            before = consistency(prep.world_dr, lines, data.ping_offsets, cell)
+            after = consistency(world, lines, data.ping_offsets, cell)
+            grids = map_grids(prep.world_dr, world, before, after)
+            plot_maps(grids, before, after, self.folder.path("map_before_after.png"),
+                      title=f"{self.config.name}: map before and after loop closure")
+            seconds = time.perf_counter() - start
             mapped = Mapped(poses=poses, world=world, before=before, after=after, grids=grids)
             if alongside is not None:
                 alongside(mapped)
             start = time.perf_counter()
             written = [name for f in files for name in f.result()]
-            entry["seconds"] = round(entry["seconds"] + time.perf_counter() - start, 3)
-            entry["products"] = products_entry(data, cfg.grid_cell_m,
-                                               vertical_of(data, cfg.vertical), written)
+            seconds += time.perf_counter() - start
+            self.log.record("mapping", seconds, MappingStats(
+                survey_lines=int(lines.max()) + 1, cell_m=cell, before=before, after=after,
+                products=products_entry(data, cfg.grid_cell_m, vertical_of(data, cfg.vertical),
+                                        written)))
         return mapped
 
     def _write_map(self, name: str, data: Survey, world: np.ndarray, poses: np.ndarray,
@@ -394,7 +417,7 @@ class Run:
         from bathyslam.viz import Scene, write_recording
 
         data = prep.survey
-        with self.log.stage("visualisation") as entry:
+        with self.log.stage("visualisation") as stage:
             traj = {"dr": prep.dr.poses[:, :3, 3], "optimised": mapped.poses[:, :3, 3]}
             if self.evaluator is not None:
                 traj["truth"] = self.evaluator.truth[:, :3, 3]
@@ -409,18 +432,18 @@ class Run:
             rrd = write_recording(self.folder.path("recording.rrd"), scene,
                                   max_points=self.config.mapping.recording_points,
                                   seed=self.config.seed)
-            entry.update(path=str(self.run_dir / "recording.rrd"),
-                         megabytes=round(rrd.stat().st_size / 2**20, 1))
+            stage.stats = VisualisationStats(path=str(self.run_dir / "recording.rrd"),
+                                             megabytes=round(rrd.stat().st_size / 2**20, 1))
 
     def summary(self) -> RunReport:
         """The report so far, typed."""
-        return RunReport.from_dict({**self.report, "stages": self.log.stages})
+        return RunReport.from_dict({**self.report, "stages": self.log.as_json()})
 
     def finish(self, result: SlamResult, truth: LoopTruth | None, last: int) -> dict:
         """loops.csv and report.json (stages, timings, metrics), and the folder committed;
         returns the report."""
         write_loops_csv(self.folder.path("loops.csv"), result.loops, truth)
-        self.report["stages"] = self.log.stages
+        self.report["stages"] = self.log.as_json()
         self.report["skipped_stages"] = [s for s in STAGES[:last + 1] if s not in self.log.stages]
         if not self.report["evaluation"]:
             del self.report["evaluation"]

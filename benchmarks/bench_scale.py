@@ -68,12 +68,12 @@ def child(run_dir: str, overrides: list[str]) -> None:
             peak[current[0]] = max(peak.get(current[0], 0), rss)
             time.sleep(1.0)  # reading smaps costs CPU: sparse enough not to slow the run
 
-    def notify(stage: str, entry: dict | None) -> None:
-        if entry is None and stage in STAGES:
-            current[0] = stage
-        if entry is not None or stage in STAGES:
-            print(f"[{time.strftime('%H:%M:%S')}] {stage}{' done' if entry else ''}",
-                  file=sys.stderr, flush=True)
+    def notify(event) -> None:
+        if event.kind == "running" and event.text in STAGES:
+            current[0] = event.text
+        if event.kind == "done" or event.text in STAGES:
+            print(f"[{time.strftime('%H:%M:%S')}] {event.text}"
+                  f"{' done' if event.kind == 'done' else ''}", file=sys.stderr, flush=True)
 
     threading.Thread(target=sample, daemon=True).start()
     t0 = time.perf_counter()

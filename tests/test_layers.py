@@ -25,7 +25,7 @@ LAYERS = [
                 "bathyslam.heading", "bathyslam.graph", "bathyslam.uncertainty",
                 "bathyslam.mapping", "bathyslam.products", "bathyslam.track",
                 "bathyslam.run_folder"]),
-    ("core", ["bathyslam.window", "bathyslam.journal", "bathyslam.core"]),
+    ("core", ["bathyslam.window", "bathyslam.journal", "bathyslam.core", "bathyslam.stats"]),
     ("evaluation", ["bathyslam.evaluation", "bathyslam.loop_table", "bathyslam.report",
                     "bathyslam.summary", "bathyslam.viz"]),
     ("run", ["bathyslam.pipeline"]),

@@ -92,14 +92,14 @@ def small_run(tmp_path_factory):
 
 def test_loops_fix_the_trajectory_and_the_map(small_run):
     r, ev = small_run.run, small_run.run.report["evaluation"]
-    assert r.log.stages["verification"]["accepted"] >= 40
+    assert r.log.stats("verification").accepted >= 40
     assert ev["loops"]["verified"]["error_over_0p1d"] == 0
     assert ev["optimised"]["ate_rmse_m"] <= 0.1 * ev["dr"]["ate_rmse_m"]
     # the jumps are no DVL error: a calibration fitted to them (an 18 % scale, 31 m ATE)
     # lies far outside its prior and is disowned
-    assert r.log.stages["graph"]["calibration"]["disowned"]
-    mp = r.log.stages["mapping"]
-    assert mp["after"]["consistency_mean_m"] <= 0.5 * mp["before"]["consistency_mean_m"]
+    assert r.log.stats("graph").calibration.disowned
+    mp = r.log.stats("mapping")
+    assert mp.after.mean_m <= 0.5 * mp.before.mean_m
 
 
 def test_the_recording_is_made_while_the_map_files_are_written(small_run):
@@ -118,10 +118,11 @@ def test_the_recording_is_made_while_the_map_files_are_written(small_run):
     entry = r.log.stages["mapping"]
     assert len(got) == 1 and got[0] is mapped
     assert np.array_equal(mapped.world, small_run.mapped.world)
-    assert entry["seconds"] <= took - 1.4
-    assert set(entry["products"]["files"]) == {"map_before.tif", "map_after.tif",
-                                               "soundings_after.laz", "navigation_after.csv"}
-    assert all(r.folder.path(f).stat().st_size > 0 for f in entry["products"]["files"])
+    assert entry.seconds <= took - 1.4
+    files = entry.stats.products["files"]
+    assert set(files) == {"map_before.tif", "map_after.tif", "soundings_after.laz",
+                          "navigation_after.csv"}
+    assert all(r.folder.path(f).stat().st_size > 0 for f in files)
 
 
 def test_the_graph_holds_each_keyframe_at_the_depth_its_sensor_measured(small_run):
@@ -222,7 +223,7 @@ def test_the_place_search_finds_revisits_past_an_understated_gate(tmp_path, capl
     assert "past the navigation gate" in caplog.text
     rows = list(csv.DictReader(open(write_loops_csv(tmp_path / "loops.csv", done.result.loops))))
     assert sum(row["past_gate"] == "yes" for row in rows) == len(past)
-    assert done.run.log.stages["detection"]["place_past_gate"] == len(past)
+    assert done.run.log.stats("detection").place_past_gate == len(past)
 
 
 def test_records_carry_every_verdict_consistently(small_run):

@@ -101,6 +101,10 @@ class RunEvaluator:
                  "position_free_protocol": evaluate(free, labels, cfg.score_threshold)},
                 {"paper protocol": (paper, labels), "position-free protocol": (free, labels)})
 
+    def ate_rmse_m(self, poses: np.ndarray) -> float:
+        """The absolute trajectory error (RMSE, m) of every ping's pose."""
+        return ate(poses, self.truth)["ate_rmse_m"]
+
     def trajectories(self, dr_poses: np.ndarray, poses: np.ndarray, distance_m: np.ndarray,
                      keyframe_poses: np.ndarray) -> dict:
         delta = 10 * self.config.submaps.keyframe_spacing_m
