@@ -6,6 +6,7 @@ demo: setup
 	$(PY) -m bathyslam run configs/synthetic.yaml
 
 test: setup
+	$(PY) -m ruff check bathyslam tests benchmarks scripts
 	$(PY) -m pytest -q
 
 setup:

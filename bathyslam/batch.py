@@ -76,7 +76,8 @@ class BatchGraphs:
         self._odometry_rot = [clean_pose(e.T).rotation() for e in odometry]
         self._odometry_noise = [noise_model(c, None) for c in covariances]
         self._loop_rot = [clean_pose(e.T).rotation() for e in loops]
-        self._loop_noise = {robust: [noise_model(e.covariance, cfg if robust else None) for e in loops]
+        self._loop_noise = {robust: [noise_model(e.covariance, cfg if robust else None)
+                                     for e in loops]
                             for robust in (True, False)}
         self._odometry_t = np.array([e.T[:3, 3] for e in odometry]).reshape(-1, 3)
         self._loop_T = np.array([e.T for e in loops]).reshape(-1, 4, 4)
@@ -222,7 +223,8 @@ def solve_batch(parts: BatchGraphs, online, *, support_keyframes: int) -> BatchO
     if not (kept.all() and kept_fixes.all()):  # drop what the solution disowns, solve again
         graph = parts.graph(loops=kept, fixes=kept_fixes, cal=cal, heading=model)
         estimate = lm(graph, estimate)
-        weights = np.where(kept, [robust_weight(f, estimate) for f in parts._loop_factors(cal, True)],
+        weights = np.where(kept,
+                           [robust_weight(f, estimate) for f in parts._loop_factors(cal, True)],
                            weights)
         fix_weights = np.where(kept_fixes, [robust_weight(f.factor(cfg.kernel_width), estimate)
                                             for f in parts.fixes], fix_weights)

@@ -4,9 +4,10 @@ Per survey: the keyframes of its config, the paper's balanced pairs (positive < 
 negative > 2 d, apart in time), every method scored on exactly those pairs: PCSS as
 configured, the ablations (square vs cylinder crop, a single ping without accumulation, one
 feature map alone, means or variances alone, nearest vs all_pairs, surface variation vs
-quadric), the position-free place score and the baselines (Scan Context, SIFT keypoints, MapClosures when installed). Then
-the SLAM table: the SLAM core as it runs, and every method's top DR-frame candidates (as
-many as PCSS proposes) through the same core (verification and graph).
+quadric), the position-free place score and the baselines (Scan Context, SIFT keypoints,
+MapClosures when installed). Then the SLAM table: the SLAM core as it runs, and every
+method's top DR-frame candidates (as many as PCSS proposes) through the same core
+(verification and graph).
 """
 
 from __future__ import annotations
@@ -41,7 +42,8 @@ MAP_SUBSETS = {
     "PCSS variances only": ("G_var", "N_var", "C_var"),
 }
 QUICK_PAIRS, FULL_PAIRS = 30, 400
-SINGLE_PING_M = 30  # a single ping's crop holds tens of points (< M = 100); pings with fewer score -inf
+# a single ping's crop holds tens of points (< M = 100); pings with fewer score -inf
+SINGLE_PING_M = 30
 
 
 def _pcss_scores(keyframes, pcss_cfg, pairs, pool, feats=None):
@@ -56,7 +58,8 @@ def _pcss_scores(keyframes, pcss_cfg, pairs, pool, feats=None):
     S = score_pairs(pairs, feats, pcss_cfg, pool)
     t_pair = (time.perf_counter() - t0) / max(len(pairs), 1)
     positions = np.array([kf.position for kf in keyframes])
-    return S, position_free_similarities(feats, positions, pairs, pcss_cfg, pool), t_feat, t_pair, feats
+    free = position_free_similarities(feats, positions, pairs, pcss_cfg, pool)
+    return S, free, t_feat, t_pair, feats
 
 
 def _place_scores(keyframes, cfg, pairs: np.ndarray, d: float):
@@ -214,7 +217,8 @@ def slam_table(run: Run, prep: Prepared, evaluator: RunEvaluator, pool, quick: b
                                       else np.zeros(0))
     for name, scores in methods.items():
         ranked = np.argsort(-scores, kind="stable")[:n_loops]
-        top = ranked[scores[ranked] > 0] if name != "PCSS" else ranked  # 0: the method found nothing
+        # a score of 0: the method found nothing
+        top = ranked[scores[ranked] > 0] if name != "PCSS" else ranked
         proposals = {(int(pairs[k, 0]), int(pairs[k, 1])): float(scores[k]) for k in top}
         slug = name.split(" ")[0].lower()
         rows[name] = _slam_row(run, prep, evaluator, pool, name=f"slam-{slug}",
@@ -277,7 +281,8 @@ def report_markdown(results: dict) -> str:
     names = list(dict.fromkeys(m for s in surveys.values() for m in s["methods"]))
     lines = ["# Loop detection benchmark" + (" (quick)" if results["quick"] else ""), ""]
     if results.get("command"):
-        lines += [f"`{results['command']}` (AP and SLAM numbers are deterministic; timings are not)", ""]
+        lines += [f"`{results['command']}` (AP and SLAM numbers are deterministic; timings are "
+                  "not)", ""]
     lines += [f"Not benchmarked: {name} ({v['error']})." for name, v in results["surveys"].items()
               if "error" in v]
     lines += ["## Average precision, the paper's balanced protocol", "",
@@ -300,14 +305,17 @@ def report_markdown(results: dict) -> str:
             else:
                 cells += ["-", "-"]
         lines.append(f"| {m} | " + " | ".join(cells) + " |")
-    lines += ["", "## Timing (wall time on this machine; baselines describe and score in one step)", "",
-              "| survey | method | feature time per keyframe (ms) | score time per pair (ms) | total (s) |",
+    lines += ["", "## Timing (wall time on this machine; baselines describe and score in one step)",
+              "",
+              "| survey | method | feature time per keyframe (ms) | score time per pair (ms) | "
+              "total (s) |",
               "| --- | --- | ---: | ---: | ---: |"]
     for s, v in surveys.items():
         for m, e in v["methods"].items():
             if "ap" in e:
                 ft = e["feature_s_per_keyframe"]
-                lines.append(f"| {s} | {m} | {'-' if ft is None or ft != ft else f'{1000 * ft:.1f}'} | "
+                lines.append(f"| {s} | {m} | "
+                             f"{'-' if ft is None or ft != ft else f'{1000 * ft:.1f}'} | "
                              f"{1000 * e['score_s_per_pair']:.2f} | {e['total_s']:.1f} |")
     lines += ["", "## SLAM: each method's loops through the same verification and graph", "",
               "| survey | loops from | proposed | kept | ATE RMSE (m) | consistency (m) |",

@@ -289,7 +289,8 @@ def _results_table(cfg, rep) -> Table:
     if rep.pairs_scored is not None:
         table.add_row(f"loops proposed (Gamma > {cfg.pcss.score_threshold})",
                       f"{rep.loops_proposed:,} of {rep.pairs_scored:,} pairs", "")
-    for label, ap in (("paper protocol", rep.paper_ap), ("position-free protocol", rep.position_free_ap)):
+    for label, ap in (("paper protocol", rep.paper_ap),
+                      ("position-free protocol", rep.position_free_ap)):
         if ap is not None:
             table.add_row(f"detector AP, {label}", f"{ap:.3f}", "")
     for label, count, total, truth in (
@@ -407,14 +408,17 @@ def benchmark_cmd(configs: List[Path] = typer.Argument(..., metavar="CONFIG...",
                                                             "e.g. configs/synthetic.yaml"),
                   output: Optional[Path] = typer.Option(None, "-o", "--output",
                                                         help="report folder, e.g. runs/bench "
-                                                             "(default: runs/benchmark-<date>-<time>)"),
-                  quick: bool = typer.Option(False, "--quick", help="30 + 30 pairs, 20 loops per method"),
+                                                             "(default: "
+                                                             "runs/benchmark-<date>-<time>)"),
+                  quick: bool = typer.Option(False, "--quick",
+                                             help="30 + 30 pairs, 20 loops per method"),
                   overrides: Optional[List[str]] = SetOption) -> None:
     """PCSS, its ablations and the baselines on the same keyframes and pairs, per survey:
     benchmark.md (AP, timing, SLAM tables), benchmark.json and pr_<survey>.png. The SIFT and
     MapClosures baselines need the `baselines` extra (pip install 'bathyslam[baselines]').
 
-    Example: python -m bathyslam benchmark configs/synthetic.yaml configs/synthetic_shallow.yaml --quick"""
+    Example: python -m bathyslam benchmark configs/synthetic.yaml configs/synthetic_shallow.yaml
+    --quick"""
     from bathyslam.benchmark import benchmark
 
     cfgs = [_load(c, overrides) for c in configs]
@@ -433,7 +437,8 @@ def benchmark_cmd(configs: List[Path] = typer.Argument(..., metavar="CONFIG...",
 
 @app.command("dump-config")
 def dump_config_cmd(config: Path = typer.Argument(..., metavar="CONFIG",
-                                                  help="config to resolve, e.g. configs/antarctica.yaml"),
+                                                  help="config to resolve, e.g. "
+                                                       "configs/antarctica.yaml"),
                     overrides: Optional[List[str]] = SetOption) -> None:
     """Print the effective config with every default and preset value filled in: every key
     `--set` accepts; "auto" scales and format as they are for the survey it names (read for

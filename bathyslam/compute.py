@@ -312,8 +312,9 @@ def return_freed_memory() -> None:
 
 def _die_with_parent(parent: int) -> None:
     """Pool worker start: leave SIGINT to the parent (Ctrl-C reaches the whole process
-    group; the parent reports it once), let SIGTERM end the worker quietly and, on Linux, ask the kernel for SIGKILL when the
-    parent dies (kill -9 of a run left its workers computing for minutes)."""
+    group; the parent reports it once), let SIGTERM end the worker quietly and, on Linux, ask
+    the kernel for SIGKILL when the parent dies (kill -9 of a run left its workers computing
+    for minutes)."""
     import ctypes
     import signal
 

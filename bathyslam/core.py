@@ -83,10 +83,11 @@ class Odometry:
         fixes = keyframe_fixes(fixes, dr.poses, ping_time_s, pings, dr.relative_horizontal_sigma)
         distances = dr.distance_m[pings]
         knots = (drift_knots(float(distances[-1] - distances[0]), graph.scale_drift_knot_m,
-                             MAX_DRIFT_KNOTS) if graph.scale_drift_knot_m > 0 and len(pings) else ())
+                             MAX_DRIFT_KNOTS)
+                 if graph.scale_drift_knot_m > 0 and len(pings) else ())
+        walk = np.radians(1.0) ** 2 * nav.heading_walk_deg2_per_km / 1e3
         heading = HeadingModel(start_rad=np.radians(nav.heading_bias_sigma_deg),
-                               walk_rad2_per_m=np.radians(1.0) ** 2 * nav.heading_walk_deg2_per_km / 1e3,
-                               white_rad=np.radians(nav.heading_white_deg))
+                               walk_rad2_per_m=walk, white_rad=np.radians(nav.heading_white_deg))
         batch = BatchModel(covariances=tuple(e.covariance for e in batch_edges),
                            directions=track_directions(dr.poses, pings),
                            distances_m=distances - (distances[0] if len(pings) else 0.0),

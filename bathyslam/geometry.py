@@ -48,7 +48,9 @@ def wrap_angle(a: np.ndarray) -> np.ndarray:
 
 def track_length(positions: np.ndarray) -> float:
     """Length of a polyline (P, 3) in metres."""
-    return float(np.linalg.norm(np.diff(positions, axis=0), axis=1).sum()) if len(positions) else 0.0
+    if not len(positions):
+        return 0.0
+    return float(np.linalg.norm(np.diff(positions, axis=0), axis=1).sum())
 
 
 def travelled(positions: np.ndarray) -> np.ndarray:

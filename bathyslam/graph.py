@@ -95,7 +95,8 @@ def odometry_edges(poses: np.ndarray, pings: np.ndarray, relative_covariance,
     edges = []
     for k in range(1, len(pings)):
         T = np.linalg.solve(poses[k - 1], poses[k])
-        edges.append(Edge(k - 1, k, T, relative_covariance(int(pings[k - 1]), int(pings[k])) + floor))
+        edges.append(Edge(k - 1, k, T,
+                          relative_covariance(int(pings[k - 1]), int(pings[k])) + floor))
     return edges
 
 
@@ -123,7 +124,8 @@ def lm(graph, start):
     """gtsam's Levenberg-Marquardt from `start`, default parameters."""
     import gtsam
 
-    return gtsam.LevenbergMarquardtOptimizer(graph, start, gtsam.LevenbergMarquardtParams()).optimize()
+    return gtsam.LevenbergMarquardtOptimizer(graph, start,
+                                             gtsam.LevenbergMarquardtParams()).optimize()
 
 
 def _poses(values, n: int) -> np.ndarray:
@@ -152,11 +154,13 @@ class PoseGraph:
         self.cfg, self.support_keyframes, self.absolute = cfg, support_keyframes, absolute
         self.batch, self.fixes = batch, tuple(fixes)
         tight = np.radians(cfg.prior_sigma_deg)
-        self.start = start or StartPrior(tilt_rad=tight, yaw_rad=tight, position_m=cfg.prior_sigma_m)
+        self.start = start or StartPrior(tilt_rad=tight, yaw_rad=tight,
+                                         position_m=cfg.prior_sigma_m)
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(cfg.relinearize_threshold)
         params.relinearizeSkip = 1
-        params.setFactorization("QR")  # Cholesky met "indeterminate system" on DR chains; QR did not
+        # Cholesky met "indeterminate system" on DR chains; QR did not
+        params.setFactorization("QR")
         self._isam = gtsam.ISAM2(params)
         self._new, self._values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         self.initial: list[np.ndarray] = []  # DR pose of each keyframe
@@ -255,7 +259,8 @@ class PoseGraph:
             raise _graph_error(err) from None
 
     def _parts(self) -> BatchGraphs:
-        return BatchGraphs(self.cfg, initial=np.array(self.initial).reshape(-1, 4, 4), odometry=self.odometry,
+        return BatchGraphs(self.cfg, initial=np.array(self.initial).reshape(-1, 4, 4),
+                           odometry=self.odometry,
                            loops=list(self.loops), fixes=list(self.fixes), absolute=self.absolute,
                            start=self.start, batch=self.batch)
 

@@ -114,7 +114,8 @@ def heading_measurements(model: HeadingModel, track: HeadingTrack, dr_poses: np.
             lin.insert(D(0), np.zeros(2))
             psi = track.yaw_rad[k]
             linear = gtsam.JacobianFactor(X(k), J, B(k), np.ones((1, 1)), D(0),
-                                          np.array([[np.cos(psi), np.sin(psi)]]), np.zeros(1), white)
+                                          np.array([[np.cos(psi), np.sin(psi)]]), np.zeros(1),
+                                          white)
         else:
             linear = gtsam.JacobianFactor(X(k), J, B(k), np.ones((1, 1)), np.zeros(1), white)
         out.append(gtsam.LinearContainerFactor(linear, lin))
@@ -132,8 +133,8 @@ def heading_chain(model: HeadingModel, track: HeadingTrack) -> list:
         out.append(gtsam.BetweenFactorDouble(B(k - 1), B(k), 0.0,
                                              gtsam.noiseModel.Isotropic.Sigma(1, sigma)))
     if model.deviation_rad > 0:
-        out.append(gtsam.PriorFactorVector(D(0), np.zeros(2),
-                                           gtsam.noiseModel.Isotropic.Sigma(2, model.deviation_rad)))
+        sigma = gtsam.noiseModel.Isotropic.Sigma(2, model.deviation_rad)
+        out.append(gtsam.PriorFactorVector(D(0), np.zeros(2), sigma))
     return out
 
 

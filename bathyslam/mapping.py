@@ -80,14 +80,15 @@ class Consistency:
     def metrics(self) -> dict:
         """Mean and RMS spread over the multi-line cells, and how many there are."""
         empty = len(self.spread) == 0
-        return {"consistency_mean_m": self.mean_m,
-                "consistency_rms_m": float("nan") if empty else float(np.sqrt(np.mean(self.spread**2))),
+        rms = float("nan") if empty else float(np.sqrt(np.mean(self.spread**2)))
+        return {"consistency_mean_m": self.mean_m, "consistency_rms_m": rms,
                 "cells_multi_line": int(len(self.cells))}
 
     def image(self, lo: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
         """The per-cell spread on another grid of the same cell size (NaN elsewhere)."""
         img = np.full(shape, np.nan)
-        xy = self.origin + (np.column_stack([self.cells // self.ny, self.cells % self.ny]) + 0.5) * self.cell_m
+        xy = self.origin + (np.column_stack([self.cells // self.ny,
+                                             self.cells % self.ny]) + 0.5) * self.cell_m
         ij = np.floor((xy - lo) / self.cell_m).astype(np.int64)
         ok = np.all((ij >= 0) & (ij < shape), axis=1)
         img[ij[ok, 0], ij[ok, 1]] = self.spread[ok]
@@ -178,7 +179,8 @@ def plot_maps(grids: MapGrids, c_before: Consistency, c_after: Consistency, path
         axes[0, col].set_title(f"{name}: depth")
         im2 = axes[1, col].imshow(sp.T, origin="lower", extent=extent, cmap="magma",
                                   vmin=0, vmax=smax)
-        axes[1, col].set_title(f"{name}: consistency error, mean {st.metrics()['consistency_mean_m']:.3f} m")
+        axes[1, col].set_title(f"{name}: consistency error, mean "
+                               f"{st.metrics()['consistency_mean_m']:.3f} m")
         for ax in axes[:, col]:
             ax.set_xlabel("east (m)")
             ax.set_ylabel("north (m)")

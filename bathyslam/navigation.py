@@ -1,10 +1,11 @@
 """Dead reckoning (paper III-A): per-ping poses, 6x6 covariances and travelled distance.
 
 Filter mode: attitude from an INS's own output where the survey carries one, else from the
-Madgwick MARG filter of `ahrs` (gyro + accelerometer + magnetometer); position from an extended Kalman filter over x = [p_world (3), u_body (3)],
-where the body velocity u is measured by the DVL, p_z by the depth sensor, and the process
-model p' = R(q) u uses the Madgwick attitude as its input (Jacobians in `_predict`). While
-the DVL has no bottom lock the filter only predicts, so its covariance grows.
+Madgwick MARG filter of `ahrs` (gyro + accelerometer + magnetometer); position from an
+extended Kalman filter over x = [p_world (3), u_body (3)], where the body velocity u is
+measured by the DVL, p_z by the depth sensor, and the process model p' = R(q) u uses the
+Madgwick attitude as its input (Jacobians in `_predict`). While the DVL has no bottom lock
+the filter only predicts, so its covariance grows.
 
 Errors the filter cannot observe (a constant compass error, the DVL scale factor, a slowly
 wandering heading) are carried as *consider* terms added to the filter's covariance; see

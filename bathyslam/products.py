@@ -140,7 +140,8 @@ def grid_depth(world: np.ndarray, cell: float | tuple[float, float],
     std = np.sqrt(np.maximum(var, 0))
     mean[empty], std[empty] = np.nan, np.nan
     shape = (rows, cols)
-    return DepthGrid(mean.reshape(shape), std.reshape(shape), count.reshape(shape).astype(np.float32),
+    return DepthGrid(mean.reshape(shape), std.reshape(shape),
+                     count.reshape(shape).astype(np.float32),
                      float(west), float(south + rows * cy), (float(cx), float(cy)))
 
 
@@ -326,7 +327,8 @@ def write_products(path_of: Callable[[str], Path], survey, name: str, points: np
 def products_entry(survey, grid_cell_m: float, vertical: Vertical, files: list[str]) -> dict:
     """report.json's account of the products: which files, in which CRS, at what cell size,
     with z in which convention from which reference."""
-    return {"crs": survey.meta.get("crs"), "origin_m": list(survey.meta.get("origin_m", (0.0, 0.0))),
+    return {"crs": survey.meta.get("crs"),
+            "origin_m": list(survey.meta.get("origin_m", (0.0, 0.0))),
             "grid_cell_m": grid_cell_m, "vertical": vertical.convention,
             "vertical_reference": vertical.reference, "files": files}
 

@@ -367,17 +367,18 @@ def verify(target: PlacedCrop, source: PlacedCrop, max_shift_m: float, *,
                         "coarse")
     if reason:
         return result(False, reason, T_dr)
-    for k, (factor, voxel_frac, iterations) in enumerate(zip(
-            cfg.correspondence_schedule, cfg.voxel_schedule, cfg.iteration_schedule)):
-        if k:  # on the last round's clouds (0.3 ms; the full crops' overlap within 0.024)
-            reason = too_little(voxel_overlap(transform(T, src.points), tgt.points,
-                                              overlap_voxel), f"icp round {k}")
-            if reason:
-                return result(False, reason, T)
+    rounds = list(zip(cfg.correspondence_schedule, cfg.voxel_schedule, cfg.iteration_schedule))
+    for k, (factor, voxel_frac, iterations) in enumerate(rounds):
         voxel = voxel_frac * half_size_m
         tgt, src = (_cloud(crop, voxel, cfg.threads) for crop in (target, source))
         T = fine_register(tgt, src, T, cfg, voxel_m=voxel, max_distance_m=factor * cell,
                           iterations=iterations, step_m=cfg.convergence_frac * half_size_m)
+        if k + 1 < len(rounds):  # before the next round, on this one's clouds (0.3 ms; the
+            #   full crops' overlap within 0.024)
+            reason = too_little(voxel_overlap(transform(T, src.points), tgt.points,
+                                              overlap_voxel), f"icp round {k + 1}")
+            if reason:
+                return result(False, reason, T)
     final_distance = cfg.correspondence_schedule[-1] * cell
     al = analyse_alignment(tgt, src.points, T, final_distance, overlap_voxel)
     if al.overlap < cfg.min_overlap:

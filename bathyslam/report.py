@@ -112,6 +112,7 @@ class RunReport:
         try:
             return cls.from_dict(json.loads(path.read_text()))
         except FileNotFoundError:
-            raise BathyslamError(f"{path}: missing (is {path.parent} a finished `run` folder?)") from None
+            raise BathyslamError(f"{path}: missing (is {path.parent} a finished `run` "
+                                 "folder?)") from None
         except (ValueError, KeyError, TypeError) as err:
             raise BathyslamError(f"{path}: not a bathyslam report ({err})"[:300]) from None

@@ -145,7 +145,8 @@ class RunFolder:
 
     def open(self) -> None:
         if self.final.exists() and not self.final.is_dir():
-            raise BathyslamError(f"{self.final}: exists and is not a folder; choose another --output")
+            raise BathyslamError(f"{self.final}: exists and is not a folder; choose another "
+                                 f"--output")
         self.final.parent.mkdir(parents=True, exist_ok=True)
         self._lock.acquire()
         try:

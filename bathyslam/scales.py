@@ -101,7 +101,8 @@ def for_survey(config: BathySlamConfig, survey: Survey) -> tuple[BathySlamConfig
     ds, sub, mapping = config.dataset, config.submaps, config.mapping
     update = {}
     if ds.format == "auto" and ds.path is not None:
-        update["dataset"] = ds.model_copy(update={"format": detect_format(survey_paths(ds.path)[0])})
+        fmt = detect_format(survey_paths(ds.path)[0])
+        update["dataset"] = ds.model_copy(update={"format": fmt})
     auto = [sub.crop_half_size_m == "auto", sub.keyframe_spacing_m == "auto",
             mapping.grid_cell_m == "auto"]
     line = None

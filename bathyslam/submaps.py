@@ -61,7 +61,8 @@ def crop_rows(points: np.ndarray, pose: np.ndarray, cfg: SubmapConfig) -> np.nda
     if cfg.crop_frame == "vehicle":
         c, s = pose[0, 0], pose[1, 0]
         norm = np.hypot(c, s)
-        rel = np.column_stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]]) / norm
+        rel = np.column_stack([c * rel[:, 0] + s * rel[:, 1],
+                               -s * rel[:, 0] + c * rel[:, 1]]) / norm
     if cfg.crop == "cylinder":
         keep = np.einsum("ij,ij->i", rel, rel) <= d * d
     else:

@@ -106,7 +106,8 @@ def _headings_and_bounds(survey: Survey, poses: np.ndarray) -> dict[str, Any]:
     has = np.flatnonzero(counts > 0)
     ends = np.r_[survey.ping_offsets[has], survey.ping_offsets[has + 1] - 1]
     pings = np.r_[has, has]
-    edge = np.einsum("nij,nj->ni", poses[pings, :3, :3], survey.soundings[ends]) + poses[pings, :3, 3]
+    edge = np.einsum("nij,nj->ni", poses[pings, :3, :3], survey.soundings[ends]) + poses[pings, :3,
+                                                                                         3]
     xy = np.vstack([poses[:, :2, 3], edge[:, :2]])
     lat, lon = georef.to_wgs84(xy[:, 0], xy[:, 1])
     out["lat_deg"], out["lon_deg"] = [float(lat.min()), float(lat.max())], \

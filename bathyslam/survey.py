@@ -212,7 +212,8 @@ def validate(s: Survey) -> None:
     p = s.ping_time_s.shape[0] if s.ping_time_s.ndim == 1 else -1
     if p < 0:
         _fail(name, "ping_time_s must be 1-D")
-    for label, array, kinds in (("ping_time_s", s.ping_time_s, "f"), ("soundings", s.soundings, "f"),
+    for label, array, kinds in (("ping_time_s", s.ping_time_s, "f"),
+                                ("soundings", s.soundings, "f"),
                                 ("ping_offsets", s.ping_offsets, "iu")):
         if array.dtype.kind not in kinds:
             _fail(name, f"{label} must be {'real numbers' if kinds == 'f' else 'integers'}, "
@@ -257,7 +258,8 @@ def validate(s: Survey) -> None:
         t = np.asarray(data.t_s)
         if not np.all(np.isfinite(t)):
             _fail(name, f"{group}.t_s contains NaN or inf")
-        if group in ("attitude", "fixes") and not all(np.isfinite(v).all() for v in vars(data).values()):
+        if group in ("attitude",
+                     "fixes") and not all(np.isfinite(v).all() for v in vars(data).values()):
             _fail(name, f"{group} contains NaN or inf")
         if group == "fixes" and np.any(data.sigma_m <= 0):
             _fail(name, f"fixes: sigma_m must be > 0 (fix {int(np.argmax(data.sigma_m <= 0))})")

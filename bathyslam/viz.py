@@ -186,7 +186,8 @@ def _blueprint(eye_target: np.ndarray, span: float):
         rrb.Spatial3DView(origin="/loops/crops", name="loop crops (scrub the loop timeline)"),
         name="loops")
     return rrb.Blueprint(rrb.Tabs(overview, replay, loops, active_tab=0),
-                         rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
+                         rrb.BlueprintPanel(state="collapsed"),
+                         rrb.SelectionPanel(state="collapsed"),
                          rrb.TimePanel(timeline="ping_time", state="collapsed",
                                        play_state="following"))
 
@@ -205,7 +206,8 @@ def _sample_tiles(points: np.ndarray, bounds: np.ndarray, budget: int, seed: int
                   ) -> list[np.ndarray]:
     """Each tile's points sampled to an equal share of `budget` (all of a smaller tile)."""
     per = max(budget // max(len(bounds) - 1, 1), 50)
-    return [_sample(points[a:b], per, seed + k) for k, (a, b) in enumerate(zip(bounds[:-1], bounds[1:]))]
+    return [_sample(points[a:b], per, seed + k) for k,
+            (a, b) in enumerate(zip(bounds[:-1], bounds[1:]))]
 
 
 def _tiles(scene: Scene, budget: int, seed: int, lo: float, hi: float
@@ -314,15 +316,18 @@ def _log_loops(rec, rr, scene: Scene, seed: int) -> None:
         return
     t = scene.ping_time_s
     rec.send_columns("plots/gamma",
-                     indexes=[rr.TimeColumn("ping_time", **{kind: t[[r.query_ping for r in loops]]})],
+                     indexes=[rr.TimeColumn("ping_time",
+                                            **{kind: t[[r.query_ping for r in loops]]})],
                      columns=rr.Scalars.columns(scalars=[r.similarity.gamma for r in loops]))
     reg = [r for r in loops if r.verification is not None and np.isfinite(r.verification.fitness)]
     if reg:  # only loops that reached registration have a fitness
         rec.send_columns("plots/icp_fitness",
-                         indexes=[rr.TimeColumn("ping_time", **{kind: t[[r.query_ping for r in reg]]})],
+                         indexes=[rr.TimeColumn("ping_time",
+                                                **{kind: t[[r.query_ping for r in reg]]})],
                          columns=rr.Scalars.columns(scalars=[r.verification.fitness for r in reg]))
     verified = [r for r in loops if r.verification is not None]
-    rows = ["| loop | match kf | query kf | Gamma | verdict | fitness | correction (m) | weight | reason |",
+    rows = ["| loop | match kf | query kf | Gamma | verdict | fitness | correction (m) | weight | "
+            "reason |",
             "| ---: | ---: | ---: | ---: | --- | ---: | ---: | ---: | --- |"]
     for n, r in enumerate(verified):
         v = r.verification
@@ -347,9 +352,11 @@ def _log_loops(rec, rr, scene: Scene, seed: int) -> None:
         # measured T = T_match^-1 T_query, so the query's crop lands at P_match T P_query^-1
         moved = P[r.match] @ r.verification.T @ np.linalg.inv(P[r.query])
         after = query @ moved[:3, :3].T + moved[:3, 3] - centre
-        for name, pts, colour in (("match", match, (170, 170, 170)), ("query_before", query - centre,
+        for name, pts, colour in (("match", match, (170, 170, 170)),
+                                  ("query_before", query - centre,
                                   (220, 40, 40)), ("query_after", after, (40, 200, 60))):
-            rec.log(f"loops/crops/{name}", rr.Points3D(_sample(pts, _CROP_POINTS, seed), colors=[colour],
+            rec.log(f"loops/crops/{name}",
+                    rr.Points3D(_sample(pts, _CROP_POINTS, seed), colors=[colour],
                                                          radii=_POINT_RADIUS))
     rec.reset_time()
 
@@ -371,7 +378,8 @@ def write_recording(path: Path, scene: Scene, *, max_points: int, seed: int) -> 
     bounds = _tile_bounds(scene)
     for view, cloud in (("before", scene.before), ("after", scene.after)):
         pts = np.concatenate(_sample_tiles(cloud, bounds, max_points, seed)) - origin
-        rec.log(f"{view}/map", rr.Points3D(pts, colors=_depth_colours(-(pts[:, 2] + origin[2]), lo, hi),
+        rec.log(f"{view}/map",
+                rr.Points3D(pts, colors=_depth_colours(-(pts[:, 2] + origin[2]), lo, hi),
                                            radii=_POINT_RADIUS), static=True)
     for view, names in (("before", ("dr", "truth")), ("after", ("optimised", "truth"))):
         for name in names:
@@ -383,7 +391,8 @@ def write_recording(path: Path, scene: Scene, *, max_points: int, seed: int) -> 
     for verdict, colour in VERDICT_COLOURS.items():
         ids = np.array([[r.match, r.query] for r in scene.loops if r.verdict == verdict],
                        dtype=np.int64).reshape(-1, 2)
-        rec.log(f"after/loops/{_slug(verdict)}", rr.LineStrips3D(_segments(kf, ids), colors=[colour],
+        rec.log(f"after/loops/{_slug(verdict)}",
+                rr.LineStrips3D(_segments(kf, ids), colors=[colour],
                                                                  radii=_LOOP_RADIUS), static=True)
     for name, png in _panels(scene.grids, origin).items():
         rec.log(f"grids/{name}", rr.EncodedImage(contents=png, media_type="image/png"), static=True)

@@ -5,7 +5,8 @@ robustness check: 20 % false loop factors injected into each graph.
 
 Runs `configs/synthetic.yaml` (deep, the demo) and `configs/synthetic_shallow.yaml` end to
 end on the SLAM core (outputs under runs/bench-backend-*), then solves each graph again with
-false loops added to its kept ones (`evaluation.robustness.false_loops`, seed 0). Writes benchmarks/results/backend.md.
+false loops added to its kept ones (`evaluation.robustness.false_loops`, seed 0). Writes
+benchmarks/results/backend.md.
 """
 
 from __future__ import annotations
@@ -28,11 +29,13 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def main() -> None:
-    rows = ["| survey | loops proposed / verified / kept | precision kept | max pose error kept (m) | "
+    rows = ["| survey | loops proposed / verified / kept | precision kept | max pose error kept "
+            "(m) | "
             "ATE DR -> optimised (m) | ratio | consistency before -> after (m) | ratio | "
             "ATE with 20 % false loops (m) | wall time (s) |",
             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
-    for name, path in (("deep", "configs/synthetic.yaml"), ("shallow", "configs/synthetic_shallow.yaml")):
+    for name, path in (("deep", "configs/synthetic.yaml"),
+                       ("shallow", "configs/synthetic_shallow.yaml")):
         cfg = load_config(ROOT / path)
         r = Run(cfg, ROOT / "runs" / f"bench-backend-{name}")
         prep = r.prepare()

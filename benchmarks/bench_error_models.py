@@ -52,7 +52,8 @@ def cereal(family: str, level: str, fixes: str, seed: int) -> Path:
         shutil.rmtree(folder, ignore_errors=True)
         subprocess.run([sys.executable, "-m", "bathyslam", "simulate", "configs/synthetic.yaml",
                         "--format", "auvlib", "-o", str(folder),
-                        *[a for o in case_overrides(family, level, fixes, seed) for a in ("--set", o)]],
+                        *[a for o in case_overrides(family, level, fixes, seed)
+                          for a in ("--set", o)]],
                        cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
     return folder
 
@@ -77,7 +78,8 @@ def measure(config: str, family: str, level: str, fixes: str, seed: int, extra: 
     return {"config": config, "family": family, "level": level, "fixes": fixes, "seed": seed,
             "ate_dr": rep.ate_m.dr, "ate": rep.ate_m.optimised,
             "consistency_dr": rep.consistency_m.dr, "consistency": rep.consistency_m.optimised,
-            "kept": rep.loops_kept, "precision": rep.kept_truth.precision if rep.kept_truth else None,
+            "kept": rep.loops_kept,
+            "precision": rep.kept_truth.precision if rep.kept_truth else None,
             "heading": graph.get("heading"), "calibration": graph.get("calibration"),
             "fixes_factors": graph.get("fixes"), "wall_s": round(time.perf_counter() - t0, 1)}
 
@@ -86,7 +88,8 @@ def row(r: dict) -> str:
     ratio = r["ate"] / r["ate_dr"]
     heading, cal = r.get("heading") or {}, r.get("calibration") or {}
     return (f"| {r['config']} | {r['family']} | {r['level']} | {r['fixes']} | {r['ate_dr']:.2f} | "
-            f"{r['ate']:.2f} | **{ratio:.2f}** | {r['consistency_dr']:.3f} -> {r['consistency']:.3f} | "
+            f"{r['ate']:.2f} | **{ratio:.2f}** | {r['consistency_dr']:.3f} -> "
+            f"{r['consistency']:.3f} | "
             f"{r['kept']} | {heading.get('model', '-')} | {_pct(cal.get('scale'))} | "
             f"{_deg(cal.get('misalignment_deg'))} | {_pct(cal.get('swath_scale'))} |")
 
@@ -129,8 +132,8 @@ def main() -> None:
                         fh.write(json.dumps(r) + "\n")
                     rows.append(row(r))
                     print(rows[-1], flush=True)
-    full = (not args.extra and set(args.families) == set(FAMILIES) and set(args.levels) == set(LEVELS)
-            and set(args.configs) == set(CONFIGS))
+    full = (not args.extra and set(args.families) == set(FAMILIES)
+            and set(args.levels) == set(LEVELS) and set(args.configs) == set(CONFIGS))
     if full:
         commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, text=True,
                                 stdout=subprocess.PIPE).stdout.strip()

@@ -68,14 +68,17 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         sim = Path(tmp) / "demo_gsf"
-        subprocess.run([sys.executable, "-m", "bathyslam", "simulate", str(ROOT / "configs/synthetic.yaml"),
+        subprocess.run([sys.executable, "-m", "bathyslam", "simulate",
+                        str(ROOT / "configs/synthetic.yaml"),
                         "-o", str(sim), "--format", "gsf"], check=True, cwd=ROOT,
                        capture_output=True)
         files = sorted(REAL.glob("*")) if REAL.is_dir() else []
-        files = [f for f in files if f.suffix.lower() in (".gsf", ".all", ".mb56", ".kmall", ".xtf")]
+        files = [f for f in files if f.suffix.lower() in (".gsf", ".all", ".mb56", ".kmall",
+                                                          ".xtf")]
         files.append(sorted(sim.glob("*.gsf"))[0])
         rows = ["| file | format | pings | soundings | bathyslam read (s) | soundings / s | "
-                "library's plain loop | plain loop (s) |", "| --- | --- | ---: | ---: | ---: | ---: | --- | ---: |"]
+                "library's plain loop | plain loop (s) |",
+                "| --- | --- | ---: | ---: | ---: | ---: | --- | ---: |"]
         for f in files:
             fmt = detect_format(f)
             s = open_path(f)

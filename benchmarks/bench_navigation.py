@@ -24,7 +24,8 @@ SURVEYS = {"deep": "configs/synthetic.yaml", "shallow": "configs/synthetic_shall
 
 
 def main() -> None:
-    rows = ["| survey | quality | method | final drift % | max drift % | heading err mean / max (deg) | time (s) |",
+    rows = ["| survey | quality | method | final drift % | max drift % | heading err mean / max "
+            "(deg) | time (s) |",
             "| --- | --- | --- | ---: | ---: | ---: | ---: |"]
     for name, path in SURVEYS.items():
         for quality in ("good", "poor"):

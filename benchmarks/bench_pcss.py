@@ -71,8 +71,10 @@ def main() -> None:
     print(rows[-1], flush=True)
     feats = [compute_maps(k.points, 100) for k in real]
     for search in ("grid", "exact"):
-        t = median_time(lambda: [nearest_index(f.points, search) for f in feats[:20]], args.repeat) / 20
-        rows.append(f"| nearest-pairing index per keyframe, {search} search | {1000 * t:.2f} ms | - |")
+        t = median_time(lambda: [nearest_index(f.points, search) for f in feats[:20]],
+                        args.repeat) / 20
+        rows.append(f"| nearest-pairing index per keyframe, {search} search | {1000 * t:.2f} ms | "
+                    f"- |")
         print(rows[-1], flush=True)
     for pairing, search in (("nearest", "grid"), ("nearest", "exact"), ("all_pairs", None)):
         db = PairScorer(feats, cfg.pcss.model_copy(update={"pairing": pairing,

@@ -141,7 +141,8 @@ def main() -> None:
     parser.add_argument("--surveys", default="", help="comma-separated subset of the surveys")
     args = parser.parse_args()
     grid = QUICK_GRID if args.quick else GRID
-    settings = [PlaceConfig(**dict(zip(grid, values))) for values in itertools.product(*grid.values())]
+    settings = [PlaceConfig(**dict(zip(grid, values)))
+                for values in itertools.product(*grid.values())]
     wanted = set(filter(None, args.surveys.split(",")))
     cases, skipped = prepare_all(wanted, 100 if args.quick else 400)
     pcss_cfg = load_config(ROOT / "configs/synthetic.yaml").pcss
@@ -154,7 +155,6 @@ def main() -> None:
             timing[s, case.name] = (t_kf, t_pair)
             print(f"{cfg.model_dump()} {case.name}: AP {ap[s, case.name]:.3f}, "
                   f"{1000 * t_pair:.2f} ms/pair", flush=True)
-    families = list(dict.fromkeys(c.family for c in cases))
 
     def best(train: list[str]) -> int:
         return max(range(len(settings)), key=lambda s: (min(ap[s, n] for n in train),
@@ -186,13 +186,15 @@ def main() -> None:
     chosen = settings[best([c.name for c in cases])]
     rows += ["", f"Chosen on every survey (the shipped `pcss.place` defaults should be this): "
              f"cells {chosen.cells}, high-pass {chosen.highpass_frac}, overlap "
-             f"{chosen.min_overlap}, yaw +-{chosen.yaw_deg} deg in {chosen.yaw_step_deg} deg steps.",
+             f"{chosen.min_overlap}, yaw +-{chosen.yaw_deg} deg in {chosen.yaw_step_deg} deg "
+             "steps.",
              "", "Position-free AP of every setting (rows) on every survey:", "",
              "| setting | " + " | ".join(c.name for c in cases) + " |",
              "| --- |" + " ---: |" * len(cases)]
     for s, cfg in enumerate(settings):
+        cells = " | ".join(f"{ap[s, c.name]:.3f}" for c in cases)
         rows.append(f"| cells {cfg.cells}, high-pass {cfg.highpass_frac}, overlap "
-                    f"{cfg.min_overlap} | " + " | ".join(f"{ap[s, c.name]:.3f}" for c in cases) + " |")
+                    f"{cfg.min_overlap} | {cells} |")
     if skipped:
         rows += ["", "Skipped: " + "; ".join(skipped)]
     save_table("place_recognition" + ("_quick" if args.quick else ""),

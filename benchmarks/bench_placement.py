@@ -100,7 +100,8 @@ def main() -> None:
              f"projection per sounding {geodesic_s * 1e3:.0f} ms. Both are exact to the "
              "millimetre at 4 km; the factors keep the soundings in the vehicle frame."]
     rows += ["", "| file | depth below sonar (m) | NN spacing (m) | old cell (m) | old fill | "
-             "auto cell (m) | auto fill | auto d (m) |", "| --- | ---: | ---: | ---: | ---: | ---: | "
+             "auto cell (m) | auto fill | auto d (m) |",
+             "| --- | ---: | ---: | ---: | ---: | ---: | "
              "---: | ---: |"]
     for name in sorted(FILES):
         rows.append(grid_row(name))

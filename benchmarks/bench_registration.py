@@ -39,7 +39,8 @@ def pairs_by_truth(kfs, truth, dr, cfg, n: int, rng) -> tuple[list, list]:
         i = np.flatnonzero(pings[j] - pings >= cfg.pcss.exclude_recent_pings)
         dist = np.linalg.norm(xy[i] - xy[j], axis=1)
         dr_dist = np.linalg.norm(dr.poses[pings[i], :2, 3] - dr.poses[pings[j], :2, 3], axis=1)
-        gate = np.sqrt(2) * d + cfg.pcss.gate_sigmas * dr.relative_horizontal_sigma(pings[i], pings[j])
+        sigma = dr.relative_horizontal_sigma(pings[i], pings[j])
+        gate = np.sqrt(2) * d + cfg.pcss.gate_sigmas * sigma
         pos += [(int(a), j) for a in i[dist < 0.5 * d]]
         neg += [(int(a), j) for a in i[(dist > 2 * d) & (dr_dist <= gate)]]
     pick = lambda x: [x[k] for k in rng.permutation(len(x))[:n]]  # noqa: E731
@@ -51,16 +52,19 @@ def main() -> None:
     parser.add_argument("--pairs", type=int, default=60)
     args = parser.parse_args()
     rows = ["| survey | method | positives accepted | error median / p90 / max (m) | "
-            "rotation error median (deg) | negatives accepted | time per positive pair, median (s) |",
+            "rotation error median (deg) | negatives accepted | time per positive pair, median (s) "
+            "|",
             "| --- | --- | ---: | ---: | ---: | ---: | ---: |"]
-    for name, path in (("deep", "configs/synthetic.yaml"), ("shallow", "configs/synthetic_shallow.yaml")):
+    for name, path in (("deep", "configs/synthetic.yaml"),
+                       ("shallow", "configs/synthetic_shallow.yaml")):
         cfg = load_config(ROOT / path)
         d = cfg.submaps.crop_half_size_m
         sim = simulate(cfg.simulation, cfg.seed)
         survey, truth = sim.survey, sim.truth.poses
         dr = dead_reckon(survey, cfg.navigation)
         world = survey.world_soundings(dr.poses)
-        kfs, _ = build_keyframes(survey, dr.poses, dr.distance_m, cfg.submaps, cfg.seed, world=world,
+        kfs, _ = build_keyframes(survey, dr.poses, dr.distance_m, cfg.submaps, cfg.seed,
+                                 world=world,
                                  breaks=dr.jumps)
         pos, neg = pairs_by_truth(kfs, truth, dr, cfg, args.pairs, np.random.default_rng(cfg.seed))
         crops = {k: full_crop(world, survey.ping_offsets, kfs[k].ping, kfs[k].pose, cfg.submaps,
@@ -91,7 +95,8 @@ def main() -> None:
             e = np.array(errors) if errors else np.array([np.nan])
             rows.append(f"| {name} | {method} | {len(errors)} / {len(pos)} | "
                         f"{np.median(e):.3f} / {np.percentile(e, 90):.3f} / {e.max():.3f} | "
-                        f"{np.median(rot) if rot else float('nan'):.3f} | {false_acc} / {len(neg)} | "
+                        f"{np.median(rot) if rot else float('nan'):.3f} | {false_acc} / {len(neg)} "
+                        f"| "
                         f"{np.median(times):.3f} |")
             print(rows[-1], flush=True)
     save_table("registration", "Loop verification back ends on the built-in surveys", rows)

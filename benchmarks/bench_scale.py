@@ -89,7 +89,8 @@ def survey(data: Path, fraction: int) -> Path:
     folder = data / f"{fraction}pct"
     if not (folder / "synthetic_antarctica.cereal").exists():
         subprocess.run([sys.executable, "-m", "bathyslam", "simulate", str(SIMULATED), "--format",
-                        "auvlib", "-o", str(folder), "--set", f"simulation.scale={SCALE[fraction]}"],
+                        "auvlib", "-o", str(folder), "--set",
+                        f"simulation.scale={SCALE[fraction]}"],
                        cwd=ROOT, check=True)
     return folder
 
@@ -118,7 +119,8 @@ def main() -> None:
         folder = survey(args.data, fraction)
         cases = [("shipped", "shipped", [])]
         if fraction == 10:
-            cases += [("no caps", "no-caps", ["pcss.retrieval_top_k=0", "verification.max_per_query=0"]),
+            cases += [("no caps", "no-caps",
+                       ["pcss.retrieval_top_k=0", "verification.max_per_query=0"]),
                       ("shipped, dask LocalCluster (2 workers)", "dask", ["cluster=2"])]
         for label, slug, extra in cases:
             print(f"{fraction} %, {label} ...", flush=True)
@@ -138,14 +140,17 @@ def table(results: list) -> list[str]:
     for f, label, r in results:
         st = r["stages"]
         det, ver = st["detection"], st.get("verification", {})
-        rows.append(f"| {f} % | {label} | {st['survey']['pings']:,} | {st['submaps']['keyframes']:,} | "
+        rows.append(f"| {f} % | {label} | {st['survey']['pings']:,} | "
+                    f"{st['submaps']['keyframes']:,} | "
                     f"{det['retrieval_top_k']} / {ver.get('max_per_query', '-')} | "
                     f"{det['pairs_scored']:,} | {det['pairs_per_keyframe']:.1f} | "
                     f"{ver.get('verified', 0):,} |"
                     + "".join(f" {st[s]['seconds']:.1f} |" if s in st else " - |" for s in STAGES)
-                    + f" {r['wall_s']:.0f} | {r['wall_s'] - st.get('evaluation', {}).get('seconds', 0):.0f} |")
+                    + f" {r['wall_s']:.0f} | "
+                      f"{r['wall_s'] - st.get('evaluation', {}).get('seconds', 0):.0f} |")
     rows += ["", "Evaluation (truth only: loop labels, the paper's protocol, ATE) is not part of "
-             "a run on real data, hence the last column.", "", "Per item, wall time over the item count (2 workers, so about half the one-core "
+             "a run on real data, hence the last column.", "",
+             "Per item, wall time over the item count (2 workers, so about half the one-core "
              "time): feature maps per keyframe, search and Gamma per pair scored, verification "
              "per loop registered.", "",
              "| survey | run | feature maps (ms / keyframe) | search + Gamma (ms / pair) | "

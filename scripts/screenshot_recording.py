@@ -1,6 +1,7 @@
 """Open a run's recording.rrd in the rerun viewer and save a PNG of its default blueprint.
 
-    .venv/bin/python scripts/screenshot_recording.py RUN_DIR [-o PNG] [--tab "SLAM replay"] [--at 1200]
+    .venv/bin/python scripts/screenshot_recording.py RUN_DIR [-o PNG] [--tab "SLAM replay"] [--at
+    1200]
 
 The viewer runs headless (rerun's own offscreen mode, no display or Xvfb needed) on software
 Vulkan: on Debian/Ubuntu `apt-get install -y mesa-vulkan-drivers` provides it. The script
@@ -31,7 +32,8 @@ def _show_tab(viewer, name: str) -> None:
     """Make the tab called `name` the active one in the viewer's blueprint."""
     bp = viewer.get_blueprint().blueprint
     tabs = [k for k, v in bp.items() if "active_tab" in v.get("ContainerBlueprint", {})]
-    wanted = [k for k, v in bp.items() if v.get("ContainerBlueprint", {}).get("display_name") == name]
+    wanted = [k for k, v in bp.items()
+              if v.get("ContainerBlueprint", {}).get("display_name") == name]
     if not tabs or not wanted:
         raise SystemExit(f"no tab {name!r} in the recording's blueprint")
     bp[tabs[0]]["ContainerBlueprint"]["active_tab"] = wanted[0].lstrip("/")
@@ -79,8 +81,10 @@ def screenshot(rrd: Path, png: Path, *, tab: str | None = None, at_s: float | No
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("run_dir", type=Path, help="a run folder with recording.rrd, e.g. runs/demo")
-    parser.add_argument("-o", "--output", type=Path, help="PNG to write (default RUN_DIR/recording.png)")
+    parser.add_argument("run_dir", type=Path,
+                        help="a run folder with recording.rrd, e.g. runs/demo")
+    parser.add_argument("-o", "--output", type=Path,
+                        help="PNG to write (default RUN_DIR/recording.png)")
     parser.add_argument("--tab", help='the tab to show, e.g. "SLAM replay" or "loops"')
     parser.add_argument("--at", type=float, help="ping_time in seconds (default: the end)")
     args = parser.parse_args()

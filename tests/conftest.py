@@ -8,9 +8,11 @@ from bathyslam.config import config_from_dict
 from bathyslam.sim.simulate import simulate
 
 TINY = {
-    "deep": {"trajectory": {"n_lines": 2, "line_length_m": 300.0, "cross_line_headings_deg": [90.0]},
+    "deep": {"trajectory": {"n_lines": 2, "line_length_m": 300.0,
+                            "cross_line_headings_deg": [90.0]},
              "terrain": {"margin_m": 120.0}},
-    "shallow": {"trajectory": {"n_lines": 2, "line_length_m": 40.0, "cross_line_headings_deg": [90.0]},
+    "shallow": {"trajectory": {"n_lines": 2, "line_length_m": 40.0,
+                               "cross_line_headings_deg": [90.0]},
                 "terrain": {"margin_m": 20.0}},
 }
 CLEAN_MBES = {"range_noise_frac": 0.0, "dropout_prob": 0.0, "outlier_prob": 0.0,

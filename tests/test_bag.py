@@ -12,7 +12,8 @@ from bathyslam.config import config_from_dict
 from bathyslam.errors import ConfigError, SurveyFormatError
 from bathyslam.io.bag import read_bag
 from bathyslam.sim.simulate import simulate
-BAG = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "JD211_public_Release_1-4_UTM.bag"
+REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
+BAG = REAL / "JD211_public_Release_1-4_UTM.bag"
 needs_bag = pytest.mark.skipif(not BAG.is_file(), reason="../shared/data/real is absent")
 pytest.importorskip("h5py")
 

@@ -33,7 +33,8 @@ def test_loop_distortion_is_the_registration_of_crops_made_point_by_point(seed):
     # each keyframe up to 60 m from the patch, the patch symmetric about their midpoint
     p_a = centre + rng.uniform(-60, 60, 2)
     p_b = 2 * centre - p_a
-    grid = np.stack(np.meshgrid(np.linspace(-30, 30, 25), np.linspace(-30, 30, 25)), -1).reshape(-1, 2)
+    axis = np.linspace(-30, 30, 25)
+    grid = np.stack(np.meshgrid(axis, axis), -1).reshape(-1, 2)
     f = centre + grid
 
     def crop(p_k, u):  # the points in the keyframe's (world-aligned) frame, distorted
@@ -53,7 +54,8 @@ def test_loop_distortion_is_the_registration_of_crops_made_point_by_point(seed):
     b_a, b_b = loop_distortion(loop(p_b - p_a), R_a, u_a, u_b)
     b = b_a + b_b
     assert t == pytest.approx(p_b - p_a + D @ b + w * (p_b - p_a - b), abs=1e-9)
-    assert cal.loop_offset(p_b - p_a, b_a, b_b, (0.0, 0.0)) == pytest.approx(t - (p_b - p_a), abs=1e-9)
+    assert cal.loop_offset(p_b - p_a, b_a, b_b, (0.0, 0.0)) == pytest.approx(t - (p_b - p_a),
+                                                                             abs=1e-9)
     measured = loop(t)
     b_meas = loop_distortion(measured, R_a, u_a, u_b)
     size = np.linalg.norm(D, 2) + abs(w)
@@ -79,7 +81,8 @@ def test_the_drift_prior_is_a_random_walk_from_the_first_knot():
     walk = 1e-4  # per sqrt metre
     free, info = prior.information(walk)
     assert list(free) == [0, 1, 3, 4]
-    cal = Calibration(scale=0.004, misalignment_rad=0.01, knots_m=prior.knots_m, drift=(0.002, -0.001))
+    cal = Calibration(scale=0.004, misalignment_rad=0.01, knots_m=prior.knots_m,
+                      drift=(0.002, -0.001))
     want = 0.5 * ((0.004 / 0.01) ** 2 + (0.01 / 0.02) ** 2 + 0.002**2 / (walk**2 * 1000)
                   + 0.003**2 / (walk**2 * 2000))
     assert prior.penalty(cal, walk) == pytest.approx(want)
@@ -149,7 +152,8 @@ def _linear_graph(seed: int = 0, n: int = 30):
 def _lm(graph, values):
     import gtsam
 
-    return gtsam.LevenbergMarquardtOptimizer(graph, values, gtsam.LevenbergMarquardtParams()).optimize()
+    return gtsam.LevenbergMarquardtOptimizer(graph, values,
+                                             gtsam.LevenbergMarquardtParams()).optimize()
 
 
 @pytest.mark.parametrize("seed", range(3))

@@ -115,7 +115,8 @@ def test_run_writes_every_output_and_evaluate_reproduces_it(tmp_path):
     assert "no loop" in decisions and decisions & {"accepted", "rejected"}  # both row widths
     ver = report["stages"]["verification"]
     assert sum(r["decision"] in ("accepted", "dropped") for r in rows) == ver["accepted"]
-    assert sum(r["decision"] in ("accepted", "rejected", "dropped") for r in rows) == ver["verified"]
+    assert sum(r["decision"] in ("accepted", "rejected",
+                                 "dropped") for r in rows) == ver["verified"]
     assert all(r["reason"] for r in rows if r["decision"] == "rejected")
     # the recording is a complete .rrd
     rerun_exe = Path(sys.executable).parent / "rerun"
@@ -127,7 +128,8 @@ def test_run_writes_every_output_and_evaluate_reproduces_it(tmp_path):
     assert ev.returncode == 0, ev.stderr
     metrics = json.loads((run / "evaluation.json").read_text())
     mapping, ev = report["stages"]["mapping"], report["evaluation"]
-    assert metrics["optimised"]["ate_rmse_m"] == pytest.approx(ev["optimised"]["ate_rmse_m"], abs=1e-4)
+    assert metrics["optimised"]["ate_rmse_m"] == pytest.approx(ev["optimised"]["ate_rmse_m"],
+                                                               abs=1e-4)
     assert metrics["dr"]["ate_rmse_m"] == pytest.approx(ev["dr"]["ate_rmse_m"], abs=1e-4)
     assert metrics["consistency_after"]["consistency_mean_m"] == pytest.approx(
         mapping["after"]["consistency_mean_m"], abs=1e-4)

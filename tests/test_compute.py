@@ -122,7 +122,8 @@ def test_two_processes_writing_one_cache_entry_never_collide(tmp_path):
 
     np.save(tmp_path / "cloud.npy", _clouds(1)[0])
     code = ("import numpy as np, sys; from pathlib import Path\n"
-            "from bathyslam.config import PcssConfig; from bathyslam.pcss.detector import FeatureCache\n"
+            "from bathyslam.config import PcssConfig; from bathyslam.pcss.detector import "
+            "FeatureCache\n"
             "c = np.load(sys.argv[1]); d = Path(sys.argv[2])\n"
             "for k in range(15):\n"
             "    FeatureCache(PcssConfig(neighbours=16), d / str(k))(c)\n")

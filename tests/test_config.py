@@ -70,7 +70,8 @@ def test_auto_caps_follow_d_and_the_spacing_not_the_survey():
 @pytest.mark.parametrize("override, fragment", [
     ("simulation.mbes.n_beamz=3",
      "simulation.mbes.n_beamz: unknown key (did you mean simulation.mbes.n_beams?)"),
-    ("pcss.score_treshold=3", "pcss.score_treshold: unknown key (did you mean pcss.score_threshold?)"),
+    ("pcss.score_treshold=3",
+     "pcss.score_treshold: unknown key (did you mean pcss.score_threshold?)"),
     ("submaps.score_threshold=3", "unknown key (did you mean pcss.score_threshold?)"),
     ("simulation.mbes.n_beams=many", "simulation.mbes.n_beams: Input should be a valid integer"),
     ("simulation.mbes.n_beams=-3", "simulation.mbes.n_beams: Input should be greater than"),

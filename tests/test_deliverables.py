@@ -123,7 +123,8 @@ def test_export_writes_a_geographic_grid_and_fails_whole(tmp_path):
     report = json.loads((run / "report.json").read_text())
     assert report["stages"]["mapping"]["products"]["crs"] == "EPSG:4326"  # says what it holds
     manifest = json.loads((run / "manifest.json").read_text())["files"]
-    assert manifest["report.json"]["sha1"] == hashlib.sha1((run / "report.json").read_bytes()).hexdigest()
+    report_sha1 = hashlib.sha1((run / "report.json").read_bytes()).hexdigest()
+    assert manifest["report.json"]["sha1"] == report_sha1
     again = subprocess.run([*export, "--crs", "EPSG:26910"], capture_output=True, text=True,
                            cwd=ROOT)  # from the PLY's own frame, not the last export's
     assert again.returncode == 0, again.stderr
@@ -171,7 +172,8 @@ def test_elevation_positive_up_when_asked(tmp_path):
     import rasterio
 
     cfg = tmp_path / "only.yaml"
-    cfg.write_text(f"dataset:\n  path: {REAL / 'OS01_sample.kmall'}\nmapping:\n  vertical: elevation\n")
+    cfg.write_text(f"dataset:\n  path: {REAL / 'OS01_sample.kmall'}\nmapping:\n  vertical: "
+                   f"elevation\n")
     out = subprocess.run([sys.executable, "-m", "bathyslam", "run", str(cfg), "-o",
                           str(tmp_path / "run"), "--no-viz"], capture_output=True, text=True,
                          cwd=ROOT)

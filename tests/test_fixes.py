@@ -32,7 +32,8 @@ def test_x_y_fixes_come_into_the_local_frame_and_those_outside_the_pings_are_cou
     assert fixes.xy_m.tolist() == [[1.0, 2.0], [10.0, 20.0]]
     assert fixes.sigma_m.tolist() == [1.0, 2.5]
     # written back in the survey's frame, read again: the same
-    again, _ = read_fixes(write_fixes(tmp_path / "again.csv", fixes, (500000.0, 5600000.0)), _survey())
+    again, _ = read_fixes(write_fixes(tmp_path / "again.csv", fixes, (500000.0, 5600000.0)),
+                          _survey())
     assert np.allclose(again.xy_m, fixes.xy_m) and np.allclose(again.t_s, fixes.t_s)
 
 
@@ -86,7 +87,8 @@ def _drifting_line(n: int = 81):
     yaw = np.radians(0.2) * np.arange(n)
     step = np.column_stack([5 * np.cos(yaw[:-1]), 5 * np.sin(yaw[:-1])])
     dr = make_poses(euler_to_matrix(np.zeros(n), np.zeros(n), yaw),
-                    np.column_stack([np.vstack([[0, 0], np.cumsum(step, axis=0)]), np.full(n, -30.0)]))
+                    np.column_stack([np.vstack([[0, 0], np.cumsum(step, axis=0)]),
+                                     np.full(n, -30.0)]))
     cov = np.diag([1e-6, 1e-6, np.radians(0.3) ** 2, 1e-4, 1e-4, 1e-4])
     odometry = [Edge(k - 1, k, np.linalg.solve(dr[k - 1], dr[k]), cov) for k in range(1, n)]
     return truth, dr, odometry
@@ -106,7 +108,8 @@ def test_fixes_at_the_ends_pull_the_track_to_them_and_a_usbl_outlier_is_dropped(
         return keyframe_fixes(data, dr, t, pings, lambda a, b: np.full(len(a), 0.05))
 
     plain = optimise(dr, odometry, [], GraphConfig(heading_model="none"))
-    ends = optimise(dr, odometry, [], GraphConfig(heading_model="none"), fixes=fixes_at([0.0, 800.0]))
+    ends = optimise(dr, odometry, [], GraphConfig(heading_model="none"),
+                    fixes=fixes_at([0.0, 800.0]))
     assert ate(ends.poses, truth)["ate_rmse_m"] < 0.2 * ate(plain.poses, truth)["ate_rmse_m"]
     assert ends.fixes[1].before_m > 20 and ends.fixes[1].after_m < 1.0
     assert all(f.kept for f in ends.fixes)

@@ -80,9 +80,11 @@ def test_tilt_and_depth_factors_hold_what_is_measured_absolutely(batch):
     rng = np.random.default_rng(3)
     n = len(truth)
     # DR: the track turns about the start (heading drift); tilt and depth are measured
-    drift = np.stack([make_poses(euler_to_matrix(0.0, 0.0, 0.0015 * k), np.zeros(3)) for k in range(n)])
-    dr = drift @ truth @ np.stack([make_poses(euler_to_matrix(*rng.normal(0, 0.002, 2), 0.0),
-                                              np.r_[0.0, 0.0, rng.normal(0, 0.02)]) for _ in range(n)])
+    drift = np.stack([make_poses(euler_to_matrix(0.0, 0.0, 0.0015 * k),
+                                 np.zeros(3)) for k in range(n)])
+    noise = [make_poses(euler_to_matrix(*rng.normal(0, 0.002, 2), 0.0),
+                        np.r_[0.0, 0.0, rng.normal(0, 0.02)]) for _ in range(n)]
+    dr = drift @ truth @ np.stack(noise)
     cov = np.diag(SIG**2)
     odometry = [Edge(k - 1, k, np.linalg.solve(dr[k - 1], dr[k]), cov) for k in range(1, n)]
     loop_cov = np.diag(np.r_[[0.002] * 3, [0.05] * 3] ** 2)
@@ -181,7 +183,8 @@ def test_se3_exp_log_match_gtsam():
     T = se3_exp(xi)
     ref = np.array([gtsam.Pose3.Expmap(x).matrix() for x in xi])
     assert np.abs(T - ref).max() < 1e-12
-    assert np.abs(se3_log(T) - np.array([gtsam.Pose3.Logmap(gtsam.Pose3(r)) for r in ref])).max() < 1e-9
+    logs = np.array([gtsam.Pose3.Logmap(gtsam.Pose3(r)) for r in ref])
+    assert np.abs(se3_log(T) - logs).max() < 1e-9
 
 
 def test_an_ill_posed_graph_is_a_clear_error():
@@ -225,7 +228,8 @@ def _miscalibrated(scale: float = 0.02, misalignment: float = 0.0):
         T = np.linalg.solve(truth[i], truth[i + 43])
         b = loop_distortion(T, dr[i, :3, :3], u[i], u[i + 43])
         t = (dr[i, :3, :3] @ T[:3, 3])[:2]
-        T[:3, 3] += dr[i, :3, :3].T @ np.r_[cal.loop_offset(t, *b, (distance[i], distance[i + 43])), 0.0]
+        T[:3, 3] += dr[i, :3, :3].T @ np.r_[cal.loop_offset(t, *b, (distance[i], distance[i + 43])),
+                                            0.0]
         loops.append(Edge(i, i + 43, T, loop_cov))
     batch = BatchModel(covariances=(free,) * len(odometry), directions=u, distances_m=distance,
                        calibration=CalibrationPrior(scale=sigma[0], misalignment_rad=sigma[1]),

@@ -42,18 +42,21 @@ def test_laplace_evidence_is_the_marginal_likelihood_of_a_linear_graph():
     graph = gtsam.NonlinearFactorGraph()
     graph.add(gtsam.PriorFactorDouble(B(0), 0.0, gtsam.noiseModel.Isotropic.Sigma(1, s0)))
     for k in range(1, n):
-        graph.add(gtsam.BetweenFactorDouble(B(k - 1), B(k), 0.0, gtsam.noiseModel.Isotropic.Sigma(1, q)))
+        graph.add(gtsam.BetweenFactorDouble(B(k - 1), B(k), 0.0,
+                                            gtsam.noiseModel.Isotropic.Sigma(1, q)))
     for k in range(n):
         graph.add(gtsam.PriorFactorDouble(B(k), m[k], gtsam.noiseModel.Isotropic.Sigma(1, w)))
     values = gtsam.Values()
     for k in range(n):
         values.insert(B(k), 0.0)
-    values = gtsam.LevenbergMarquardtOptimizer(graph, values, gtsam.LevenbergMarquardtParams()).optimize()
+    values = gtsam.LevenbergMarquardtOptimizer(graph, values,
+                                               gtsam.LevenbergMarquardtParams()).optimize()
     normaliser = np.log(s0) + (n - 1) * np.log(q) + n * np.log(w)
     steps = np.arange(n)
     S = s0**2 + q**2 * np.minimum.outer(steps, steps) + w**2 * np.eye(n)
-    exact = -0.5 * m @ np.linalg.solve(S, m) - 0.5 * np.linalg.slogdet(S)[1] - n / 2 * np.log(2 * np.pi)
-    assert laplace_evidence(graph, values, normaliser) - n / 2 * np.log(2 * np.pi) == pytest.approx(exact, abs=1e-9)
+    gauss = n / 2 * np.log(2 * np.pi)
+    exact = -0.5 * m @ np.linalg.solve(S, m) - 0.5 * np.linalg.slogdet(S)[1] - gauss
+    assert laplace_evidence(graph, values, normaliser) - gauss == pytest.approx(exact, abs=1e-9)
 
 
 def _poses(yaw: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -119,10 +122,12 @@ def test_a_wandering_bias_keeps_its_calibrated_start():
     assert auto.heading.model.deviation_rad == 0
     assert abs(np.mean(_heading_error(auto.poses, truth))) < 0.1 * abs(np.mean(error))
     assert compass.heading.model.deviation_rad > 0
-    a_auto, a_compass = ate(auto.poses, truth)["ate_rmse_m"], ate(compass.poses, truth)["ate_rmse_m"]
+    a_auto = ate(auto.poses, truth)["ate_rmse_m"]
+    a_compass = ate(compass.poses, truth)["ate_rmse_m"]
     assert a_auto < 0.3 * a_compass
     # the states' error at the keyframes is DR's
-    assert np.sqrt(np.mean((auto.heading.error_rad - error) ** 2)) < 0.2 * np.sqrt(np.mean(error**2))
+    rms = np.sqrt(np.mean((auto.heading.error_rad - error) ** 2))
+    assert rms < 0.2 * np.sqrt(np.mean(error**2))
 
 
 def test_a_compass_deviation_is_fitted_out():
@@ -142,7 +147,8 @@ def test_a_compass_deviation_is_fitted_out():
 
 
 def test_the_models_normaliser_counts_every_factor():
-    track = HeadingTrack.of(_poses(np.zeros(4), np.zeros((4, 2))), np.array([0.0, 10.0, 20.0, 30.0]))
+    track = HeadingTrack.of(_poses(np.zeros(4), np.zeros((4, 2))),
+                            np.array([0.0, 10.0, 20.0, 30.0]))
     m = HeadingModel(start_rad=0.02, walk_rad2_per_m=1e-6, white_rad=0.003, deviation_rad=0.01)
     want = 4 * np.log(0.003) + np.log(0.02) + 3 * np.log(np.sqrt(1e-5 + 1e-12)) + 2 * np.log(0.01)
     assert log_normaliser(m, track) == pytest.approx(want)

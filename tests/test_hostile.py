@@ -24,7 +24,8 @@ LIMITED = ("import resource, runpy, sys\n"
 
 
 def digests(folder: Path) -> dict[str, str]:
-    return {p.name: hashlib.sha1(p.read_bytes()).hexdigest() for p in folder.iterdir() if p.is_file()}
+    return {p.name: hashlib.sha1(p.read_bytes()).hexdigest() for p in folder.iterdir()
+            if p.is_file()}
 
 
 @pytest.fixture(scope="module")
@@ -65,11 +66,14 @@ BOMB = "a: &a [x, x, x, x, x, x, x, x, x]\n" + "".join(
 
 @pytest.mark.parametrize("override, fragment", [
     ("pcss.score_threshold=.nan", "pcss.score_threshold: Input should be a finite number"),
-    ("submaps.crop_half_size_m=.inf", "submaps.crop_half_size_m: Value error, expected auto or a finite number of metres > 0 (got inf)"),
+    ("submaps.crop_half_size_m=.inf", "submaps.crop_half_size_m: Value error, expected auto or a "
+                                      "finite number of metres > 0 (got inf)"),
     ("simulation.terrain.depth_limits_m=[-10, -100]", "range must be [low, high]"),
-    ("verification.correspondence_schedule=[-1]", "correspondence_schedule.0: Input should be greater"),
+    ("verification.correspondence_schedule=[-1]",
+     "correspondence_schedule.0: Input should be greater"),
     ("verification.voxel_schedule=[0.02]", "need one entry per ICP round each (lengths 2, 1, 2)"),
-    ("verification.voxel_frac=0.02", "verification.voxel_frac: replaced by verification.voxel_schedule"),
+    ("verification.voxel_frac=0.02",
+     "verification.voxel_frac: replaced by verification.voxel_schedule"),
     ("verification.coarse_overlap_slack=0.1", "replaced by verification.overlap_slack"),
     ("compute.workers=10000", "compute.workers: Input should be less than or equal to 1024"),
 ])
@@ -123,7 +127,8 @@ NPZ_CASES = {  # what was a traceback (issue: hostile files), and the one line i
                        "soundings must be real numbers, got bool"),
     "complex soundings": (lambda a, m: a.update(soundings=a["soundings"].astype(complex)),
                           "soundings must be real numbers, got complex128"),
-    "IMU arrays of different lengths": (lambda a, m: a.update(**{"imu.gyro_rps": a["imu.gyro_rps"][:-3]}),
+    "IMU arrays of different lengths": (lambda a,
+                                        m: a.update(**{"imu.gyro_rps": a["imu.gyro_rps"][:-3]}),
                                         "imu.gyro_rps has shape"),
     "reversed DVL times": (lambda a, m: a.update(**{"dvl.t_s": a["dvl.t_s"][::-1].copy()}),
                            "dvl.t_s goes back in time at sample 1"),
@@ -176,7 +181,8 @@ def test_hostile_tables_are_one_line(tmp_path, case, fragment):
     import pyarrow.csv
     import pyarrow.parquet
 
-    made = subprocess.run([sys.executable, str(ROOT / "examples/table_survey.py"), str(tmp_path / "t")],
+    made = subprocess.run([sys.executable, str(ROOT / "examples/table_survey.py"),
+                           str(tmp_path / "t")],
                           capture_output=True, text=True, cwd=ROOT)
     assert made.returncode == 0, made.stderr
     folder = tmp_path / "t"
@@ -197,7 +203,8 @@ def test_hostile_tables_are_one_line(tmp_path, case, fragment):
     assert len(out.stderr.strip().splitlines()) == 1
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=40, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.data())
 def test_damaged_npz_and_table_files_never_raise_anything_else(tmp_path, tiny_deep, data):
     """Truncations and byte flips of a bathyslam .npz and of a table survey's CSV files."""
@@ -324,7 +331,8 @@ def test_outputs_never_follow_a_planted_temporary_name(tmp_path):
         (tmp_path / guess).symlink_to(victim)
     write_text(tmp_path / "report.json", "{}")
     assert victim.read_text() == "precious"
-    assert (tmp_path / "report.json").read_text() == "{}" and not (tmp_path / "report.json").is_symlink()
+    report = tmp_path / "report.json"
+    assert report.read_text() == "{}" and not report.is_symlink()
     names = set()
     from bathyslam.outputs import atomic_path
 
@@ -488,10 +496,13 @@ def test_export_reads_only_what_the_run_wrote_and_names_what_is_wrong(tmp_path):
 
 @pytest.mark.parametrize("override, fragment", [
     ("simulation.scale=1e300", "simulation.scale: Input should be less than or equal to 1000"),
-    ("simulation.mbes.ping_rate_hz=1e300", "ping_rate_hz: Input should be less than or equal to 1000"),
-    ("simulation.sensors.imu_rate_hz=1e9", "imu_rate_hz: Input should be less than or equal to 10000"),
+    ("simulation.mbes.ping_rate_hz=1e300",
+     "ping_rate_hz: Input should be less than or equal to 1000"),
+    ("simulation.sensors.imu_rate_hz=1e9",
+     "imu_rate_hz: Input should be less than or equal to 10000"),
     ("simulation.trajectory.line_length_m=1e300", "line_length_m: Input should be less than"),
-    ("mapping.cell_frac=1e-300", "mapping.cell_frac: Input should be greater than or equal to 0.001"),
+    ("mapping.cell_frac=1e-300",
+     "mapping.cell_frac: Input should be greater than or equal to 0.001"),
     ("seed=" + "9" * 30, "seed: Input should be less than 9223372036854775808"),
     ("seed=" + "9" * 5000, "not a value a config can hold"),
 ])
@@ -555,7 +566,8 @@ def test_a_crs_not_meant_for_the_survey_or_a_compound_one_is_refused():
     with pytest.raises(BathyslamError, match=r"EPSG:3031 \(WGS 84 / Antarctic Polar "
                                              r"Stereographic\) is for lat -90..-60"):
         check_covers("EPSG:3031", 51.3685, 3.1393)
-    with pytest.raises(BathyslamError, match=r"compound CRS; give its horizontal part \(EPSG:28992\)"):
+    with pytest.raises(BathyslamError,
+                       match=r"compound CRS; give its horizontal part \(EPSG:28992\)"):
         Georef.for_fixes(*belgium, "EPSG:7415")
     assert Georef.for_fixes(*belgium, "EPSG:25831").crs == "EPSG:25831"
 

@@ -116,8 +116,10 @@ def test_a_vendor_reader_without_the_formats_extra_names_it(monkeypatch, tmp_pat
         return real(name, *args)
 
     monkeypatch.setattr(extras.importlib, "import_module", missing)
-    for suffix, what in ((".gsf", "reading GSF"), (".kmall", "reading .kmall"), (".xtf", "reading XTF")):
+    for suffix, what in ((".gsf", "reading GSF"), (".kmall", "reading .kmall"),
+                         (".xtf", "reading XTF")):
         path = tmp_path / f"line{suffix}"
         path.write_bytes(b"\0" * 64)
-        with pytest.raises(BathyslamError, match=rf"{what} needs .*: pip install 'bathyslam\[formats\]'"):
+        with pytest.raises(BathyslamError,
+                           match=rf"{what} needs .*: pip install 'bathyslam\[formats\]'"):
             open_path(path)

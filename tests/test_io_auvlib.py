@@ -145,7 +145,8 @@ def test_unordered_and_duplicated_time_stamps(small, tmp_path, caplog):
         read_auvlib(p)
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=60, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.data())
 def test_random_damage_parses_or_raises_our_error(small, tmp_path, data):
     raw = bytearray(small[0].read_bytes())

@@ -59,7 +59,8 @@ def test_pcd_reader_matches_open3d_and_checks_the_row_count(tmp_path):
     pts = np.random.default_rng(0).normal(size=(250, 3)) * 50
     for ascii_ in (True, False):  # files as open3d (and PCL) write them: float32
         path = tmp_path / f"o3d_{ascii_}.pcd"
-        o3d.io.write_point_cloud(str(path), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)),
+        o3d.io.write_point_cloud(str(path),
+                                 o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)),
                                  write_ascii=ascii_)
         expected = np.asarray(o3d.io.read_point_cloud(str(path)).points)
         assert np.allclose(read_pcd(path), expected, atol=1e-5)

@@ -35,7 +35,8 @@ def test_real_files_read_as_independent_readers_found(name):
     withheld = 0 if s.withheld is None else len(s.withheld.ping)
     assert sum(v for k, v in s.meta["dropped"].items()) == 0 and withheld == want["withheld"]
     origin = s.meta["origin_wgs84"]
-    assert abs(origin["lat_deg"] - want["lat"]) < 1e-4 and abs(origin["lon_deg"] - want["lon"]) < 1e-4
+    assert abs(origin["lat_deg"] - want["lat"]) < 1e-4
+    assert abs(origin["lon_deg"] - want["lon"]) < 1e-4
     assert s.meta["crs"] == f"EPSG:{want['epsg']}"
     assert s.ping_time_s[-1] - s.ping_time_s[0] == pytest.approx(want["span"], abs=0.1)
     start = np.datetime64(want["start"], "ms").astype(np.int64) / 1e3
@@ -101,14 +102,16 @@ def test_levelled_soundings_stay_flat_whatever_the_heading():
     s = swaths_to_survey(sw, path="flat", source="test", vertical_reference="test")
     world = s.world_soundings(s.provided_poses)
     assert np.allclose(world[:, 2], -20.0)
-    east_of_track = world[beams - 1, 0] - s.provided_poses[0, 0, 3]  # heading north: starboard = east
+    east_of_track = world[beams - 1, 0] - s.provided_poses[0, 0,
+                                                           3]  # heading north: starboard = east
     assert east_of_track == pytest.approx(30.0 * 0.99960, abs=2e-3)  # UTM 31N's scale at 3 E
 
 
 @needs_real
 @pytest.mark.parametrize("name, config", [("OS01_sample.kmall", "vendor_shallow.yaml"),
                                           ("mbf_em300raw.mb56", "vendor_shallow.yaml"),
-                                          ("0077_20221109_123655_Belgica.all", "vendor_shallow.yaml"),
+                                          ("0077_20221109_123655_Belgica.all",
+                                           "vendor_shallow.yaml"),
                                           ("0009_150708_R2Testing_0001.xtf", "vendor_shallow.yaml"),
                                           ("GSF3_08_test_file.gsf", "vendor_deep.yaml")])
 def test_run_on_a_real_file_writes_georeferenced_products(tmp_path, name, config):
@@ -157,12 +160,14 @@ def _damaged(data: bytes, cut: int, flips: list[tuple[int, int]]) -> bytes:
 @pytest.mark.parametrize("name", ["0077_20221109_123655_Belgica.all", "mbf_em300raw.mb56",
                                   "OS01_sample.kmall", "GSF3_08_test_file.gsf",
                                   "0009_150708_R2Testing_0001.xtf"])
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=25, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.data())
 def test_damaged_vendor_files_are_one_line_errors(tmp_path, name, data):
     raw = (REAL / name).read_bytes()
     cut = data.draw(st.integers(0, len(raw)))
-    flips = data.draw(st.lists(st.tuples(st.integers(0, len(raw)), st.integers(0, 255)), max_size=4))
+    flips = data.draw(st.lists(st.tuples(st.integers(0, len(raw)), st.integers(0, 255)),
+                               max_size=4))
     path = tmp_path / name
     path.write_bytes(_damaged(raw, cut, flips))
     try:
@@ -210,7 +215,8 @@ def test_a_simulated_survey_round_trips_through_gsf_line_files(tmp_path):
     assert s.n_pings == truth.n_pings and s.n_soundings == truth.n_soundings
     run = tmp_path / "run"
     out = subprocess.run([sys.executable, "-m", "bathyslam", "run", str(cfg), "-o", str(run),
-                          "--no-viz", "--set", "dataset.format=auto", "--set", f"dataset.path={sim}",
+                          "--no-viz", "--set", "dataset.format=auto", "--set",
+                          f"dataset.path={sim}",
                           "--set", f"dataset.truth={sim / 'truth'}"],
                          capture_output=True, text=True, cwd=ROOT)
     assert out.returncode == 0, out.stderr
@@ -232,7 +238,8 @@ def test_a_simulated_survey_round_trips_through_gsf_line_files(tmp_path):
         b = src.bounds
         assert src.crs.to_epsg() == 3857 and b.left - 300 < x < b.right + 300
         assert b.bottom - 300 < y < b.top + 300
-    assert laspy.read(run / "soundings_after.laz").header.parse_crs().sub_crs_list[0].to_epsg() == 3857
+    crs = laspy.read(run / "soundings_after.laz").header.parse_crs()
+    assert crs.sub_crs_list[0].to_epsg() == 3857
 
 
 def test_gsf_keeps_the_soundings_where_the_navigation_put_them(tmp_path, tiny_clean):
@@ -262,7 +269,8 @@ def _posix_times(s):
 
 @needs_real
 def test_info_json_reports_crs_and_origin():
-    out = subprocess.run([sys.executable, "-m", "bathyslam", "info", str(REAL / "mbf_em300raw.mb56"),
+    out = subprocess.run([sys.executable, "-m", "bathyslam", "info",
+                          str(REAL / "mbf_em300raw.mb56"),
                           "--json"], capture_output=True, text=True, cwd=ROOT)
     assert out.returncode == 0, out.stderr
     info = json.loads(out.stdout)
@@ -289,7 +297,8 @@ def test_projected_surveys_move_to_a_local_frame_with_their_crs():
     n = 5
     xyz = np.column_stack([500_000.4 + np.arange(n), np.full(n, 5_690_000.6), np.full(n, -3.0)])
     s = Survey(ping_time_s=np.arange(n, dtype=float), soundings=np.zeros((n, 3)),
-               ping_offsets=np.arange(n + 1), provided_poses=make_poses(np.repeat(np.eye(3)[None], n, 0), xyz))
+               ping_offsets=np.arange(n + 1),
+               provided_poses=make_poses(np.repeat(np.eye(3)[None], n, 0), xyz))
     local = localise(s, "EPSG:32631")
     assert local.meta["origin_m"] == [500_000.0, 5_690_001.0] and local.meta["crs"] == "EPSG:32631"
     assert np.allclose(local.provided_poses[:, :2, 3] + [500_000.0, 5_690_001.0], xyz[:, :2])

@@ -40,8 +40,10 @@ def test_a_pure_shift_is_interpolated_linearly_in_distance():
     opt[1, :3, 3] += [4.0, -2.0, 0.0]
     out = correct_poses(dr, dist, kf, opt)
     frac = dist[100] / dist[200]
-    assert np.allclose(out[100, :3, 3] - dr[100, :3, 3], frac * np.array([4.0, -2.0, 0.0]), atol=1e-6)
-    assert np.allclose(out[250, :3, 3] - dr[250, :3, 3], [4.0, -2.0, 0.0], atol=1e-6)  # after the last
+    assert np.allclose(out[100, :3, 3] - dr[100, :3, 3], frac * np.array([4.0, -2.0, 0.0]),
+                       atol=1e-6)
+    assert np.allclose(out[250, :3, 3] - dr[250, :3, 3], [4.0, -2.0, 0.0],
+                       atol=1e-6)  # after the last
 
 
 def lawnmower(legs=4, length=200, spacing=30):
@@ -57,7 +59,8 @@ def lawnmower(legs=4, length=200, spacing=30):
             for a in np.linspace(0, np.pi, 40)[1:-1]:
                 cx = length if k % 2 == 0 else 0.0
                 sgn = 1 if k % 2 == 0 else -1
-                p = np.array([cx + sgn * spacing / 2 * np.sin(a), y + spacing / 2 * (1 - np.cos(a)), -50.0])
+                p = np.array([cx + sgn * spacing / 2 * np.sin(a), y + spacing / 2 * (1 - np.cos(a)),
+                              -50.0])
                 poses.append(make_poses(euler_to_matrix(0.0, 0.0, yaw + a * sgn), p))
     return np.array(poses)
 
@@ -75,7 +78,7 @@ def brute_consistency(world, line, cell):
     spreads = []
     for c in {tuple(x) for x in ij}:
         in_cell = np.all(ij == c, axis=1) & (line >= 0)
-        means = [world[in_cell & (line == l), 2].mean() for l in np.unique(line[in_cell])]
+        means = [world[in_cell & (line == n), 2].mean() for n in np.unique(line[in_cell])]
         if len(means) >= 2:
             spreads.append(np.std(means))
     return np.mean(spreads), len(spreads)
@@ -83,7 +86,8 @@ def brute_consistency(world, line, cell):
 
 def test_consistency_matches_brute_force():
     rng = np.random.default_rng(2)
-    world = np.column_stack([rng.uniform(0, 10, 400), rng.uniform(0, 6, 400), rng.normal(0, 1, 400)])
+    world = np.column_stack([rng.uniform(0, 10, 400), rng.uniform(0, 6, 400),
+                             rng.normal(0, 1, 400)])
     ping_line = rng.integers(-1, 4, 40)
     offsets = np.arange(0, 401, 10)
     c = consistency(world, ping_line, offsets, 2.0).metrics()
@@ -123,7 +127,8 @@ def test_consistency_sees_a_vertical_offset_between_lines(tmp_path):
     assert bad.metrics()["consistency_mean_m"] == pytest.approx(0.2, abs=1e-9)
     fine = consistency(np.vstack([a, a]), np.array([0, 1]), offsets, 1.0)
     grids = map_grids(np.vstack([a, b]), np.vstack([a, a]), bad, fine)
-    assert np.nanmax(grids.spread_before) == pytest.approx(0.2) and np.nanmax(grids.spread_after) < 1e-9
+    assert np.nanmax(grids.spread_before) == pytest.approx(0.2)
+    assert np.nanmax(grids.spread_after) < 1e-9
     png = plot_maps(grids, bad, fine, tmp_path / "maps.png", title="test")
     assert png.stat().st_size > 10_000
     import open3d as o3d

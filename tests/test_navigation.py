@@ -208,7 +208,8 @@ def test_a_jump_widens_every_relative_covariance_across_it():
     provided.provided_poses[201:, :2, 3] += [6.0, 8.0]  # a 10 m fix between pings 200 and 201
     dr = dead_reckon(provided, cfg)
     assert dr.jumps.tolist() == [200] and dr.jump_sizes_m[0] == pytest.approx(10.0, abs=0.2)
-    across = dr.relative_covariance(150, 250)[3:5, 3:5] - smooth.relative_covariance(150, 250)[3:5, 3:5]
+    across = dr.relative_covariance(150, 250)[3:5, 3:5] - smooth.relative_covariance(150, 250)[3:5,
+                                                                                               3:5]
     assert np.allclose(np.diag(across), dr.jump_sizes_m[0] ** 2, rtol=0.05)
     assert np.allclose(dr.relative_covariance(210, 250), smooth.relative_covariance(210, 250),
                        rtol=1e-3)  # both after it

@@ -50,11 +50,13 @@ def brute_feature_maps(points: np.ndarray, M: int, curvature: str) -> np.ndarray
             x, y, z = loc[:, 2], loc[:, 1], loc[:, 0]
             A = np.column_stack([x * x, y * y, x * y, x, y, np.ones_like(x)])
             a, b, c, d, e, _ = np.linalg.lstsq(A, z, rcond=None)[0]
-            curv[i] = ((1 + d * d) * a + (1 + e * e) * b - 4 * a * b * c) / (1 + d * d + e * e) ** 1.5
+            curv[i] = (((1 + d * d) * a + (1 + e * e) * b - 4 * a * b * c)
+                       / (1 + d * d + e * e) ** 1.5)
     out = np.zeros((n, 6))
     for i in range(n):
         g = [d_all[i, j] for j in nbrs[i][1:]]
-        nq = [1 - 2 * np.arccos(min(abs(normals[i] @ normals[j]), 1.0)) / np.pi for j in nbrs[i][1:]]
+        nq = [1 - 2 * np.arccos(min(abs(normals[i] @ normals[j]),
+                                    1.0)) / np.pi for j in nbrs[i][1:]]
         cq = [curv[j] for j in nbrs[i]]
         out[i] = [np.mean(g), np.var(g, ddof=1), np.mean(nq), np.var(nq, ddof=1),
                   np.mean(cq), np.var(cq, ddof=1)]
@@ -129,7 +131,8 @@ def test_nearest_similarity_matches_brute_force():
         out = np.zeros(6)
         for p, m in zip(src.points, src.maps):
             j = np.argmin(np.linalg.norm(dst.points - p, axis=1))
-            out += 1 - np.abs(m - dst.maps[j]) / (np.maximum(np.abs(m), np.abs(dst.maps[j])) + 2.220446049250313e-16)
+            larger = np.maximum(np.abs(m), np.abs(dst.maps[j]))
+            out += 1 - np.abs(m - dst.maps[j]) / (larger + 2.220446049250313e-16)
         return out / len(src.points)
     assert np.allclose(S, np.minimum(one_way(fa, fb), one_way(fb, fa)), atol=1e-12)
     del rng
@@ -168,7 +171,8 @@ def test_plan_grid_reads_what_its_definition_says(n, seed, stretch):
         centre = grid.origin + (cell[k] + 0.5) * grid.cell
         assert np.linalg.norm(cloud[same, :2] - centre, axis=1).min() == pytest.approx(
             np.linalg.norm(cloud[k, :2] - centre))
-        inside = (grid.origin <= q[:2]).all() and (q[:2] < grid.origin + np.array(grid.shape) * grid.cell).all()
+        end = grid.origin + np.array(grid.shape) * grid.cell
+        inside = (grid.origin <= q[:2]).all() and (q[:2] < end).all()
         if inside:
             exact = np.linalg.norm(cloud[:, :2] - q[:2], axis=1).min()
             assert np.linalg.norm(cloud[k, :2] - q[:2]) <= exact + 2 * np.sqrt(2) * grid.cell + 1e-9
@@ -186,7 +190,8 @@ def test_grid_search_scores_seabed_crops_as_the_exact_nearest_does():
     fd = compute_maps(deeper, 30)
     assert np.array_equal(nearest_similarity(fa, fd, nearest_index(a), nearest_index(deeper)),
                           nearest_similarity(fa, fd))
-    assert similarity(a, b, PcssConfig(neighbours=30, nearest_search="exact")).S == pytest.approx(exact)
+    assert similarity(a, b,
+                      PcssConfig(neighbours=30, nearest_search="exact")).S == pytest.approx(exact)
     assert similarity(a, b, PcssConfig(neighbours=30)).S == pytest.approx(grid)
 
 
@@ -225,7 +230,8 @@ def test_detector_excludes_recent_and_gates_by_distance():
         assert p.dr_distance_m <= np.sqrt(2) * 5.0 + 1.0
         assert p.is_loop == (p.similarity.gamma > cfg.score_threshold)
     assert pairs  # keyframes 10 apart revisit the same x
-    ungated = detect(kfs, feats, cfg.model_copy(update={"gating": False}), lambda ids, q: np.ones(len(ids)), 5.0)
+    ungated = detect(kfs, feats, cfg.model_copy(update={"gating": False}), lambda ids,
+                     q: np.ones(len(ids)), 5.0)
     assert len(ungated) > len(pairs)
 
 
@@ -241,7 +247,8 @@ def test_descriptor_retrieval_returns_the_nearest_descriptors_and_the_exact_scor
     scale = table.std(axis=0) + 1e-12
     dist = np.linalg.norm((table[:59] - table[59]) / scale, axis=1)
     assert set(top) == set(np.argsort(dist)[:5])
-    full = detect(kfs, feats, cfg.model_copy(update={"retrieval_top_k": 0}), lambda ids, q: np.zeros(len(ids)), 5.0)
+    full = detect(kfs, feats, cfg.model_copy(update={"retrieval_top_k": 0}), lambda ids,
+                  q: np.zeros(len(ids)), 5.0)
     top_k = detect(kfs, feats, cfg, lambda ids, q: np.zeros(len(ids)), 5.0)
     assert len(top_k) < len(full)
     exact = {(p.query, p.match): p.similarity.gamma for p in full}
@@ -252,7 +259,9 @@ def test_position_retrieval_keeps_the_k_candidates_using_least_of_their_gate():
     kfs = _keyframes(40, spacing=3.0)
     feats = [compute_maps(k.points, 10) for k in kfs]
     cfg = PcssConfig(neighbours=10, exclude_recent_pings=300, retrieval_top_k=4)
-    sigma = lambda ids, q: 0.1 * (kfs[q].ping - np.array([kfs[i].ping for i in ids])) / 100
+    def sigma(ids, q):
+        return 0.1 * (kfs[q].ping - np.array([kfs[i].ping for i in ids])) / 100
+
     search = CandidateSearch(np.array([k.ping for k in kfs]), feats, cfg, 5.0)
     xy = np.array([k.position[:2] for k in kfs])
     for q in range(40):
@@ -276,7 +285,9 @@ def test_the_reach_leaves_out_of_the_top_k_those_whose_crops_share_no_ground():
     feats = [compute_maps(k.points, 10) for k in kfs]
     cfg = PcssConfig(neighbours=10, exclude_recent_pings=300, retrieval_top_k=4)
     xy = np.array([k.position[:2] for k in kfs])
-    sigma = lambda ids: np.full(len(ids), 10.0)
+    def sigma(ids):
+        return np.full(len(ids), 10.0)
+
     pings = np.array([k.ping for k in kfs])
     wide = CandidateSearch(pings, feats, cfg, 5.0)
     near = CandidateSearch(pings, feats, cfg, 5.0, reach_m=8.0)
@@ -291,11 +302,13 @@ def test_the_reach_leaves_out_of_the_top_k_those_whose_crops_share_no_ground():
 
 
 def test_the_reach_is_where_two_crops_stop_sharing_ground_and_only_for_the_nearest_pairing():
-    assert overlap_reach_m(SubmapConfig(keyframe_spacing_m=5.0, crop_half_size_m=10.0)) == pytest.approx(20 * np.sqrt(2))
+    assert overlap_reach_m(SubmapConfig(keyframe_spacing_m=5.0,
+                                        crop_half_size_m=10.0)) == pytest.approx(20 * np.sqrt(2))
     assert overlap_reach_m(SubmapConfig(keyframe_spacing_m=5.0, crop_half_size_m=10.0,
                                         crop="cylinder")) == 20.0
     assert LoopDetector(PcssConfig(), half_size_m=10.0, reach_m=28.0).reach_m == 28.0
-    assert LoopDetector(PcssConfig(pairing="all_pairs"), half_size_m=10.0, reach_m=28.0).reach_m == np.inf
+    assert LoopDetector(PcssConfig(pairing="all_pairs"), half_size_m=10.0,
+                        reach_m=28.0).reach_m == np.inf
 
 
 def test_parallel_scoring_is_identical_to_serial_and_transforms_like_moving_the_points():
@@ -306,21 +319,26 @@ def test_parallel_scoring_is_identical_to_serial_and_transforms_like_moving_the_
     with executor(ComputeConfig(executor="processes", workers=2)) as pool:
         parallel = detect(kfs, feats, cfg, lambda ids, q: np.zeros(len(ids)), 5.0, pool=pool)
     assert len(serial) == len(parallel) == 30 * 29 // 2
-    assert all((a.query, a.match) == (b.query, b.match) and np.array_equal(a.similarity.S, b.similarity.S)
+    assert all((a.query, a.match) == (b.query, b.match) and np.array_equal(a.similarity.S,
+                                                                           b.similarity.S)
                for a, b in zip(serial, parallel))
     pairs = np.array([[0, 5], [3, 17], [5, 29]])
     T = np.tile(np.eye(4), (30, 1, 1))
-    T[:, :3, :3] = Rotation.from_euler("z", np.linspace(-20, 20, 30)[:, None], degrees=True).as_matrix()
+    T[:, :3, :3] = Rotation.from_euler("z", np.linspace(-20, 20, 30)[:, None],
+                                       degrees=True).as_matrix()
     T[:, :3, 3] = np.random.default_rng(1).normal(0, 4, (30, 3))
-    moved = [FeatureMaps(points=f.points @ t[:3, :3].T + t[:3, 3], maps=f.maps) for f, t in zip(feats, T)]
+    moved = [FeatureMaps(points=f.points @ t[:3, :3].T + t[:3, 3], maps=f.maps) for f,
+             t in zip(feats, T)]
     exact = cfg.model_copy(update={"nearest_search": "exact"})
     assert np.allclose(score_pairs(pairs, feats, exact, SerialExecutor(), transform=T, per_block=2),
-                       [nearest_similarity(moved[i], moved[j]) for i, j in pairs], rtol=0, atol=1e-12)
+                       [nearest_similarity(moved[i], moved[j]) for i, j in pairs], rtol=0,
+                       atol=1e-12)
     # the grid stays in its keyframe's frame: the other crop is moved into it
     expect = [nearest_similarity(feats[i], feats[j], nearest_index(feats[i].points),
                                  nearest_index(feats[j].points), b_to_a=np.linalg.inv(T[i]) @ T[j])
               for i, j in pairs]
-    assert np.array_equal(score_pairs(pairs, feats, cfg, SerialExecutor(), transform=T, per_block=2),
+    assert np.array_equal(score_pairs(pairs, feats, cfg, SerialExecutor(), transform=T,
+                                      per_block=2),
                           np.array(expect))
 
 
@@ -350,7 +368,8 @@ def test_a_process_that_paired_clouds_can_still_fork_workers():
             "from bathyslam.pcss.similarity import nearest_similarity\n"
             "def pair(seed):\n"
             "    r = np.random.default_rng(seed)\n"
-            "    a, b = (FeatureMaps(points=r.random((20000, 3)), maps=r.random((20000, 6))) for _ in 'ab')\n"
+            "    a, b = (FeatureMaps(points=r.random((20000, 3)), maps=r.random((20000, 6))) for _ "
+            "in 'ab')\n"
             "    return float(nearest_similarity(a, b).sum())\n"
             "if __name__ == '__main__':\n"
             "    first = pair(0)\n"

@@ -251,7 +251,8 @@ def test_twenty_percent_false_loops_leave_the_ate_within_ten_percent(small_run):
     injected = optimise(prep.dr.poses[pings], list(res.odometry), [*loops, *bad], cfg,
                         absolute=res.absolute)
     assert np.all(injected.loop_weights[len(loops):] < 0.1)  # every false loop disowned
-    assert ate(injected.poses, truth[pings])["ate_rmse_m"] <= 1.1 * ate(clean.poses, truth[pings])["ate_rmse_m"]
+    assert ate(injected.poses, truth[pings])["ate_rmse_m"] <= 1.1 * ate(clean.poses,
+                                                                        truth[pings])["ate_rmse_m"]
 
 
 def test_the_protocol_sends_a_cluster_each_keyframes_maps_once():
@@ -307,7 +308,8 @@ def test_parallel_executors_give_exactly_the_serial_loops(small_run, kind, tmp_p
         assert np.array_equal(x.similarity.S, y.similarity.S)
         if x.verification is not None:
             assert np.array_equal(x.verification.T, y.verification.T)
-            assert np.array_equal(x.verification.covariance, y.verification.covariance, equal_nan=True)
+            assert np.array_equal(x.verification.covariance, y.verification.covariance,
+                                  equal_nan=True)
     assert np.array_equal(a.graph.poses, b.graph.poses)
     ev, ref = done.run.report["evaluation"], small_run.run.report["evaluation"]
     assert ev["paper_protocol"] == ref["paper_protocol"]

@@ -60,8 +60,8 @@ def test_masked_ncc_matches_brute_force(mov_shape, lags):
     assert ncc.shape == n.shape == dz.shape == (max(hi0 - lo0 + 1, 0), max(hi1 - lo1 + 1, 0))
     assert lo0 >= -(mov_shape[0] - 1) and hi0 <= 4  # only shifts that can overlap
     for k in range(ncc.shape[0]):
-        for l in range(ncc.shape[1]):
-            sx, sy = lo0 + k, lo1 + l
+        for m in range(ncc.shape[1]):
+            sx, sy = lo0 + k, lo1 + m
             a, b = [], []
             for x in range(5):
                 for y in range(6):
@@ -69,10 +69,10 @@ def test_masked_ncc_matches_brute_force(mov_shape, lags):
                     if 0 <= u < mov_shape[0] and 0 <= v < mov_shape[1] and rm[x, y] and mm[u, v]:
                         a.append(ref[x, y])
                         b.append(mov[u, v])
-            assert n[k, l] == len(a)
+            assert n[k, m] == len(a)
             if len(a) >= 2 and np.std(a) > 0 and np.std(b) > 0:
-                assert ncc[k, l] == pytest.approx(np.corrcoef(a, b)[0, 1], abs=1e-9)
-                assert dz[k, l] == pytest.approx(np.mean(a) - np.mean(b), abs=1e-9)
+                assert ncc[k, m] == pytest.approx(np.corrcoef(a, b)[0, 1], abs=1e-9)
+                assert dz[k, m] == pytest.approx(np.mean(a) - np.mean(b), abs=1e-9)
 
 
 def test_coarse_offset_recovers_a_shift():
@@ -153,7 +153,8 @@ def test_crops_sharing_too_few_voxels_are_rejected_before_icp(monkeypatch):
     crops = PlacedCrop.from_world(target, pose_i), PlacedCrop.from_world(source, pose_j)
     calls = []
     monkeypatch.setattr(registration, "fine_register",
-                        lambda *a, _run=registration.fine_register, **k: calls.append(1) or _run(*a, **k))
+                        lambda *a, _run=registration.fine_register,
+                        **k: calls.append(1) or _run(*a, **k))
     v = verify(*crops, 30.0, cfg=VerificationConfig(), half_size_m=D)
     assert not v.accepted and v.reason.startswith("coarse: overlap") and not calls
     assert np.all(np.isnan(v.covariance))

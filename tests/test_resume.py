@@ -30,7 +30,8 @@ def _untimed(x):
 
 def _files(folder: Path) -> dict[str, str]:
     return {str(p.relative_to(folder)): hashlib.sha1(p.read_bytes()).hexdigest()
-            for p in sorted(folder.rglob("*")) if p.is_file() and p.parts[len(folder.parts)] != "cache"}
+            for p in sorted(folder.rglob("*"))
+            if p.is_file() and p.parts[len(folder.parts)] != "cache"}
 
 
 def assert_same_run(run: Path, ref: Path) -> None:

@@ -133,7 +133,8 @@ def test_a_rerun_keeps_what_the_user_added_and_refuses_to_replace_it(tmp_path):
             RunFolder(final, config_text="third") as rf:
         rf.path("extra.csv").write_text("the run's")
         rf.commit({"config": "third"})
-    assert (final / "extra.csv").read_text() == "mine" and (final / "loops.csv").read_text() == "second"
+    assert (final / "extra.csv").read_text() == "mine"
+    assert (final / "loops.csv").read_text() == "second"
 
 
 def test_output_through_a_symlink_is_the_folder_it_points_to(tmp_path):

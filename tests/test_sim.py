@@ -209,7 +209,8 @@ def test_each_navigation_family_makes_its_own_error():
     assert compass.survey.attitude is None and cfg.simulation.sensors.mag_bias_ut == 0.8
     cfg, gyro = _navigation_family("gyro")
     att = gyro.survey.attitude
-    error = np.degrees(wrap_angle(att.rpy_rad[:, 2] - matrix_to_euler(gyro.motion.rotation(att.t_s))[2]))
+    true_yaw = matrix_to_euler(gyro.motion.rotation(att.t_s))[2]
+    error = np.degrees(wrap_angle(att.rpy_rad[:, 2] - true_yaw))
     s = cfg.simulation.sensors
     hours = att.t_s[-1] / 3600
     assert abs(error[0]) < 4 * s.ins_heading_sigma_deg
@@ -217,7 +218,8 @@ def test_each_navigation_family_makes_its_own_error():
         < 6 * s.ins_heading_walk_deg_per_sqrt_h * np.sqrt(hours)
     ratio, turn = _dvl_against_truth(_navigation_family("dvl_scale")[1])
     assert np.median(ratio) == pytest.approx(1.02, abs=1e-4) and np.abs(turn).max() < 1e-6
-    assert np.median(_dvl_against_truth(_navigation_family("dvl_scale", "mild")[1])[0]) == pytest.approx(1.005, abs=1e-4)
+    mild, _ = _dvl_against_truth(_navigation_family("dvl_scale", "mild")[1])
+    assert np.median(mild) == pytest.approx(1.005, abs=1e-4)
     ratio, _ = _dvl_against_truth(_navigation_family("dvl_drift", dvl_scale_error=0.0)[1])
     assert np.ptp(ratio) > 0.001 and ratio[0] == pytest.approx(1.0, abs=1e-9)
     ratio, turn = _dvl_against_truth(_navigation_family("misalignment", dvl_scale_error=0.0)[1])

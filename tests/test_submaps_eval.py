@@ -38,7 +38,8 @@ def test_crops_square_cylinder_vehicle_and_duplicates():
     assert np.all(np.hypot(cyl[:, 0], cyl[:, 1]) <= 10) and len(cyl) < len(sq)
     c, s = np.cos(0.5), np.sin(0.5)
     pose[:2, :2] = [[c, -s], [s, c]]
-    veh = crop(pts, pose, SubmapConfig(keyframe_spacing_m=1, crop_half_size_m=10, crop_frame="vehicle"))
+    veh = crop(pts, pose,
+               SubmapConfig(keyframe_spacing_m=1, crop_half_size_m=10, crop_frame="vehicle"))
     local = veh[:, :2] @ pose[:2, :2]
     assert np.all(np.abs(local) <= 10 + 1e-9)
     assert not np.all(np.abs(veh[:, :2]) <= 10)
@@ -143,7 +144,8 @@ def test_crops_from_the_pings_boxes_are_the_whole_windows_crops(tiny_deep, shape
     counts[100:110] = 0  # ten empty pings: their soundings dropped
     keep = np.repeat(np.diff(offsets) == counts, np.diff(offsets))
     world, offsets = world[keep], np.r_[0, np.cumsum(counts)]
-    cfg = SubmapConfig(keyframe_spacing_m=50, crop_half_size_m=60, half_window_pings=150, crop=shape,
+    cfg = SubmapConfig(keyframe_spacing_m=50, crop_half_size_m=60, half_window_pings=150,
+                       crop=shape,
                        crop_frame=frame)
     boxes = ping_boxes(world, offsets)
     assert np.isinf(boxes[100:110]).all()
@@ -189,11 +191,13 @@ def test_loops_command_writes_csv_plot_and_ap(tmp_path):
     out = subprocess.run(
         [sys.executable, "-m", "bathyslam", "loops", str(ROOT / "configs/synthetic.yaml"),
          "-o", str(tmp_path / "run"),
-         "--set", "simulation.trajectory.n_lines=3", "--set", "simulation.trajectory.line_length_m=400",
+         "--set", "simulation.trajectory.n_lines=3", "--set",
+         "simulation.trajectory.line_length_m=400",
          "--set", "simulation.trajectory.cross_line_headings_deg=[90]",
          "--set", "simulation.terrain.margin_m=120", "--set", "submaps.n_points=1024",
          "--set", "submaps.min_points=256", "--set", "pcss.neighbours=20",
-         "--set", "pcss.exclude_recent_pings=300", "--set", "submaps.half_window_pings=100", "--set", "compute.workers=1"],
+         "--set", "pcss.exclude_recent_pings=300", "--set", "submaps.half_window_pings=100",
+         "--set", "compute.workers=1"],
         capture_output=True, text=True, cwd=ROOT)
     assert out.returncode == 0, out.stderr
     run = tmp_path / "run"

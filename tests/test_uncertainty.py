@@ -29,7 +29,9 @@ loops_strategy = st.lists(st.tuples(st.integers(0, 29), st.integers(0, 29),
 def test_equals_the_shortest_chain_when_dr_sigma_adds_up(loops, base):
     """A DR sigma linear in distance (a scale error): chains through consecutive loop ends
     are as short as any, so the bound is the exact shortest path."""
-    dr = lambda a, b: 2.0 * np.abs(b - a).astype(float)
+    def dr(a, b):
+        return 2.0 * np.abs(b - a).astype(float)
+
     bound = RelativeSigma(dr)
     kept = [(min(a, b), max(a, b), s) for a, b, s in loops if a != b]
     for a, b, s in kept:
@@ -42,7 +44,9 @@ def test_equals_the_shortest_chain_when_dr_sigma_adds_up(loops, base):
 def test_never_below_the_shortest_chain_nor_above_dead_reckoning(loops, base):
     """A DR sigma growing like a random walk: the bound stays between the exact shortest
     path (chains along the track are summed, which can only lengthen them) and DR alone."""
-    dr = lambda a, b: 3.0 * np.sqrt(np.abs(b - a))
+    def dr(a, b):
+        return 3.0 * np.sqrt(np.abs(b - a))
+
     bound = RelativeSigma(dr)
     kept = [(min(a, b), max(a, b), s) for a, b, s in loops if a != b]
     for a, b, s in kept:

@@ -46,7 +46,8 @@ def _scene(n_kf: int = 20, window: int = 8) -> Scene:
             accepted=verdict in ("accepted", "dropped"), reason=verdict, T=np.eye(4),
             covariance=np.eye(6), overlap=0.8, fitness=0.7, rmse_m=0.1, correction_m=0.3,
             degenerate=0, seconds=0.01)
-        return LoopRecord(query=q, match=m, query_ping=int(kf_pings[q]), match_ping=int(kf_pings[m]),
+        return LoopRecord(query=q, match=m, query_ping=int(kf_pings[q]),
+                          match_ping=int(kf_pings[m]),
                           similarity=Similarity(gamma=3.5, S=np.full(6, 0.6)), distance_m=5.0,
                           dr_distance_m=5.0, gate_m=60.0, verdict=verdict, reason=verdict,
                           verification=v, weight=1.0 if v is not None and v.accepted else None)
@@ -90,7 +91,8 @@ def test_every_entity_is_there_with_its_type(recording):
     scene, reader = recording
     types = _archetypes(reader)
     expected = {"/before/map": "Points3D", "/after/map": "Points3D",
-                "/before/trajectory/dr": "LineStrips3D", "/after/trajectory/optimised": "LineStrips3D",
+                "/before/trajectory/dr": "LineStrips3D",
+                "/after/trajectory/optimised": "LineStrips3D",
                 "/after/trajectory/truth": "LineStrips3D", "/after/loops/accepted": "LineStrips3D",
                 "/after/loops/rejected": "LineStrips3D", "/after/loops/dropped": "LineStrips3D",
                 "/after/loops/not_verified": "LineStrips3D", "/replay/trajectory": "LineStrips3D",
@@ -99,7 +101,8 @@ def test_every_entity_is_there_with_its_type(recording):
                 "/plots/icp_fitness": "Scalars", "/loops/crops/match": "Points3D",
                 "/loops/crops/query_before": "Points3D", "/loops/crops/query_after": "Points3D",
                 **{f"/grids/{g}": "EncodedImage" for g in ("depth_before", "depth_after",
-                                                           "consistency_before", "consistency_after",
+                                                           "consistency_before",
+                                                           "consistency_after",
                                                            "depth_difference")}}
     for entity, archetype in expected.items():
         assert archetype in types.get(entity, set()), entity

@@ -242,7 +242,8 @@ NAVIGATION_FAMILIES: dict[str, dict[str, dict[str, Any]]] = {
     # a magnetic compass through the AHRS: hard iron makes the heading error depend on the
     # heading (deviation); 0.8 uT in a 25 uT horizontal field is up to ~1.8 deg
     "compass": {"mild": {"heading_source": "compass", "mag_bias_ut": 0.3, "dvl_scale_error": 0.003},
-                "strong": {"heading_source": "compass", "mag_bias_ut": 0.8, "dvl_scale_error": 0.01}},
+                "strong": {"heading_source": "compass", "mag_bias_ut": 0.8,
+                           "dvl_scale_error": 0.01}},
     # an INS's heading: a random walk from its alignment at the start (a navigation-grade FOG
     # INS; a lower-grade one whose gyro bias wanders)
     "gyro": {"mild": {"heading_source": "ins", "ins_heading_sigma_deg": 0.1,
@@ -253,10 +254,13 @@ NAVIGATION_FAMILIES: dict[str, dict[str, dict[str, Any]]] = {
     "dvl_scale": {"mild": {**_INS_GOOD, "dvl_scale_error": 0.0, "dvl_scale_offset": 0.005},
                   "strong": {**_INS_GOOD, "dvl_scale_error": 0.0, "dvl_scale_offset": 0.02}},
     # a drifting one (sound speed changing with the water mass, bottom versus water track)
-    "dvl_drift": {"mild": {**_INS_GOOD, "dvl_scale_error": 0.002, "dvl_scale_walk_per_sqrt_h": 0.005},
-                  "strong": {**_INS_GOOD, "dvl_scale_error": 0.002, "dvl_scale_walk_per_sqrt_h": 0.02}},
+    "dvl_drift": {"mild": {**_INS_GOOD, "dvl_scale_error": 0.002,
+                           "dvl_scale_walk_per_sqrt_h": 0.005},
+                  "strong": {**_INS_GOOD, "dvl_scale_error": 0.002,
+                             "dvl_scale_walk_per_sqrt_h": 0.02}},
     # the DVL's axes turned from the INS's about the vertical (an uncalibrated mounting): the
     # track turns from the heading, the soundings do not
     "misalignment": {"mild": {**_INS_GOOD, "dvl_scale_error": 0.002, "dvl_misalignment_deg": 0.5},
-                     "strong": {**_INS_GOOD, "dvl_scale_error": 0.002, "dvl_misalignment_deg": 2.0}},
+                     "strong": {**_INS_GOOD, "dvl_scale_error": 0.002,
+                                "dvl_misalignment_deg": 2.0}},
 }

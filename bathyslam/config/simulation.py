@@ -41,10 +41,12 @@ class TerrainConfig(StrictModel):
     mounds_per_km2: float = Field(ge=0, description="rounded mounds per km^2 (Poisson)")
     mound_height_m: Range
     mound_radius_m: Range
-    pockmarks_per_km2: float = Field(ge=0, description="pockmarks/scours (depressions) per km^2 (Poisson)")
+    pockmarks_per_km2: float = Field(ge=0, description="pockmarks/scours (depressions) per km^2 "
+                                                       "(Poisson)")
     pockmark_depth_m: Range
     pockmark_radius_m: Range
-    roughness_patches_per_km2: float = Field(ge=0, description="sediment patches of other roughness per km^2 (Poisson)")
+    roughness_patches_per_km2: float = Field(ge=0, description="sediment patches of other "
+                                                               "roughness per km^2 (Poisson)")
     patch_radius_m: Range
     patch_roughness_m: Range = Field(description="std of the patch's fine relief")
     boulder_fields_per_km2: float = Field(ge=0, description="boulder fields per km^2 (Poisson)")
@@ -52,7 +54,8 @@ class TerrainConfig(StrictModel):
     boulder_field_radius_m: Range
     boulder_height_m: Range
     boulder_radius_m: Range
-    ripple_fields_per_km2: float = Field(ge=0, description="ripple/sand-wave fields per km^2 (Poisson)")
+    ripple_fields_per_km2: float = Field(ge=0,
+                                         description="ripple/sand-wave fields per km^2 (Poisson)")
     ripple_field_radius_m: Range
     ripple_wavelength_m: Range
     ripple_height_m: Range

@@ -43,7 +43,8 @@ class NavigationConfig(StrictModel):
     mode: Literal["auto", "filter", "provided"] = Field(
         "auto", description="auto: filter IMU/DVL/depth when present, else provided poses")
     madgwick_gain: float = Field(0.033, gt=0, le=1, description="Madgwick beta (MARG)")
-    attitude_rate_hz: float = Field(10.0, gt=0, le=1000, description="IMU block-averaged to this rate")
+    attitude_rate_hz: float = Field(10.0, gt=0, le=1000,
+                                    description="IMU block-averaged to this rate")
     magnetic_declination_deg: float = Field(0.0, ge=-180, le=180,
                                             description="true minus magnetic north")
     velocity_walk_mps_per_sqrt_s: float = Field(
@@ -86,7 +87,8 @@ class SubmapConfig(StrictModel):
         "auto", description="d: 100 m deep sea, 10 m rivers/lakes (auto: from the survey's depth "
         "and swath width, scales.py)")
     n_points: int = Field(8192, ge=16, description="points sampled per submap (ref. 8192)")
-    min_points: int = Field(1024, ge=16, description="keyframes with fewer cropped points are skipped")
+    min_points: int = Field(1024, ge=16,
+                            description="keyframes with fewer cropped points are skipped")
 
 
 class PlaceConfig(StrictModel):
@@ -107,7 +109,8 @@ class PlaceConfig(StrictModel):
 class PcssConfig(StrictModel):
     """The paper's detector (III-C, III-D): feature maps, similarity, candidate search."""
 
-    neighbours: int = Field(100, ge=3, description="M nearest neighbours incl. the point (ref. 100)")
+    neighbours: int = Field(100, ge=3,
+                            description="M nearest neighbours incl. the point (ref. 100)")
     curvature: Literal["surface_variation", "quadric"] = Field(
         "surface_variation", description="authors' code: surface_variation; paper Eq. (4): quadric")
     pairing: Literal["nearest", "all_pairs"] = Field(
@@ -160,7 +163,8 @@ class VerificationConfig(StrictModel):
                           "the keyframes of a pass apart along the track)")
     method: Literal["small_gicp", "open3d_gicp", "kiss_icp"] = Field(
         "small_gicp", description="fine registration back end (small_gicp measured best)")
-    coarse_cell_frac: float = Field(0.02, ge=1e-3, description="height-grid cell of the coarse search / d")
+    coarse_cell_frac: float = Field(0.02, ge=1e-3,
+                                    description="height-grid cell of the coarse search / d")
     min_coarse_ncc: float = Field(0.85, ge=-1, le=1, description="least height-grid NCC to try ICP")
     correspondence_schedule: list[Annotated[float, Field(gt=0)]] = Field(
         [2.0, 0.5], min_length=1, description="ICP max correspondence distance per round / cell")
@@ -188,7 +192,8 @@ class VerificationConfig(StrictModel):
     noise_floor_frac: float = Field(0.001, gt=0, description="least residual sigma / d")
     covariance_scale: float = Field(300.0, gt=0, description="inflates sigma^2 (JtJ)^-1 for "
                                     "correlated soundings")
-    degeneracy_ratio: float = Field(0.002, gt=0, lt=1, description="weak if eigenvalue / largest < this")
+    degeneracy_ratio: float = Field(0.002, gt=0, lt=1,
+                                    description="weak if eigenvalue / largest < this")
     inflate_sigma_m: float = Field(1000.0, gt=0, description="sigma given to weak directions")
 
     @model_validator(mode="after")
@@ -250,7 +255,8 @@ class GraphConfig(StrictModel):
     prior_sigma_deg: float = Field(0.01, gt=0, description="prior on the first keyframe: rotation, "
                                    "where nothing else holds its heading (heading_model none)")
     prior_sigma_m: float = Field(0.01, gt=0, description="least prior sigma of the first "
-                                 "keyframe's position (its own: navigation.initial_position_sigma_m; "
+                                 "keyframe's position (its own: "
+                                 "navigation.initial_position_sigma_m; "
                                  "free where there are fixes)")
     odometry_sigma_floor_deg: float = Field(0.01, ge=0, description="least odometry rotation sigma")
     odometry_sigma_floor_m: float = Field(0.01, ge=0, description="least odometry position sigma")
@@ -281,7 +287,8 @@ class ComputeConfig(StrictModel):
 
     executor: Literal["serial", "processes", "dask"] = Field(
         "processes", description="serial, a local process pool, or a dask.distributed cluster")
-    workers: int = Field(0, ge=0, le=MAX_WORKERS, description="processes for per-keyframe work; 0 = all cores")
+    workers: int = Field(0, ge=0, le=MAX_WORKERS,
+                         description="processes for per-keyframe work; 0 = all cores")
     scheduler: str | None = Field(None, description="dask scheduler address, e.g. tcp://host:8786")
     connect_timeout_s: float = Field(10.0, gt=0, description="how long to wait for the scheduler")
 

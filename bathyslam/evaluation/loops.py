@@ -25,7 +25,8 @@ def pair_labels(true_distance_m: np.ndarray, half_size_m: float) -> np.ndarray:
     return labels
 
 
-def precision_recall(scores: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def precision_recall(scores: np.ndarray, labels: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Precision, recall and thresholds, sweeping the threshold down over distinct scores. A
     pair that could not be scored (NaN) ranks last, tied with every other such pair."""
     scores = np.where(np.isnan(scores), -np.inf, scores)

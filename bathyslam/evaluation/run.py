@@ -47,7 +47,8 @@ def loop_metrics(loops_csv: Path, half_size_m: float) -> dict:
         try:
             float(r["true_pose_error_m"] or 0.0)
         except ValueError:
-            raise BathyslamError(f"{loops_csv}: line {n}: true_pose_error_m is not a number") from None
+            raise BathyslamError(f"{loops_csv}: line {n}: true_pose_error_m is not a "
+                                 "number") from None
     accepted = [r for r in rows if r.get("decision") == "accepted"]
     out = {"pairs_scored": len(rows),
            "proposed": sum(r["decision"] != "no loop" for r in rows),

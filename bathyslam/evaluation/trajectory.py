@@ -23,7 +23,8 @@ def rpe(estimate: np.ndarray, truth: np.ndarray, distance_m: np.ndarray, delta_m
     ok = j < len(distance_m)
     i, j = i[ok], j[ok]
     if len(i) == 0:
-        return {"rpe_delta_m": delta_m, "rpe_trans_rmse_m": float("nan"), "rpe_rot_mean_deg": float("nan")}
+        return {"rpe_delta_m": delta_m, "rpe_trans_rmse_m": float("nan"),
+                "rpe_rot_mean_deg": float("nan")}
     rel_est = np.linalg.solve(estimate[i], estimate[j])
     rel_true = np.linalg.solve(truth[i], truth[j])
     E = np.linalg.solve(rel_true, rel_est)

@@ -2,9 +2,9 @@
 
 `open_path(path)` reads a survey file or folder, guessing the format from the path unless
 told, and merges a folder, glob or list of line files into one survey (`dataset.open_survey`
-opens the survey a config describes). Every survey comes out in its local frame (`localise`, or the vendor
-readers' own projection) with soundings beyond `MAX_RANGE_M` dropped and counted. Reader
-modules are imported lazily.
+opens the survey a config describes). Every survey comes out in its local frame
+(`localise`, or the vendor readers' own projection) with soundings beyond `MAX_RANGE_M`
+dropped and counted. Reader modules are imported lazily.
 """
 
 from __future__ import annotations
@@ -58,7 +58,8 @@ def survey_name(path: str | Path) -> str:
     """A survey's name from its path: the file's stem, or the folder's name for a file with a
     generic one (`north_river/survey.npz` is "north_river", not "survey")."""
     path = Path(path).resolve()
-    return path.parent.name if path.stem.lower() in GENERIC_STEMS and path.parent.name else path.stem
+    generic = path.stem.lower() in GENERIC_STEMS and path.parent.name
+    return path.parent.name if generic else path.stem
 
 
 def read_path(path: Path, fmt: str, *, crs: str = "auto", frame: str = "vehicle") -> Survey:
@@ -167,9 +168,11 @@ def merge_lines(surveys: list[Survey], files: list[Path]) -> Survey:
     and local frame; `ping_file` keeps each ping's file (its survey line)."""
     crs = {s.meta.get("crs") for s in surveys}
     if len(crs) > 1:
-        raise BathyslamError(f"{files[0].parent}: the files are in different CRSs {sorted(map(str, crs))}")
+        raise BathyslamError(f"{files[0].parent}: the files are in different CRSs "
+                             f"{sorted(map(str, crs))}")
     if any(s.provided_poses is None for s in surveys):
-        raise BathyslamError(f"{files[0].parent}: only files with their own navigation can be merged")
+        raise BathyslamError(f"{files[0].parent}: only files with their own navigation can be "
+                             f"merged")
     origin = np.array(surveys[0].meta.get("origin_m", (0.0, 0.0)))
     poses = []
     for s, f in zip(surveys, files):

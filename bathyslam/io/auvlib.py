@@ -32,7 +32,8 @@ log = logging.getLogger(__name__)
 MAX_BEAMS = 100_000  # per ping; real MBES have at most a few thousand
 MAX_STRING = 4096
 _HEAD_A = struct.Struct("<IQ")  # id, time string length
-_HEAD_B = struct.Struct("<qddddBii3dQ")  # stamp, heading, heave, pitch, roll, first, rows, cols, pos, m
+# stamp, heading, heave, pitch, roll, first, rows, cols, pos, m
+_HEAD_B = struct.Struct("<qddddBii3dQ")
 _COUNT = struct.Struct("<Q")
 BEAM = np.dtype([("rows", "<i4"), ("cols", "<i4"), ("xyz", "<f8", (3,))])
 # the same bytes with rows and cols read as one int64, which a 3x1 beam has as 3 + 1 << 32
@@ -175,7 +176,8 @@ def _to_survey(path: Path, stamps, attitude, positions, world, offsets) -> Surve
     keep = np.ones(len(stamps), dtype=bool)
     for k in dup:
         a, b = k - 1, k
-        same = (np.array_equal(attitude[a], attitude[b]) and np.array_equal(positions[a], positions[b])
+        same = (np.array_equal(attitude[a], attitude[b])
+                and np.array_equal(positions[a], positions[b])
                 and counts[a] == counts[b]
                 and np.array_equal(world[starts[a]:starts[a] + counts[a]],
                                    world[starts[b]:starts[b] + counts[b]]))

@@ -65,7 +65,8 @@ def read_bag(path: str | Path) -> SeabedGrid:
                                 "x,y pairs") from None
     ny, nx = z.shape
     expected = ((nx - 1) * resolution, (ny - 1) * resolution)
-    if not (resolution > 0 and np.allclose((x1 - x0, y1 - y0), expected, rtol=1e-3, atol=resolution)):
+    if not (resolution > 0 and np.allclose((x1 - x0, y1 - y0), expected, rtol=1e-3,
+                                           atol=resolution)):
         raise SurveyFormatError(f"{path}: BAG corners span {x1 - x0:.1f} x {y1 - y0:.1f} m, not "
                                 f"the {expected[0]:.1f} x {expected[1]:.1f} m of {nx} x {ny} "
                                 f"nodes at {resolution} m")

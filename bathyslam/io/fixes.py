@@ -111,5 +111,6 @@ def write_fixes(path: Path, fixes: FixData, origin_m: tuple[float, float] = (0.0
             out = csv.writer(fh)
             out.writerow(["time", "x", "y", "sigma_m"])
             for t, (x, y), s in zip(fixes.t_s, fixes.xy_m, fixes.sigma_m):
-                out.writerow([f"{t:.3f}", f"{x + origin_m[0]:.3f}", f"{y + origin_m[1]:.3f}", f"{s:g}"])
+                out.writerow([f"{t:.3f}", f"{x + origin_m[0]:.3f}", f"{y + origin_m[1]:.3f}",
+                              f"{s:g}"])
     return path

@@ -29,7 +29,8 @@ def read_pcd(path: str | Path) -> np.ndarray:
     for axis in "xyz":
         if axis not in fields:
             raise SurveyFormatError(f"{path}: no {axis!r} field (FIELDS {' '.join(fields)})")
-    n = _int(path, header, "POINTS", _int(path, header, "WIDTH", 0) * _int(path, header, "HEIGHT", 1))
+    n = _int(path, header, "POINTS",
+             _int(path, header, "WIDTH", 0) * _int(path, header, "HEIGHT", 1))
     counts = [int(c) for c in header.get("COUNT", ["1"] * len(fields))]
     sizes, types = header.get("SIZE", []), header.get("TYPE", [])
     if not (len(counts) == len(sizes) == len(types) == len(fields)):
@@ -56,7 +57,8 @@ def read_pcd(path: str | Path) -> np.ndarray:
             raise SurveyFormatError(f"{path}: header says {n} points ({n * dtype.itemsize} bytes), "
                                     f"the data has {len(body)} bytes (truncated or garbled)")
         rows = np.frombuffer(body, dtype=dtype, count=n)
-        return np.column_stack([rows[f"f{fields.index(a)}"][:, 0] for a in "xyz"]).astype(np.float64)
+        columns = [rows[f"f{fields.index(a)}"][:, 0] for a in "xyz"]
+        return np.column_stack(columns).astype(np.float64)
     raise SurveyFormatError(f"{path}: DATA {data or '(missing)'} is not supported (ascii, binary)")
 
 

@@ -61,7 +61,8 @@ def read_odometry(path: Path) -> tuple[np.ndarray, np.ndarray, Rotation]:
         try:
             table[r - first] = [float(row[cols[k]]) for k in _NAMES]
         except (ValueError, IndexError):
-            raise SurveyFormatError(f"{path}: line {r}: not a complete numeric odometry row") from None
+            raise SurveyFormatError(f"{path}: line {r}: not a complete numeric odometry "
+                                    "row") from None
     if not np.all(np.isfinite(table)):
         bad = int(np.argmax(~np.isfinite(table).all(axis=1))) + first
         raise SurveyFormatError(f"{path}: line {bad}: NaN or infinite odometry value")
@@ -116,7 +117,8 @@ def read_seaward(folder: str | Path) -> Survey:
     position = np.stack([np.interp(stamps, t_odom, p_odom[:, c]) for c in range(3)], axis=1)
     rotation = Slerp(t_odom, r_odom)(stamps).as_matrix() if len(t_odom) > 1 else \
         np.repeat(r_odom.as_matrix(), len(stamps), axis=0)
-    return Survey(ping_time_s=stamps, soundings=np.concatenate(clouds) if clouds else np.zeros((0, 3)),
+    return Survey(ping_time_s=stamps,
+                  soundings=np.concatenate(clouds) if clouds else np.zeros((0, 3)),
                   ping_offsets=np.concatenate([[0], np.cumsum(counts)]),
                   provided_poses=make_poses(rotation, position),
                   meta={"name": folder.name, "source": f"seaward {folder.name}", "dropped": dropped,
@@ -137,7 +139,8 @@ def write_seaward(folder: str | Path, survey: Survey, poses: np.ndarray) -> Path
     (folder / "pcds").mkdir(parents=True, exist_ok=True)
     q = Rotation.from_matrix(poses[:, :3, :3]).as_quat()
     header = ["%time", "field.header.seq", "field.header.stamp", "field.header.frame_id",
-              "field.child_frame_id", *[_NAMES[k][0] for k in ("x", "y", "z", "qx", "qy", "qz", "qw")]]
+              "field.child_frame_id",
+              *[_NAMES[k][0] for k in ("x", "y", "z", "qx", "qy", "qz", "qw")]]
     with open(folder / "odom.csv", "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(header)

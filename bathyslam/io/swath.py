@@ -188,7 +188,8 @@ def _check_speeds(path, ft: np.ndarray, fx: np.ndarray, fy: np.ndarray) -> None:
     if len(fast):
         k = i[fast[0]]
         raise SurveyFormatError(f"{path}: the position at t = {ft[k]:.3f} s and the one "
-                                f"{ft[j[k]] - ft[k]:.2f} s later are {speed[fast[0]] * (ft[j[k]] - ft[k]):,.0f} m "
+                                f"{ft[j[k]] - ft[k]:.2f} s later are "
+                                f"{speed[fast[0]] * (ft[j[k]] - ft[k]):,.0f} m "
                                 f"apart ({speed[fast[0]]:,.0f} m/s): a damaged fix")
 
 

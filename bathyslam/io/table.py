@@ -76,7 +76,8 @@ def read_table(folder: str | Path, frame: str = "vehicle") -> Survey:
     for c in NAV_COLUMNS:
         bad = ~np.isfinite(nav[c])
         if bad.any():
-            raise SurveyFormatError(f"{nav_path}: row {int(np.argmax(bad)) + 1}: {c} is NaN or infinite")
+            raise SurveyFormatError(f"{nav_path}: row {int(np.argmax(bad)) + 1}: {c} is NaN or "
+                                    f"infinite")
     order = np.argsort(nav["t_s"], kind="stable")
     if np.any(np.diff(nav["t_s"][order]) == 0):
         raise SurveyFormatError(f"{nav_path}: two pings share a time stamp")

@@ -7,7 +7,8 @@ the array's mount tilt in its header (H0). The soundings are placed in the sonar
 (range r at angle a: across r sin a to starboard, depth r cos a) and the ping takes the roll,
 pitch and heading of the attitude records and the position of the navigation records, both
 interpolated to its time. The navigation's sub-second field counts 0.1 ms (9080 beside the
-attitude's 908 ms), whatever its name says. pyxtf has no decoder for packet 65 (it returns the raw bytes).
+attitude's 908 ms), whatever its name says. pyxtf has no decoder for packet 65 (it returns
+the raw bytes).
 """
 
 from __future__ import annotations

@@ -149,7 +149,8 @@ class DescriptorIndex:
         found += [int(i) for i in tail[allowed[tail]]]
         if not found:
             return eligible[:0]
-        dist = np.linalg.norm(np.array([self.descriptors[i] for i in found]) / self._scale - q, axis=1)
+        dist = np.linalg.norm(np.array([self.descriptors[i] for i in found]) / self._scale - q,
+                              axis=1)
         return np.array(found)[np.argsort(dist, kind="stable")[:k]]
 
 

@@ -108,7 +108,8 @@ class PlanCells:
         small = np.int16 if len(xy) <= np.iinfo(np.int16).max else np.int32
         ids = np.full(shape, -1, dtype=small)  # 4 cells a point: int64 quadruples a block
         ids.flat[flat[order[first]]] = order[first]
-        ii, jj = ndimage.distance_transform_edt(ids < 0, return_distances=False, return_indices=True)
+        ii, jj = ndimage.distance_transform_edt(ids < 0, return_distances=False,
+                                                return_indices=True)
         return cls(origin=origin, cell=cell, spacing=spacing, shape=shape,
                    ids=ids.ravel()[ii.ravel() * shape[1] + jj.ravel()])
 

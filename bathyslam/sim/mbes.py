@@ -107,7 +107,8 @@ def simulate_pings(cfg: MbesConfig, motion: Motion, terrain: Terrain, ping_time_
         r = r * (1 + cfg.range_noise_frac * rng.standard_normal(r.shape))
         r = r * (1 + cfg.refraction_bias_frac * (angles / half) ** 2)
         spikes = rng.random(r.shape) < cfg.outlier_prob
-        r = np.where(spikes, r * (1 + rng.choice([-1, 1], r.shape) * rng.uniform(0.1, 0.4, r.shape)), r)
+        r = np.where(spikes,
+                     r * (1 + rng.choice([-1, 1], r.shape) * rng.uniform(0.1, 0.4, r.shape)), r)
         dropped = rng.random(r.shape) < cfg.dropout_prob
         stats["outliers"] += int((spikes & valid & ~dropped).sum())
         stats["dropouts"] += int((dropped & valid).sum())

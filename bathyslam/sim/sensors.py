@@ -75,7 +75,8 @@ def simulate_dvl(cfg: SensorsConfig, motion: Motion, rng: np.random.Generator) -
     v_body = np.einsum("nij,nj->ni", Rt, motion.velocity(t))
     scale = 1.0 + cfg.dvl_scale_offset + cfg.dvl_scale_error * rng.standard_normal()
     if cfg.dvl_misalignment_deg:  # the DVL's axes turned about the vehicle's z
-        c, s = np.cos(np.radians(cfg.dvl_misalignment_deg)), np.sin(np.radians(cfg.dvl_misalignment_deg))
+        turn = np.radians(cfg.dvl_misalignment_deg)
+        c, s = np.cos(turn), np.sin(turn)
         v_body = v_body @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     v_meas = scale * v_body + cfg.dvl_noise_mps * rng.standard_normal(v_body.shape)
     valid = bottom_lock(t, cfg.dvl_dropout_per_hour, cfg.dvl_dropout_mean_s, rng)
@@ -108,7 +109,8 @@ def simulate_fixes(cfg: FixesConfig, motion: Motion, ping_time_s: np.ndarray,
     t = np.concatenate([t_gnss, t_usbl])
     if not len(t):
         return None
-    sigma = np.concatenate([np.full(len(t_gnss), cfg.gnss_sigma_m), np.full(len(t_usbl), cfg.usbl_sigma_m)])
+    sigma = np.concatenate([np.full(len(t_gnss), cfg.gnss_sigma_m),
+                            np.full(len(t_usbl), cfg.usbl_sigma_m)])
     xy = motion.position(t)[:, :2] + sigma[:, None] * rng.standard_normal((len(t), 2))
     outlier = np.r_[np.zeros(len(t_gnss), bool), rng.random(len(t_usbl)) < cfg.usbl_outlier_prob]
     angle = rng.uniform(0, 2 * np.pi, len(t))

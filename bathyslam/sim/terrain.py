@@ -153,7 +153,8 @@ def make_terrain(cfg: TerrainConfig, bounds: tuple[float, float, float, float],
     strength = np.full((ny, nx), cfg.patch_roughness_m[0] * 0.3)
     patches = _Canvas(strength, x0, y0, res)
     for cx, cy in zip(*centre(count(cfg.roughness_patches_per_km2))):
-        radius, aspect, angle = uniform(cfg.patch_radius_m), rng.uniform(1, 2.5), rng.uniform(0, np.pi)
+        radius, aspect, angle = uniform(cfg.patch_radius_m), rng.uniform(1, 2.5), rng.uniform(0,
+                                                                                              np.pi)
         amp = uniform(cfg.patch_roughness_m)
         patches.add(cx, cy, 1.6 * radius * aspect,
                     lambda dx, dy, r=radius, a=aspect, t=angle, s=amp:
@@ -185,7 +186,8 @@ def make_terrain(cfg: TerrainConfig, bounds: tuple[float, float, float, float],
 
         canvas.add(cx, cy, 3 * radius * aspect, mound)
     for cx, cy in zip(*centre(count(cfg.pockmarks_per_km2))):
-        radius, depth, aspect, angle = (uniform(cfg.pockmark_radius_m), uniform(cfg.pockmark_depth_m),
+        radius, depth, aspect, angle = (uniform(cfg.pockmark_radius_m),
+                                        uniform(cfg.pockmark_depth_m),
                                         rng.choice([1.0, rng.uniform(2, 4)]), rng.uniform(0, np.pi))
 
         def pockmark(dx, dy, r=radius, a=depth, e=aspect, t=angle):
@@ -205,7 +207,8 @@ def make_terrain(cfg: TerrainConfig, bounds: tuple[float, float, float, float],
                                           uniform(cfg.boulder_radius_m, n),
                                           uniform(cfg.boulder_height_m, n)):
             canvas.add(bx, by, 2.5 * radius,
-                       lambda dx, dy, r=radius, a=height: a * np.exp(-((dx**2 + dy**2) / r**2) ** 1.5))
+                       lambda dx, dy, r=radius,
+                       a=height: a * np.exp(-((dx**2 + dy**2) / r**2) ** 1.5))
 
     # ripple fields: each with its own wavelength, direction, sinuosity and asymmetry
     for cx, cy in zip(*centre(count(cfg.ripple_fields_per_km2))):

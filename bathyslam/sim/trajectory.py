@@ -78,7 +78,8 @@ def _steer(route: np.ndarray, speed, cfg: TrajectoryConfig) -> tuple[np.ndarray,
             if best is None or d2 < best[0] - 1e-9 or (j > k and d2 < best[0] + 1.0):
                 best = (d2, j, s_start[j] + r)
         _, k, s_v = best
-        if s_v >= total - 0.5 * lookahead and (x - route[-1, 0]) ** 2 + (y - route[-1, 1]) ** 2 < lookahead**2:
+        near_end = (x - route[-1, 0]) ** 2 + (y - route[-1, 1]) ** 2 < lookahead**2
+        if s_v >= total - 0.5 * lookahead and near_end:
             break
         tx, ty = point_at(min(s_v + lookahead, total))
         err = math.atan2(ty - y, tx - x) - psi

@@ -7,7 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
-LIDAR_RESOLUTION_M, LIDAR_RANGE_M = 0.5, 50.0  # the package's default density-map cell, for ~50 m maps
+# the package's default density-map cell, for ~50 m maps
+LIDAR_RESOLUTION_M, LIDAR_RANGE_M = 0.5, 50.0
 
 
 class MapClosuresBaseline:
