@@ -30,7 +30,8 @@ from bathyslam.pcss.place import PlaceScorer
 from bathyslam.pcss.similarity import Similarity
 from bathyslam.dataset import open_survey
 from bathyslam.evaluation.evaluator import RunEvaluator
-from bathyslam.pipeline import Notify, Prepared, Run
+from bathyslam.pipeline import Prepared, Run
+from bathyslam.stage_log import Notify
 from bathyslam.submaps import build_keyframes
 
 # PCSS ablations that re-weigh the six S of the configured run: name -> maps summed into Gamma

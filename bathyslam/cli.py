@@ -35,6 +35,8 @@ SetOption = typer.Option(None, "--set", help="override a config value, parsed as
                          rich_help_panel="Overrides")
 ConfigArgument = typer.Argument(..., metavar="CONFIG", help="run config (YAML), e.g. "
                                 "configs/synthetic.yaml; `dump-config` shows all its values")
+ResumeOption = typer.Option(False, "--resume", help="continue the unfinished (killed or "
+                            "interrupted) run in --output, with the same config")
 
 
 def _version(value: bool) -> None:
@@ -209,9 +211,7 @@ def run(config: Path = ConfigArgument,
         overrides: Optional[List[str]] = SetOption,
         no_viz: bool = typer.Option(False, "--no-viz", help="skip the rerun recording"),
         view: bool = typer.Option(False, "--view", help="open the recording in the rerun viewer"),
-        resume: bool = typer.Option(False, "--resume", help="continue the unfinished (killed or "
-                                    "interrupted) run in --output, with the same config")
-        ) -> None:
+        resume: bool = ResumeOption) -> None:
     """Run the SLAM pipeline on a survey and write every output into a run folder.
 
     The folder is replaced only when the run is complete; a killed or interrupted run
@@ -372,8 +372,7 @@ def loops(config: Path = ConfigArgument,
                                                 help="run folder, e.g. runs/loops (default: "
                                                      "runs/<config name>-loops-<date>-<time>)"),
           overrides: Optional[List[str]] = SetOption,
-          resume: bool = typer.Option(False, "--resume", help="continue the unfinished run in "
-                                      "--output, with the same config")) -> None:
+          resume: bool = ResumeOption) -> None:
     """Survey -> DR -> keyframes -> PCSS detection: loops.csv, PR curve and AP (with truth).
 
     Example: python -m bathyslam loops configs/synthetic_shallow.yaml -o runs/loops"""

@@ -23,88 +23,29 @@ from __future__ import annotations
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
-from functools import partial
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
 
 import numpy as np
 
-from bathyslam.absolute import Absolute, Fix, StartPrior, keyframe_fixes
-from bathyslam.calibration import CalibrationPrior, drift_knots, track_directions
+from bathyslam.absolute import Absolute, Fix, StartPrior
 from bathyslam.candidates import Candidate, pairs_of
 from bathyslam.compute import Executor, SerialExecutor
 from bathyslam.batch import BatchModel
 from bathyslam.config import BathySlamConfig, keyframes_per_pass
-from bathyslam.graph import Edge, GraphResult, PoseGraph, odometry_edges
-from bathyslam.heading import HeadingModel, HeadingTrack
+from bathyslam.graph import Edge, GraphResult, PoseGraph
 from bathyslam.journal import WindowJournal
 from bathyslam.loops import LoopRecord
-from bathyslam.navigation import DeadReckoning
+from bathyslam.odometry import Odometry
 from bathyslam.pcss.detector import LoopDetector
 from bathyslam.pcss.features import FeatureMaps
 from bathyslam.pcss.place import PlaceMatch, PlaceSearch
 from bathyslam.registration import LoopVerifier, Request
 from bathyslam.submaps import Keyframe, overlap_reach_m
-from bathyslam.uncertainty import PairSigma, RelativeSigma
+from bathyslam.uncertainty import RelativeSigma
 from bathyslam.window import Detector, Judge, Measured, Verifier
 
 Progress = Callable[[int, int], None]
-MAX_DRIFT_KNOTS = 16  # the DVL scale's drift: each knot costs the batch solve a linearisation
-
-
-@dataclass(frozen=True)
-class Odometry:
-    """What dead reckoning says about the keyframes: DR poses, the odometry edges between
-    consecutive ones, and `sigma_m(a, b)`, the DR horizontal sigma of keyframe b's position
-    relative to keyframe a's, element by element (b not earlier than a; either may be one
-    keyframe); the sigmas of what it measures absolutely (tilt, depth) and of its start; the
-    survey's fixes on their keyframes; and what the batch solve carries as variables of its
-    own (its heading error, the DVL's calibration)."""
-
-    poses: np.ndarray  # (K, 4, 4)
-    edges: tuple[Edge, ...]
-    sigma_m: PairSigma
-    absolute: Absolute
-    batch: BatchModel | None = None
-    start: StartPrior | None = None
-    fixes: tuple[Fix, ...] = ()
-
-    @classmethod
-    def from_dead_reckoning(cls, dr: DeadReckoning, pings: np.ndarray, config: BathySlamConfig,
-                            *, ping_time_s: np.ndarray | None = None, fixes=None) -> "Odometry":
-        """`fixes` (`survey.FixData`) need the pings' times `ping_time_s`."""
-        nav, graph = dr.config, config.graph
-        poses = dr.poses[pings]
-        edges = odometry_edges(poses, pings, dr.relative_covariance, graph)
-        batch_edges = odometry_edges(
-            poses, pings, partial(dr.relative_covariance, scale=not graph.calibration,
-                                  heading=graph.heading_model == "none"), graph)
-        tilt_rad, depth_m = dr.absolute_sigmas
-        fixes = keyframe_fixes(fixes, dr.poses, ping_time_s, pings, dr.relative_horizontal_sigma)
-        distances = dr.distance_m[pings]
-        knots = (drift_knots(float(distances[-1] - distances[0]), graph.scale_drift_knot_m,
-                             MAX_DRIFT_KNOTS)
-                 if graph.scale_drift_knot_m > 0 and len(pings) else ())
-        walk = np.radians(1.0) ** 2 * nav.heading_walk_deg2_per_km / 1e3
-        heading = HeadingModel(start_rad=np.radians(nav.heading_bias_sigma_deg),
-                               walk_rad2_per_m=walk, white_rad=np.radians(nav.heading_white_deg))
-        batch = BatchModel(covariances=tuple(e.covariance for e in batch_edges),
-                           directions=track_directions(dr.poses, pings),
-                           distances_m=distances - (distances[0] if len(pings) else 0.0),
-                           calibration=CalibrationPrior(
-                               scale=nav.dvl_scale_sigma,
-                               misalignment_rad=np.radians(nav.dvl_misalignment_sigma_deg),
-                               swath_scale=graph.swath_scale_sigma if len(fixes) >= 2 else 0.0,
-                               knots_m=knots),
-                           heading=heading, track=HeadingTrack.of(poses, distances),
-                           deviation_rad=np.radians(nav.compass_deviation_sigma_deg))
-        start = StartPrior(tilt_rad=np.radians(graph.prior_sigma_deg),
-                           yaw_rad=np.radians(graph.prior_sigma_deg),
-                           position_m=max(graph.prior_sigma_m, nav.initial_position_sigma_m))
-        return cls(poses=poses, edges=tuple(edges),
-                   sigma_m=lambda a, b: dr.relative_horizontal_sigma(pings[a], pings[b]),
-                   absolute=Absolute(tilt_rad=tilt_rad, depth_m=depth_m), batch=batch, start=start,
-                   fixes=fixes)
 
 
 @dataclass(frozen=True)
@@ -230,20 +171,31 @@ class SlamCore:
 
     def _window(self, start: int, stop: int, pings: np.ndarray, pool: Executor
                 ) -> list[LoopRecord]:
-        """Keyframes start..stop-1: join the graph, search, measure (or replay the journal),
-        judge, add the accepted loops and update."""
+        """Keyframes start..stop-1 join the graph; then search, measure (or replay the
+        journal), judge, and add the accepted loops."""
         est = self._joined(start, stop)
-        correction = est @ self._dr_inv[:stop]  # DR frame -> the estimate, per keyframe
         found, far = self._search(start, stop, est[:, :2, 3])
-        window = start // self.window
-        measured = self.journal.load(window, found, far) if self.journal is not None else None
-        if measured is None:
-            measured = self._measure(found, far, pool, est=est, correction=correction)
-            if self.journal is not None:
-                self.journal.save(window, measured)
+        measured = self._measured(start // self.window, found, far, pool, est)
         judge = Judge(threshold=self.detector.threshold, verifying=self.verifier is not None,
                       pings=pings, xy=est[:, :2, 3], dr_xy=self.odometry.poses[:, :2, 3])
         records = [judge(m) for m in measured]
+        self._close(records)
+        return records
+
+    def _measured(self, window: int, found: list[Candidate], far: list[Candidate],
+                  pool: Executor, est: np.ndarray) -> list[Measured]:
+        """The window's measurements: replayed from the journal where it has them, else
+        measured (`_measure`) and journalled."""
+        measured = self.journal.load(window, found, far) if self.journal is not None else None
+        if measured is None:
+            correction = est @ self._dr_inv[:len(est)]  # DR frame -> the estimate, per keyframe
+            measured = self._measure(found, far, pool, est=est, correction=correction)
+            if self.journal is not None:
+                self.journal.save(window, measured)
+        return measured
+
+    def _close(self, records: list[LoopRecord]) -> None:
+        """The accepted loops into the graph (and the gate's bound), then iSAM2's update."""
         with self._timed("graph"):
             for r in records:
                 if r.verdict == "accepted":
@@ -253,7 +205,6 @@ class SlamCore:
                                         float(np.sqrt(v.covariance[3, 3] + v.covariance[4, 4])))
             self.graph.update()
             self._estimate = self.graph.estimate()
-        return records
 
     def _joined(self, start: int, stop: int) -> np.ndarray:
         """Keyframes start..stop-1 join the graph with their odometry; the poses (stop, 4, 4)

@@ -1,5 +1,5 @@
 """Each stage's statistics as a frozen value: what the stage produced, in the units people
-read. `pipeline.StageLog` keeps them, report.json's `stages` is written from them (`entry`),
+read. `stage_log.StageLog` keeps them, report.json's `stages` is written from them (`entry`),
 and the benchmark and tests read their fields."""
 
 from __future__ import annotations

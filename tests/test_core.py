@@ -5,8 +5,9 @@ import numpy as np
 
 from bathyslam.absolute import NO_ABSOLUTE
 from bathyslam.config import GraphConfig
-from bathyslam.core import Odometry, SlamCore
+from bathyslam.core import SlamCore
 from bathyslam.graph import Edge, PoseGraph
+from bathyslam.odometry import Odometry
 from bathyslam.pcss.similarity import Similarity
 from bathyslam.registration import Request, Verification
 from bathyslam.submaps import Keyframe
