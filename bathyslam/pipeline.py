@@ -28,6 +28,7 @@ from bathyslam.core import SlamCore, SlamResult
 from bathyslam.errors import BathyslamError, Interrupted
 from bathyslam.evaluation.evaluator import LoopTruth, RunEvaluator
 from bathyslam.evaluation.loops import plot_pr
+from bathyslam.evaluation.stats import EvaluationStats
 from bathyslam.geometry import transform
 from bathyslam.journal import WindowJournal
 from bathyslam.loop_table import write_loops_csv
@@ -139,9 +140,9 @@ class Run:
             folder = PlainFolder(Path(folder), config_text=dump_config(config))
         self.config, self.folder = config, folder
         self.log = StageLog(notify)
-        self.report: dict[str, Any] = {"config": config.name, "run_dir": str(folder.final),
-                                       "evaluation": {}}
+        self.report: dict[str, Any] = {"config": config.name, "run_dir": str(folder.final)}
         self.evaluator: RunEvaluator | None = None
+        self.evaluated = EvaluationStats()  # what the evaluator found so far
 
     @property
     def run_dir(self) -> Path:
@@ -190,7 +191,8 @@ class Run:
         prep = Prepared(survey=data, dr=dr, keyframes=keyframes, world_dr=world)
         if truth is not None:
             self.evaluator = RunEvaluator(cfg, truth.poses, prep.pings)
-            self.report["evaluation"]["navigation"] = self.evaluator.drift(dr.poses, dr.distance_m)
+            self.evaluated = replace(self.evaluated,
+                                     navigation=self.evaluator.drift(dr.poses, dr.distance_m))
         return prep
 
     def slam(self, prep: Prepared, pool: Executor, *, close_loops: bool = True,
@@ -296,19 +298,18 @@ class Run:
     def evaluation(self, prep: Prepared, result: SlamResult, pool: Executor,
                    poses: np.ndarray | None = None) -> LoopTruth | None:
         """With truth: the loops, the paper's protocol (pr_curve.png) and, given every
-        ping's corrected pose, the trajectories, into report["evaluation"]; None without
-        truth."""
+        ping's corrected pose, the trajectories, into `evaluated`; None without truth."""
         ev = self.evaluator
         if ev is None:
             return None
-        out = self.report["evaluation"]
         with self.log.stage("evaluation"):
             truth = ev.loop_truth(result.loops)
-            out["loops"] = ev.loops(result.loops, truth)
             positions = np.array([kf.position for kf in prep.keyframes]).reshape(-1, 3)
             protocol, curves = ev.protocol(result.features, positions, pool,
                                            self.log.progress("evaluation", "protocol pair"))
-            out.update(protocol)
+            paper, free = protocol or (None, None)
+            self.evaluated = replace(self.evaluated, loops=ev.loops(result.loops, truth),
+                                     paper_protocol=paper, position_free_protocol=free)
             if result.loops:
                 scores = np.array([r.similarity.gamma for r in result.loops])
                 curves["detector candidates"] = (scores, truth.labels)
@@ -316,8 +317,8 @@ class Run:
                 plot_pr(curves, self.folder.path("pr_curve.png"),
                         f"PCSS {cfg.pairing}, {cfg.curvature} ({self.config.name})")
             if poses is not None:
-                out.update(ev.trajectories(prep.dr.poses, poses, prep.dr.distance_m,
-                                           result.graph.poses))
+                self.evaluated = ev.trajectories(self.evaluated, prep.dr.poses, poses,
+                                                 prep.dr.distance_m, result.graph.poses)
         return truth
 
     def visualisation(self, prep: Prepared, result: SlamResult, mapped: Mapped) -> None:
@@ -344,20 +345,24 @@ class Run:
             stage.stats = VisualisationStats(path=str(self.run_dir / "recording.rrd"),
                                              megabytes=round(rrd.stat().st_size / 2**20, 1))
 
+    def as_json(self, last: int = len(STAGES) - 1) -> dict[str, Any]:
+        """report.json as it stands, built here from the stages' and the evaluation's
+        statistics; `last`: the index in STAGES of the last stage asked for."""
+        evaluation = {} if self.evaluated.empty else {"evaluation": self.evaluated.entry()}
+        return {**self.report, **evaluation, "stages": self.log.as_json(),
+                "skipped_stages": [s for s in STAGES[:last + 1] if s not in self.log.stages]}
+
     def summary(self) -> RunReport:
         """The report so far, typed."""
-        return RunReport.from_dict({**self.report, "stages": self.log.as_json()})
+        return RunReport.from_dict(self.as_json())
 
     def finish(self, result: SlamResult, truth: LoopTruth | None, last: int) -> dict:
         """loops.csv and report.json (stages, timings, metrics), and the folder committed;
         returns the report."""
         write_loops_csv(self.folder.path("loops.csv"), result.loops, truth)
-        self.report["stages"] = self.log.as_json()
-        self.report["skipped_stages"] = [s for s in STAGES[:last + 1] if s not in self.log.stages]
-        if not self.report["evaluation"]:
-            del self.report["evaluation"]
-        self.folder.commit(self.report)
-        return self.report
+        report = self.as_json(last)
+        self.folder.commit(report)
+        return report
 
 
 def run(config: BathySlamConfig, run_dir: Path, visualise: bool = True,

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from bathyslam.errors import BathyslamError
+from bathyslam.evaluation.stats import LoopTruthSummary
 
 
 @dataclass(frozen=True)
@@ -22,18 +23,6 @@ class BeforeAfter:
     @property
     def ratio(self) -> float:
         return self.optimised / self.dr if self.dr else float("nan")
-
-
-@dataclass(frozen=True)
-class LoopTruthSummary:
-    """The evaluator's verdict on a set of loops: labels, precision, pose errors."""
-
-    positive: int
-    negative: int
-    precision: float | None
-    pose_error_median_m: float
-    pose_error_max_m: float
-    error_over_0p1d: int
 
 
 @dataclass(frozen=True)

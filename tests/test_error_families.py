@@ -30,8 +30,7 @@ def _ate(tmp_path, family: str, level: str = "strong", **graph) -> tuple[float, 
     with executor(cfg.compute) as pool:
         result = r.slam(prep, pool)
         r.evaluation(prep, result, pool, r.corrected(prep, result))
-    ev = r.report["evaluation"]
-    return ev["dr"]["ate_rmse_m"], ev["optimised"]["ate_rmse_m"]
+    return r.evaluated.dr.ate_rmse_m, r.evaluated.optimised.ate_rmse_m
 
 
 @pytest.mark.parametrize("family", LEVELS)

@@ -91,10 +91,10 @@ def small_run(tmp_path_factory):
 
 
 def test_loops_fix_the_trajectory_and_the_map(small_run):
-    r, ev = small_run.run, small_run.run.report["evaluation"]
+    r, ev = small_run.run, small_run.run.evaluated
     assert r.log.stats("verification").accepted >= 40
-    assert ev["loops"]["verified"]["error_over_0p1d"] == 0
-    assert ev["optimised"]["ate_rmse_m"] <= 0.1 * ev["dr"]["ate_rmse_m"]
+    assert ev.loops.verified.error_over_0p1d == 0
+    assert ev.optimised.ate_rmse_m <= 0.1 * ev.dr.ate_rmse_m
     # the jumps are no DVL error: a calibration fitted to them (an 18 % scale, 31 m ATE)
     # lies far outside its prior and is disowned
     assert r.log.stats("graph").calibration.disowned
@@ -190,9 +190,9 @@ def test_the_place_search_closes_revisits_pcss_cannot_see(tmp_path):
                                                                               truth[r.query])
         assert np.linalg.norm(dr_error[:2, 3]) > 4 * d  # two crop widths and more
     assert np.all(done.run.evaluator.loop_truth(closed).pose_error_m < 0.1 * d)
-    ev = done.run.report["evaluation"]
-    assert ev["loops"]["verified"]["error_over_0p1d"] == 0
-    assert ev["optimised"]["ate_rmse_m"] < 0.1 * ev["dr"]["ate_rmse_m"]
+    ev = done.run.evaluated
+    assert ev.loops.verified.error_over_0p1d == 0
+    assert ev.optimised.ate_rmse_m < 0.1 * ev.dr.ate_rmse_m
     rows = list(csv.DictReader(open(write_loops_csv(tmp_path / "loops.csv", done.result.loops))))
     assert sum(row["place_score"] != "" for row in rows) == len(placed)
 
@@ -278,7 +278,7 @@ def test_the_protocol_sends_a_cluster_each_keyframes_maps_once():
             with warnings.catch_warnings():
                 warnings.filterwarnings("error", "Sending large graph")
                 got, _ = evaluator.protocol(features, positions, pool)
-    assert got == expect and expect["paper_protocol"]["positives"] > 0
+    assert got == expect and expect[0].positives > 0
 
 
 @pytest.mark.parametrize("kind", ["processes", "dask"])
@@ -311,6 +311,6 @@ def test_parallel_executors_give_exactly_the_serial_loops(small_run, kind, tmp_p
             assert np.array_equal(x.verification.covariance, y.verification.covariance,
                                   equal_nan=True)
     assert np.array_equal(a.graph.poses, b.graph.poses)
-    ev, ref = done.run.report["evaluation"], small_run.run.report["evaluation"]
-    assert ev["paper_protocol"] == ref["paper_protocol"]
-    assert ev["position_free_protocol"] == ref["position_free_protocol"]
+    ev, ref = done.run.evaluated, small_run.run.evaluated
+    assert ev.paper_protocol == ref.paper_protocol
+    assert ev.position_free_protocol == ref.position_free_protocol

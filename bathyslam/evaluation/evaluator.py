@@ -11,7 +11,7 @@ Trajectories: ATE / RPE of DR and the optimised poses, DR drift.
 from __future__ import annotations
 
 import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -20,6 +20,8 @@ from bathyslam.config import BathySlamConfig
 from bathyslam.evaluation.drift import drift_metrics
 from bathyslam.evaluation.loops import (balanced_pairs, evaluate, pair_labels,
                                         position_free_scores)
+from bathyslam.evaluation.stats import (DetectorScore, DriftStats, EvaluationStats, LoopStats,
+                                        LoopTruthSummary, TrajectoryStats)
 from bathyslam.evaluation.trajectory import ate, trajectory_metrics
 from bathyslam.loops import LoopRecord
 from bathyslam.pcss.detector import score_pairs
@@ -47,8 +49,8 @@ class RunEvaluator:
         self.pings = np.asarray(keyframe_pings, dtype=np.int64)
         self.d = config.submaps.crop_half_size_m
 
-    def drift(self, dr_poses: np.ndarray, distance_m: np.ndarray) -> dict:
-        return drift_metrics(dr_poses, self.truth, distance_m)
+    def drift(self, dr_poses: np.ndarray, distance_m: np.ndarray) -> DriftStats:
+        return DriftStats(**drift_metrics(dr_poses, self.truth, distance_m))
 
     def loop_truth(self, records: tuple[LoopRecord, ...] | list[LoopRecord]) -> LoopTruth:
         xy = self.truth[self.pings, :2, 3]
@@ -64,52 +66,58 @@ class RunEvaluator:
         return LoopTruth(true_distance_m=dist, labels=pair_labels(dist, self.d), pose_error_m=error)
 
     def loops(self, records: tuple[LoopRecord, ...] | list[LoopRecord], truth: LoopTruth
-              ) -> dict:
+              ) -> LoopStats | None:
         """Candidate AP, and precision / pose errors of the loops verification accepted
-        and of those the graph kept."""
+        and of those the graph kept (None: no loop record)."""
         if not records:
-            return {}
+            return None
         scores = np.array([r.similarity.gamma for r in records])
-        out = {"candidates": evaluate(scores, truth.labels, self.config.pcss.score_threshold)}
+        found = {}
         for name, verdicts in (("verified", ("accepted", "dropped")), ("kept", ("accepted",))):
             idx = np.array([n for n, r in enumerate(records) if r.verdict in verdicts], dtype=int)
             if len(idx):
-                out[name] = self._accepted(truth.labels[idx], truth.pose_error_m[idx])
-        return out
+                found[name] = self._accepted(truth.labels[idx], truth.pose_error_m[idx])
+        return LoopStats(candidates=DetectorScore(**evaluate(
+            scores, truth.labels, self.config.pcss.score_threshold)), **found)
 
-    def _accepted(self, lab: np.ndarray, err: np.ndarray) -> dict:
-        return {"positive": int(np.sum(lab == 1)), "negative": int(np.sum(lab == 0)),
-                "precision": float(np.mean(lab[lab >= 0] == 1)) if np.any(lab >= 0) else None,
-                "pose_error_median_m": float(np.nanmedian(err)),
-                "pose_error_max_m": float(np.nanmax(err)),
-                "error_over_0p1d": int(np.sum(err > 0.1 * self.d))}
+    def _accepted(self, lab: np.ndarray, err: np.ndarray) -> LoopTruthSummary:
+        return LoopTruthSummary(
+            positive=int(np.sum(lab == 1)), negative=int(np.sum(lab == 0)),
+            precision=float(np.mean(lab[lab >= 0] == 1)) if np.any(lab >= 0) else None,
+            pose_error_median_m=float(np.nanmedian(err)), pose_error_max_m=float(np.nanmax(err)),
+            error_over_0p1d=int(np.sum(err > 0.1 * self.d)))
 
     def protocol(self, features: list[FeatureMaps], positions: np.ndarray, pool: Executor,
-                 progress=None) -> tuple[dict, Curves]:
-        """The paper's balanced pairs scored in the DR frame and position-free: AP etc., and
-        the PR curves."""
+                 progress=None) -> tuple[tuple[DetectorScore, DetectorScore] | None, Curves]:
+        """The paper's balanced pairs scored in the DR frame and position-free: their scores
+        (None: no such pair), and the PR curves."""
         cfg = self.config.pcss
         rng = np.random.default_rng([self.config.seed, 8])
         pairs, labels = balanced_pairs(self.truth[self.pings, :2, 3], self.pings, self.d,
                                        cfg.exclude_recent_pings, rng)
         if not len(pairs):
-            return {}, {}
+            return None, {}
         key = uuid.uuid4().hex  # these maps' name in the executor's shared data: sent once
         paper = score_pairs(pairs, features, cfg, pool, progress, shared_as=key).sum(axis=1)
         free = position_free_scores(features, positions, pairs, cfg, pool, shared_as=key)
-        return ({"paper_protocol": evaluate(paper, labels, cfg.score_threshold),
-                 "position_free_protocol": evaluate(free, labels, cfg.score_threshold)},
+        return ((DetectorScore(**evaluate(paper, labels, cfg.score_threshold)),
+                 DetectorScore(**evaluate(free, labels, cfg.score_threshold))),
                 {"paper protocol": (paper, labels), "position-free protocol": (free, labels)})
 
     def ate_rmse_m(self, poses: np.ndarray) -> float:
         """The absolute trajectory error (RMSE, m) of every ping's pose."""
         return ate(poses, self.truth)["ate_rmse_m"]
 
-    def trajectories(self, dr_poses: np.ndarray, poses: np.ndarray, distance_m: np.ndarray,
-                     keyframe_poses: np.ndarray) -> dict:
+    def trajectories(self, stats: EvaluationStats, dr_poses: np.ndarray, poses: np.ndarray,
+                     distance_m: np.ndarray, keyframe_poses: np.ndarray) -> EvaluationStats:
+        """`stats` with DR's and the optimised poses' ATE and RPE (RPE over ten keyframe
+        spacings), and the keyframes' ATE."""
         delta = 10 * self.config.submaps.keyframe_spacing_m
-        out = {"dr": trajectory_metrics(dr_poses, self.truth, distance_m, delta),
-               "optimised": trajectory_metrics(poses, self.truth, distance_m, delta)}
-        if len(keyframe_poses):
-            out["keyframe_ate_rmse_m"] = ate(keyframe_poses, self.truth[self.pings])["ate_rmse_m"]
-        return out
+
+        def metrics(estimate: np.ndarray) -> TrajectoryStats:
+            return TrajectoryStats(**trajectory_metrics(estimate, self.truth, distance_m, delta))
+
+        keyframes = (ate(keyframe_poses, self.truth[self.pings])["ate_rmse_m"]
+                     if len(keyframe_poses) else None)
+        return replace(stats, dr=metrics(dr_poses), optimised=metrics(poses),
+                       keyframe_ate_rmse_m=keyframes)
