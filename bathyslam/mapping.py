@@ -95,6 +95,9 @@ class Consistency:
         return img
 
 
+DENSE_KEYS = 4  # (cell, line) keys counted densely while there are fewer than 4 per sounding
+
+
 def consistency(world: np.ndarray, ping_line: np.ndarray, offsets: np.ndarray,
                 cell_m: float) -> Consistency:
     """Map consistency of soundings (N, 3) whose pings carry survey-line ids (-1: none):
@@ -114,9 +117,15 @@ def consistency(world: np.ndarray, ping_line: np.ndarray, offsets: np.ndarray,
     key *= n_lines
     key += line
     del x, y, line
-    keys, inv = np.unique(key, return_inverse=True)
-    del key
-    mean = np.bincount(inv, weights=world[keep, 2]) / np.bincount(inv)
+    z = world[keep, 2]
+    if key.max() < DENSE_KEYS * len(key):  # a count per possible key: no sort of N keys
+        hits = np.bincount(key)
+        keys = np.flatnonzero(hits)
+        mean = np.bincount(key, weights=z)[keys] / hits[keys]
+    else:
+        keys, inv = np.unique(key, return_inverse=True)
+        mean = np.bincount(inv, weights=z) / np.bincount(inv)
+    del key, z
     cells, cinv, count = np.unique(keys // n_lines, return_inverse=True, return_counts=True)
     m1 = np.bincount(cinv, weights=mean) / count
     m2 = np.bincount(cinv, weights=mean**2) / count
@@ -171,7 +180,10 @@ def plot_maps(grids: MapGrids, c_before: Consistency, c_after: Consistency, path
     vmin, vmax = np.nanpercentile(np.concatenate([g.ravel() for g in depths]), [1, 99])
     spreads = (grids.spread_before, grids.spread_after)
     smax = np.nanpercentile(spreads[0], 98) if np.isfinite(spreads[0]).any() else 1.0
-    fig, axes = plt.subplots(2, 2, figsize=(12, 10), constrained_layout=True)
+    # fixed axes, not a layout engine: constrained layout took 40 % of the figure's time
+    fig = plt.figure(figsize=(12, 10))
+    axes = np.array([[fig.add_axes((0.07 + 0.44 * col, 0.53 - 0.47 * row, 0.36, 0.38))
+                      for col in range(2)] for row in range(2)])
     for col, (name, g, sp, st) in enumerate(zip(("dead reckoning", "optimised"), depths, spreads,
                                                (c_before, c_after))):
         im = axes[0, col].imshow(g.T, origin="lower", extent=extent, cmap="viridis",
@@ -184,10 +196,10 @@ def plot_maps(grids: MapGrids, c_before: Consistency, c_after: Consistency, path
         for ax in axes[:, col]:
             ax.set_xlabel("east (m)")
             ax.set_ylabel("north (m)")
-            ax.set_aspect("equal")
-    fig.colorbar(im, ax=axes[0, :], label="z (m)", shrink=0.8)
-    fig.colorbar(im2, ax=axes[1, :], label="std of line depths (m)", shrink=0.8)
-    fig.suptitle(title)
+            ax.set_aspect("equal", adjustable="datalim")  # the boxes stay on their grid
+    fig.colorbar(im, cax=fig.add_axes((0.9, 0.53, 0.018, 0.38)), label="z (m)")
+    fig.colorbar(im2, cax=fig.add_axes((0.9, 0.06, 0.018, 0.38)), label="std of line depths (m)")
+    fig.suptitle(title, y=0.97)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110)
     plt.close(fig)

@@ -107,13 +107,21 @@ def _panel_png(image: np.ndarray, extent: list[float], *, title: str, label: str
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(5.2, 4.4), constrained_layout=True)
+    # axes placed in inches, shaped like the grid, not by a layout engine (constrained
+    # layout took 40 % of each panel's time)
+    w = 3.6
+    h = float(np.clip(w * (extent[3] - extent[2]) / max(extent[1] - extent[0], 1e-9), 1.2, 6.0))
+    left, right, bottom, top = 0.8, 1.1, 0.55, 0.35  # tick labels, colour bar, x label, title
+    fig = plt.figure(figsize=(left + w + right, bottom + h + top))
+    W, H = fig.get_size_inches()
+    ax = fig.add_axes((left / W, bottom / H, w / W, h / H))
     im = ax.imshow(image.T, origin="lower", extent=extent, cmap=cmap, vmin=vmin, vmax=vmax)
     ax.set_title(title, fontsize=10)
     ax.set_xlabel("east (m)")
     ax.set_ylabel("north (m)")
-    ax.set_aspect("equal")
-    fig.colorbar(im, ax=ax, label=label, shrink=0.85)
+    ax.set_aspect("equal", adjustable="datalim")  # a grid past the clip: its limits widen
+    cax = fig.add_axes(((left + w + 0.15) / W, bottom / H, 0.15 / W, h / H))
+    fig.colorbar(im, cax=cax, label=label)
     out = io.BytesIO()
     fig.savefig(out, format="png", dpi=100)
     plt.close(fig)

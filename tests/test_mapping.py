@@ -84,16 +84,25 @@ def brute_consistency(world, line, cell):
     return np.mean(spreads), len(spreads)
 
 
-def test_consistency_matches_brute_force():
+@pytest.mark.parametrize("dense", [4, 0])
+def test_consistency_matches_brute_force(dense, monkeypatch):
+    """Keys counted densely (the default, where there are few) and sorted (where there are
+    many: forced with DENSE_KEYS = 0) give the brute force's numbers, and each other's."""
+    import bathyslam.mapping as mapping
+
+    monkeypatch.setattr(mapping, "DENSE_KEYS", dense)
     rng = np.random.default_rng(2)
     world = np.column_stack([rng.uniform(0, 10, 400), rng.uniform(0, 6, 400),
                              rng.normal(0, 1, 400)])
     ping_line = rng.integers(-1, 4, 40)
     offsets = np.arange(0, 401, 10)
-    c = consistency(world, ping_line, offsets, 2.0).metrics()
+    c = consistency(world, ping_line, offsets, 2.0)
     mean, cells = brute_consistency(world, np.repeat(ping_line, 10), 2.0)
-    assert c["consistency_mean_m"] == pytest.approx(mean, rel=1e-12)
-    assert c["cells_multi_line"] == cells
+    assert c.metrics()["consistency_mean_m"] == pytest.approx(mean, rel=1e-12)
+    assert c.metrics()["cells_multi_line"] == cells
+    monkeypatch.setattr(mapping, "DENSE_KEYS", 4 - dense)
+    other = consistency(world, ping_line, offsets, 2.0)
+    assert np.array_equal(other.cells, c.cells) and np.array_equal(other.spread, c.spread)
 
 
 @pytest.mark.parametrize("inside", [True, False])
