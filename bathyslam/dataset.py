@@ -13,7 +13,7 @@ import numpy as np
 from bathyslam.config import BathySlamConfig
 from bathyslam.errors import BathyslamError
 from bathyslam.io import detect_format, localise, open_path, survey_paths
-from bathyslam.io.native import read_with_truth
+from bathyslam.io.native import read_truth
 from bathyslam.survey import Survey
 from bathyslam.truth import Truth
 
@@ -54,17 +54,23 @@ def carried_truth(path, fmt: str, survey: Survey) -> Truth | None:
     files = survey_paths(path)
     if len(files) != 1 or (detect_format(files[0]) if fmt == "auto" else fmt) != "bathyslam":
         return None
-    truth = read_with_truth(files[0])[1]
-    return None if truth is None else truth.shifted(survey.meta.get("origin_m", (0.0, 0.0)))
+    carried = read_truth(files[0])
+    if carried is None:
+        return None
+    times, truth = carried
+    if len(times) != survey.n_pings:
+        raise BathyslamError(f"{files[0]}: true_poses has {len(times)} poses for "
+                             f"{survey.n_pings} pings")
+    return truth.shifted(survey.meta.get("origin_m", (0.0, 0.0)))
 
 
 def truth_by_time(survey: Survey, truth_path: Path) -> Truth:
     """The true poses of a bathyslam-format truth survey, matched to `survey`'s pings by
     time, in its frame."""
-    carrier, truth = read_with_truth(truth_path)
-    if truth is None:
+    carried = read_truth(truth_path)
+    if carried is None:
         raise BathyslamError(f"{truth_path}: has no true poses")
-    times = carrier.ping_time_s
+    times, truth = carried
     true_poses = truth.shifted(survey.meta.get("origin_m", (0.0, 0.0))).poses
     after = np.clip(np.searchsorted(times, survey.ping_time_s), 1, len(times) - 1)
     nearer_before = (np.abs(times[after - 1] - survey.ping_time_s)

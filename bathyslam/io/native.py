@@ -12,6 +12,7 @@ import json
 import os
 import zipfile
 from pathlib import Path
+from typing import Any, Callable
 
 import numpy as np
 
@@ -82,19 +83,53 @@ def resolve(path: str | Path) -> Path:
 
 
 def read_survey(path: str | Path) -> Survey:
-    """Read a survey written by `write_survey`, without its truth; raises SurveyFormatError
-    naming the file."""
-    return read_with_truth(path)[0]
+    """Read a survey written by `write_survey`, without its truth (`read_truth`); raises
+    SurveyFormatError naming the file."""
+    path, arrays, meta = _members(path, lambda key: key != "true_poses")
+    try:
+        groups = {}
+        for group, cls in _GROUPS.items():
+            keys = [k for k in arrays if k.startswith(group + ".")]
+            if keys:
+                groups[group] = cls(**{k.split(".", 1)[1]: arrays.pop(k) for k in keys})
+        meta = {k: v for k, v in meta.items() if k not in ("format", "version")}
+        meta.setdefault("name", survey_name(path))
+        return Survey(**arrays, **groups, meta=meta)
+    except (TypeError, ValueError, IndexError) as err:
+        raise SurveyFormatError(f"{path}: unexpected or missing members ({err})"[:300]) from None
 
 
-def read_with_truth(path: str | Path) -> tuple[Survey, Truth | None]:
-    """A survey written by `write_survey` and the ground truth it carries (or None)."""
+def read_truth(path: str | Path) -> tuple[np.ndarray, Truth] | None:
+    """The ping times and the ground truth a survey file written by `write_survey` carries
+    (None: it carries none), read from those two members alone, not the soundings."""
+    path, arrays, _ = _members(path, lambda key: key in ("ping_time_s", "true_poses"))
+    if "true_poses" not in arrays:
+        return None
+    if "ping_time_s" not in arrays:
+        raise SurveyFormatError(f"{path}: unexpected or missing members (no ping_time_s)")
+    try:
+        truth = Truth(poses=arrays["true_poses"])
+    except SurveyFormatError as err:
+        raise SurveyFormatError(f"{path}: {err}") from None
+    times = arrays["ping_time_s"]
+    if times.ndim != 1 or len(truth.poses) != len(times):
+        raise SurveyFormatError(f"{path}: true_poses has {len(truth.poses)} poses for "
+                                f"{len(times)} pings")
+    if times.dtype.kind != "f" or not np.all(np.isfinite(times)) or np.any(np.diff(times) <= 0):
+        raise SurveyFormatError(f"{path}: ping times must be finite and strictly increasing")
+    return times, truth
+
+
+def _members(path: str | Path, wanted: Callable[[str], bool]
+             ) -> tuple[Path, dict[str, np.ndarray], dict[str, Any]]:
+    """The file, the `wanted` members of a survey file (each read only if wanted) and its
+    checked meta; raises SurveyFormatError naming the file."""
     path = resolve(path)
     if not path.exists():
         raise SurveyFormatError(f"{path}: file not found")
     try:
         with np.load(path, allow_pickle=False) as npz:
-            arrays = {key: npz[key] for key in npz.files}
+            arrays = {key: npz[key] for key in npz.files if key == "meta" or wanted(key)}
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
         raise SurveyFormatError(f"{path}: not a readable bathyslam survey ({err})"[:300]) from None
     except MemoryError:
@@ -110,23 +145,4 @@ def read_with_truth(path: str | Path) -> tuple[Survey, Truth | None]:
         raise SurveyFormatError(f"{path}: not a bathyslam survey file")
     if meta.get("version") != FORMAT_VERSION:
         raise SurveyFormatError(f"{path}: unsupported format version {meta.get('version')}")
-    try:
-        groups = {}
-        for group, cls in _GROUPS.items():
-            keys = [k for k in arrays if k.startswith(group + ".")]
-            if keys:
-                groups[group] = cls(**{k.split(".", 1)[1]: arrays.pop(k) for k in keys})
-        meta = {k: v for k, v in meta.items() if k not in ("format", "version")}
-        meta.setdefault("name", survey_name(path))
-        true_poses = arrays.pop("true_poses", None)
-        survey = Survey(**arrays, **groups, meta=meta)
-    except (TypeError, ValueError, IndexError) as err:
-        raise SurveyFormatError(f"{path}: unexpected or missing members ({err})"[:300]) from None
-    try:
-        truth = None if true_poses is None else Truth(poses=true_poses)
-    except SurveyFormatError as err:
-        raise SurveyFormatError(f"{path}: {err}") from None
-    if truth is not None and len(truth.poses) != survey.n_pings:
-        raise SurveyFormatError(f"{path}: true_poses has {len(truth.poses)} poses for "
-                                f"{survey.n_pings} pings")
-    return survey, truth
+    return path, arrays, meta
