@@ -10,6 +10,7 @@ import logging
 import shlex
 import signal
 import sys
+import warnings
 from datetime import datetime
 from enum import Enum
 from pathlib import Path
@@ -482,6 +483,11 @@ def main() -> None:
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(_OneLineFormatter())
     logging.basicConfig(level=logging.WARNING, handlers=[handler])
+    # a library's Python warning is one `warning:` line too, never a two-line source excerpt;
+    # requests silences urllib3's SOCKS notice itself, but a side thread's catch_warnings can
+    # restore the filters mid-import and let it through, so it is silenced here, first
+    logging.captureWarnings(True)
+    warnings.filterwarnings("ignore", message="SOCKS support in urllib3")
     # GDAL's errors reach Python logging through rasterio; a failed write is one line of ours
     logging.getLogger("rasterio").setLevel(logging.CRITICAL)
     try:

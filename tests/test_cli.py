@@ -259,3 +259,23 @@ def test_a_survey_without_keyframes_still_writes_its_products(tmp_path, case):
     t_dr, dr = read_tum(tmp_path / "run" / "trajectory_dr.tum")
     t_opt, opt = read_tum(tmp_path / "run" / "trajectory_optimized.tum")
     assert len(t_dr) == n and np.allclose(dr, opt)  # nothing to correct: the DR trajectory
+
+
+WARNS = ("import sys, threading, warnings\n"
+         "from bathyslam import cli\n"
+         "@cli.app.command('warn')\n"
+         "def warn() -> None:\n"
+         "    warnings.warn('a library\\nsays this on two lines', UserWarning)\n"
+         "    warnings.warn('SOCKS support in urllib3 requires ...', Warning)\n"
+         "sys.argv = ['bathyslam', 'warn']\n"
+         "cli.main()\n")
+
+
+def test_a_library_warning_is_one_line_and_urllib3s_socks_notice_none():
+    """A Python warning from any library is one `warning:` line (never the source excerpt
+    below it); the SOCKS notice that requests means to hide, and a thread's catch_warnings
+    can let through, is not printed at all."""
+    out = subprocess.run([sys.executable, "-c", WARNS], capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("warning: ") and "two lines" in lines[0], lines
