@@ -25,7 +25,7 @@ from bathyslam.navigation import dead_reckon
 from bathyslam.pcss.buckets import PlanBuckets
 from bathyslam.pcss.detector import DescriptorIndex, PairScorer, descriptor
 from bathyslam.pcss.features import compute_maps
-from bathyslam.pcss.similarity import nearest_index
+from bathyslam.pcss.nearest import nearest_cells
 from bathyslam.sim.simulate import simulate
 from bathyslam.submaps import build_keyframes
 
@@ -71,20 +71,30 @@ def main() -> None:
     print(rows[-1], flush=True)
     feats = [compute_maps(k.points, 100) for k in real]
     for search in ("grid", "exact"):
-        t = median_time(lambda: [nearest_index(f.points, search) for f in feats[:20]],
+        t = median_time(lambda: [nearest_cells(f.points, search) for f in feats[:20]],
                         args.repeat) / 20
-        rows.append(f"| nearest-pairing index per keyframe, {search} search | {1000 * t:.2f} ms | "
-                    f"- |")
+        rows.append(f"| nearest-pairing cells per keyframe, {search} search (made with its "
+                    f"maps) | {1000 * t:.2f} ms | - |")
         print(rows[-1], flush=True)
-    for pairing, search in (("nearest", "grid"), ("nearest", "exact"), ("all_pairs", None)):
-        db = PairScorer(feats, cfg.pcss.model_copy(update={"pairing": pairing,
-                                                           "nearest_search": search or "grid"}))
-        [db.score(i, i + 1) for i in range(20)]  # per-keyframe data built once, as in a run
-        t = median_time(lambda: [db.score(i, i + 1) for i in range(20)], args.repeat) / 20
-        what = f"{pairing}, {search} search" if search else pairing
-        rows.append(f"| Gamma per pair, {what} (per-keyframe data cached) | "
-                    f"{1000 * t:.2f} ms | < 2 ms |")
-        print(rows[-1], flush=True)
+    # the pairs a run scores: keyframes of other passes, within a crop's width in DR (most
+    # overlap in part, many points far from the other crop); and neighbours along the track
+    xy = np.array([k.pose[:2, 3] for k in kfs])
+    near = [(i, j) for i in range(len(kfs)) for j in range(i - 10)
+            if np.linalg.norm(xy[i] - xy[j]) < 200.0]
+    loops = [near[k] for k in np.random.default_rng(0).permutation(len(near))[:40]]
+    used = sorted({k for p in loops for k in p})
+    loop_feats = {k: compute_maps(kfs[k].points, 100) for k in used}
+    for what, pairs, table in (("track neighbours", [(i, i + 1) for i in range(20)], feats),
+                               ("loop candidates", loops, loop_feats)):
+        for pairing, search in (("nearest", "grid"), ("nearest", "exact"), ("all_pairs", None)):
+            db = PairScorer(table, cfg.pcss.model_copy(update={
+                "pairing": pairing, "nearest_search": search or "grid"}))
+            [db.score(i, j) for i, j in pairs]  # per-keyframe data built once, as in a run
+            t = median_time(lambda: [db.score(i, j) for i, j in pairs], args.repeat) / len(pairs)
+            kind = f"{pairing}, {search} search" if search else pairing
+            rows.append(f"| Gamma per pair, {kind}, {len(pairs)} {what} (per-keyframe data "
+                        f"cached) | {1000 * t:.2f} ms | < 2 ms |")
+            print(rows[-1], flush=True)
     # database search for one query: candidate selection, optional descriptor retrieval,
     # then exact Gamma of every remaining candidate. Stored keyframes cycle the real ones, so
     # each scored pair costs what a real one does while memory stays small.

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from unittest import mock
 
 import numpy as np
 import pytest
@@ -14,12 +15,14 @@ from scipy.spatial.transform import Rotation
 
 from bathyslam.compute import SerialExecutor, executor
 from bathyslam.config import ComputeConfig, PcssConfig, SubmapConfig
-from bathyslam.pcss import feature_maps, similarity
+from bathyslam.pcss import feature_maps, nearest, similarity
 from bathyslam.pcss.features import FeatureMaps, compute_maps, smallest_eigenpair, symmetric
 from bathyslam.pcss.detector import (CandidateSearch, LoopDetector, descriptor, detect,
                                      score_pairs)
-from bathyslam.pcss.similarity import (PlanGrid, all_pairs_mean, nearest_index,
-                                       nearest_similarity, point_similarity, sort_map)
+from bathyslam.pcss.nearest import BucketNearest, PlanGrid, TreeNearest, nearest_index
+from bathyslam.geometry import transform
+from bathyslam.pcss.similarity import (EPS, _mean_similarity, all_pairs_mean, nearest_similarity,
+                                       point_similarity, sort_map)
 from bathyslam.submaps import Keyframe, overlap_reach_m
 
 
@@ -176,6 +179,84 @@ def test_plan_grid_reads_what_its_definition_says(n, seed, stretch):
         if inside:
             exact = np.linalg.norm(cloud[:, :2] - q[:2], axis=1).min()
             assert np.linalg.norm(cloud[k, :2] - q[:2]) <= exact + 2 * np.sqrt(2) * grid.cell + 1e-9
+
+
+def awkward_cloud(rng: np.random.Generator, n: int, lattice: bool = True) -> np.ndarray:
+    """A crop with what breaks a plan search: a steep wall, a hole, duplicate points, a
+    stretched plan and, with `lattice`, points on a flat lattice (ties between distinct
+    points)."""
+    xy = rng.uniform(-20, 20, (n, 2)) * [1.0, rng.uniform(0.1, 3.0)]
+    xy = xy[np.hypot(*(xy - [5.0, 0.0]).T) > 6.0]  # a hole
+    z = 0.05 * xy[:, 0] + np.where(xy[:, 0] > 0, 15.0, 0.0) + rng.normal(0, 0.05, len(xy))
+    cloud = np.column_stack([xy, z])  # a 15 m wall at x = 0
+    grid = np.column_stack([np.mgrid[-8:8:2.0, -8:8:2.0].reshape(2, -1).T, np.full(64, 1.0)])
+    return np.vstack([cloud, cloud[: len(cloud) // 3],  # duplicates
+                      *((grid, grid[:9]) if lattice else ())])
+
+
+@settings(max_examples=40, deadline=None)
+@given(n=st.integers(20, 400), seed=st.integers(0, 10_000))
+def test_bucket_search_is_the_brute_force_nearest_with_its_ties(n, seed):
+    """Brute force: every query's partner is the lowest index at the least 3-D distance
+    (np.argmin's), for queries on the cloud, beside it, across the wall, on the lattice's
+    ties, far off in plan and far off in depth, and for queries moved by a pose; where the
+    first bound sends a query to the KD-tree, a point as near."""
+    rng = np.random.default_rng(seed)
+    cloud = awkward_cloud(rng, n)
+    queries = np.vstack([cloud, rng.uniform(-25, 25, (200, 3)) * [1.0, 1.0, 0.5],
+                         np.column_stack([np.mgrid[-9:9:1.0, -9:9:1.0].reshape(2, -1).T,
+                                          np.full(324, 1.0)]),  # equidistant lattice points
+                         rng.uniform(-300, 300, (30, 3)),  # far off in plan
+                         rng.uniform(-20, 20, (30, 3)) + [0.0, 0.0, 500.0]])  # far in depth
+    d2 = ((queries[:, None] - cloud[None]) ** 2).sum(axis=2)
+    want = d2.argmin(axis=1)
+    got = BucketNearest(cloud).nearest(queries)
+    rows = np.arange(len(queries))
+    assert np.array_equal(d2[rows, got], d2[rows, want])  # where the KD-tree answers: as near
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.from_euler("zyx", rng.uniform(-0.5, 0.5, 3)).as_matrix()
+    pose[:3, 3] = rng.normal(0, 5, 3)
+    back = np.linalg.inv(pose)
+    moved = queries @ back[:3, :3].T + back[:3, 3]
+    near = ((transform(pose, moved)[:, None] - cloud[None]) ** 2).sum(axis=2).argmin(axis=1)
+    with mock.patch.object(nearest, "REACH", 10 ** 9):  # every query by the buckets
+        index = BucketNearest(cloud)
+        assert np.array_equal(index.nearest(queries), want)
+        assert np.array_equal(index.nearest(moved, pose), near)
+
+
+def test_exact_search_scores_as_the_kd_tree_to_1e9():
+    """On seabed crops with a wall, a hole and duplicates, the exact search's S is the
+    KD-tree's (the authors' search) to 1e-9, across depths and with a pose: where the two
+    pick different duplicates of a point, those have the same features. (Not on a flat
+    lattice: there a point ties with distinct ones, and duplicates' normal maps differ by
+    the arccos of a dot product that rounds differently near 1, up to 1e-8 in N_mu.)"""
+    rng = np.random.default_rng(3)
+    a = awkward_cloud(rng, 3000, lattice=False)
+    b = awkward_cloud(rng, 3000, lattice=False) + [3.0, -2.0, 0.5]
+    fa, fb = compute_maps(a, 30), compute_maps(b, 30)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("z", 0.3).as_matrix()
+    for other, pose in ((fb, None), (compute_maps(b + [0.0, 0.0, 40.0], 30), None), (fb, T)):
+        tree = nearest_similarity(fa, other, TreeNearest(fa.points), TreeNearest(other.points),
+                                  b_to_a=pose)
+        exact = nearest_similarity(fa, other, nearest_index(fa.points, "exact"),
+                                   nearest_index(other.points, "exact"), b_to_a=pose)
+        assert np.abs(exact - tree).max() < 1e-9
+
+
+@settings(max_examples=40, deadline=None)
+@given(n=st.integers(1, 300), m=st.integers(1, 300), seed=st.integers(0, 10_000))
+def test_mean_similarity_kernel_is_the_definition(n, m, seed):
+    """The compiled sums against numpy from the definition, on maps with zeros and both
+    signs."""
+    rng = np.random.default_rng(seed)
+    maps, other = rng.normal(size=(n, 6)), rng.normal(size=(m, 6))
+    maps[rng.random((n, 6)) < 0.2] = 0.0
+    other[rng.random((m, 6)) < 0.2] = 0.0
+    partner = rng.integers(0, m, n)
+    want = point_similarity(maps, other[partner]).mean(axis=0)
+    assert np.allclose(_mean_similarity(maps, other, partner, EPS), want, rtol=0, atol=1e-12)
 
 
 def test_grid_search_scores_seabed_crops_as_the_exact_nearest_does():

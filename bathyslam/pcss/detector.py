@@ -30,8 +30,9 @@ from bathyslam.compute import Recent, SerialExecutor
 from bathyslam.config import PcssConfig
 from bathyslam.outputs import atomic_path
 from bathyslam.pcss.features import FeatureMaps, feature_maps
-from bathyslam.pcss.similarity import (PlanCells, Similarity, all_pairs_similarity,
-                                       nearest_index, nearest_similarity, sort_map)
+from bathyslam.pcss.nearest import NearestCells, PlanCells, nearest_cells, nearest_index
+from bathyslam.pcss.similarity import (Similarity, all_pairs_similarity, nearest_similarity,
+                                       sort_map)
 from bathyslam.submaps import Keyframe
 
 log = logging.getLogger(__name__)
@@ -60,11 +61,11 @@ def descriptor(maps: np.ndarray) -> np.ndarray:
 
 
 def _maps_and_cells(cache: "FeatureCache", search: str | None, points: np.ndarray
-                    ) -> tuple[np.ndarray, PlanCells | None]:
-    """A keyframe's (n, 6) maps and, for the grid search, its plan cells; the points stay
-    where they are (sent back, they were a second copy of every keyframe's, 614 MB at 3,123
-    keyframes of 8,192 points)."""
-    return cache(points).maps, PlanCells.of(points) if search == "grid" else None
+                    ) -> tuple[np.ndarray, PlanCells | NearestCells | None]:
+    """A keyframe's (n, 6) maps and, for the nearest pairing, its search's cells; the points
+    stay where they are (sent back, they were a second copy of every keyframe's, 614 MB at
+    3,123 keyframes of 8,192 points)."""
+    return cache(points).maps, None if search is None else nearest_cells(points, search)
 
 
 class FeatureCache:
@@ -155,8 +156,8 @@ class DescriptorIndex:
 
 
 # this process's last nearest-pairing indices, by the name of their keyframe's features: a
-# keyframe is scored in many blocks (its window's and later revisits'); a grid from the cells
-# its block carries costs nothing to make, but its exact tree (where depth decides) does
+# keyframe is scored in many blocks (its window's and later revisits'); an index from the
+# cells its block carries costs little to make, but its KD-tree (where depth decides) does
 _INDICES = Recent(256)
 
 

@@ -23,7 +23,7 @@ import numpy as np
 from bathyslam.pcss.buckets import PlanBuckets
 
 if TYPE_CHECKING:
-    from bathyslam.pcss.similarity import PlanCells
+    from bathyslam.pcss.nearest import NearestCells, PlanCells
 
 MAP_NAMES = ("G_mu", "G_var", "N_mu", "N_var", "C_mu", "C_var")
 # where the cubic's arccos loses digits (its argument near 1: the two smallest eigenvalues
@@ -33,12 +33,12 @@ HARD_R = 1 - 1e-6
 
 @dataclass(frozen=True)
 class FeatureMaps:
-    """Six feature maps of one cloud: `maps[:, k]` belongs to MAP_NAMES[k]; with the grid
-    search, the cloud's plan cells too, made with the maps."""
+    """Six feature maps of one cloud: `maps[:, k]` belongs to MAP_NAMES[k]; for the nearest
+    pairing, its search's cells too (`nearest.nearest_cells`), made with the maps."""
 
     points: np.ndarray  # (n, 3)
     maps: np.ndarray  # (n, 6)
-    cells: PlanCells | None = None
+    cells: PlanCells | NearestCells | None = None
 
     def __getitem__(self, name: str) -> np.ndarray:
         return self.maps[:, MAP_NAMES.index(name)]
