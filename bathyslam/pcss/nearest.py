@@ -30,8 +30,8 @@ from threadpoolctl import ThreadpoolController
 
 from bathyslam.geometry import extent, transform
 
-# points a cell holds on a flat cloud of the mean plan density (measured on demo keyframe
-# pairs in `benchmarks/bench_pcss.py`)
+# points a cell holds on a flat cloud of the mean plan density (1 to 32 measured on 300 of
+# the demo's scored pairs, 2 to 8 within 5 % there, and on track neighbours, 2 the fastest)
 CELL_POINTS = 2.0
 # a first bound reaching this many cells past the plan distance to the grid's box (a crop
 # far off in depth) goes to the KD-tree: a tree query is cheaper there
@@ -43,7 +43,7 @@ class NearestCells:
     """A cloud's point indices by plan cell: square cells of `cell` m from `origin`,
     `shape` cells; cell c holds `order[starts[c]:starts[c + 1]]` (by index), and `near[c]`
     is the position in `order` of a point of the filled cell nearest c. Built once per
-    keyframe with its feature maps and carried with them (about 50 kB for 8,192 points)."""
+    keyframe with its feature maps and carried with them (about 65 kB for 8,192 points)."""
 
     origin: np.ndarray  # (2,)
     cell: float
@@ -82,8 +82,8 @@ class NearestCells:
 
 class BucketNearest:
     """The exact 3-D nearest point of a cloud, from its `NearestCells` (built here unless
-    given) and its points in cell order; queries too far from the cloud go to pykdtree's
-    KD-tree (built on first need)."""
+    given) and its points in cell order (a copy, 196 kB for 8,192 points, made where the
+    index is); queries too far from the cloud go to pykdtree's KD-tree (built on need)."""
 
     def __init__(self, points: np.ndarray, cells: NearestCells | None = None) -> None:
         self.points = np.ascontiguousarray(points, dtype=np.float64)
@@ -251,16 +251,37 @@ class PlanGrid:
         return self.ids[i * self.shape[1] + j]
 
     def nearest(self, points: np.ndarray, pose: np.ndarray | None = None) -> np.ndarray:
-        moved = points if pose is None else transform(pose, points)
-        ids = self.plan_nearest(moved)
-        gap = moved - np.take(self.points, ids, axis=0)
-        deep = gap[:, 2] ** 2 > np.maximum(gap[:, 0] ** 2 + gap[:, 1] ** 2, self.spacing ** 2)
-        if deep.any():
+        moved = np.ascontiguousarray(points if pose is None else transform(pose, points),
+                                     dtype=np.float64)
+        ids = np.empty(len(moved), dtype=np.int64)
+        grid = (float(self.origin[0]), float(self.origin[1]), float(self.cell), *self.shape)
+        if _read_grid(moved, grid, self.ids, self.points, self.spacing ** 2, ids):
             if self._exact is None:
                 self._exact = TreeNearest(self.points)
-            ids = ids.astype(np.int64)
+            deep = ids < 0
             ids[deep] = self._exact.nearest(moved[deep])
         return ids
+
+
+@numba.njit(cache=True, nogil=True)
+def _read_grid(queries, grid, ids, points, spacing2, out):
+    """`PlanGrid.plan_nearest` of each query, -1 where depth decides (the partner further
+    off in depth than in plan and than the spacing); returns how many are -1. One pass,
+    without numpy's temporaries."""
+    ox, oy, h, nx, ny = grid
+    deep = 0
+    for t in range(queries.shape[0]):
+        qx, qy, qz = queries[t, 0], queries[t, 1], queries[t, 2]
+        i = min(max(int(np.floor((qx - ox) / h)), 0), nx - 1)
+        j = min(max(int(np.floor((qy - oy) / h)), 0), ny - 1)
+        k = ids[i * ny + j]
+        gx, gy, gz = qx - points[k, 0], qy - points[k, 1], qz - points[k, 2]
+        if gz * gz > max(gx * gx + gy * gy, spacing2):
+            out[t] = -1
+            deep += 1
+        else:
+            out[t] = k
+    return deep
 
 
 def nearest_index(points: np.ndarray, search: str = "grid",
