@@ -117,7 +117,7 @@ class PcssConfig(StrictModel):
         "nearest", description="authors' code: nearest (DR frame); paper Eq. (10): all_pairs")
     nearest_search: Literal["grid", "exact"] = Field(
         "grid", description="the nearest pairing's partner: grid (nearest in plan, read from a "
-        "grid of half the point spacing, exact 3-D where depth decides; 2-3x faster) or exact "
+        "grid of half the point spacing, exact 3-D where depth decides; 3-4x faster) or exact "
         "(the exact 3-D nearest, the authors' pairs, from plan buckets)")
     score_threshold: float = Field(2.95, description="gamma: a loop if Gamma > gamma (ref. 2.95)")
     exclude_recent_pings: int = Field(1000, ge=0, description="skip candidates this close in time")

@@ -6,7 +6,7 @@ Point similarity s(a, b) = 1 - |a - b| / (max(|a|, |b|) + eps). Two pairings:
   Two searches for the nearest point (`PcssConfig.nearest_search`, `pcss.nearest`):
   `exact`, the 3-D nearest from plan buckets (the pairs of the authors' KD-tree), and
   `grid`, the nearest in plan read from a grid per cloud (exact where depth decides). The
-  crops are 2.5-D, so the two mostly agree, and a lookup needs no search: 2-3x faster;
+  crops are 2.5-D, so the two mostly agree, and a lookup needs no search: 3-4x faster;
 - `all_pairs` (the paper's Eq. (10)): S = mean of s over all |A| x |B| pairs, independent of
   any pose. Exact in O(n log n): for a, b of the same sign s = (m + eps) / (M + eps), for
   opposite signs s = (eps - m) / (M + eps), with m, M the smaller and larger of |a|, |b|;
