@@ -237,14 +237,14 @@ def solve_batch(parts: BatchGraphs, online, *, support_keyframes: int) -> BatchO
 
 def _fit_heading(parts: BatchGraphs, cal: Calibration | None, start, base: HeadingModel):
     """`heading.choose` from `base` on the graph at `cal`, each model solved by LM from
-    `start`."""
+    `start` or from the solution of the model it steps from."""
     from bathyslam.graph import lm
 
     n = len(parts.initial)
 
-    def solve(model: HeadingModel):
+    def solve(model: HeadingModel, near):
         graph = parts.graph(cal=cal, heading=model)
-        return graph, lm(graph, heading_values(model, n, start))
+        return graph, lm(graph, heading_values(model, n, start if near is None else near))
 
     fit, _, values = choose(base, parts.batch.track, solve, mode=parts.cfg.heading_model,
                             deviation_rad=parts.batch.deviation_rad)

@@ -145,7 +145,8 @@ def walk_sigmas(model: HeadingModel, track: HeadingTrack) -> np.ndarray:
 
 
 def heading_values(model: HeadingModel, n: int, values=None):
-    """gtsam Values (a copy of `values`, or new) with the model's states at 0 where missing."""
+    """gtsam Values (a copy of `values`, or new) with the model's states at 0 where missing,
+    and no deviation state where the model has none."""
     import gtsam
     from gtsam.symbol_shorthand import B, D
 
@@ -155,6 +156,8 @@ def heading_values(model: HeadingModel, n: int, values=None):
             out.insert(B(k), 0.0)
     if model.deviation_rad > 0 and not out.exists(D(0)):
         out.insert(D(0), np.zeros(2))
+    elif model.deviation_rad == 0 and out.exists(D(0)):
+        out.erase(D(0))
     return out
 
 
@@ -232,7 +235,8 @@ def _states(model: HeadingModel, track: HeadingTrack, values) -> dict:
             "deviation_rad": (float(dev[0]), float(dev[1]))}
 
 
-Solve = Callable[[HeadingModel], tuple[object, object]]  # model -> (graph, values at its solution)
+# (model, a nearby model's solution to start from or None) -> (graph, values at its solution)
+Solve = Callable[[HeadingModel, object], tuple[object, object]]
 MODES = ("auto", "random_walk", "compass")
 
 
@@ -244,24 +248,29 @@ def choose(base: HeadingModel, track: HeadingTrack, solve: Solve, *, mode: str =
     `deviation_rad`), kept only if it wins by `DEVIATION_EVIDENCE`. `mode` "random_walk"
     never tries the deviation; "compass" forces it on with no walk (the compass-only
     assumption: deviation plus white noise about one offset). `base` with a deviation starts
-    the climb with it. Returns the fit, and the kept model's graph and solution."""
+    the climb with it. Each step's model is solved from the solution of the model it steps
+    from (a few LM iterations, not a solve from the start). Returns the fit, and the kept
+    model's graph and solution."""
     scores: dict[HeadingModel, tuple[float, object, object]] = {}
 
-    def score(model: HeadingModel) -> float:
+    def score(model: HeadingModel, near: HeadingModel | None = None) -> float:
         if model not in scores:
-            graph, values = solve(model)
+            graph, values = solve(model, scores[near][2] if near in scores else None)
             scores[model] = (laplace_evidence(graph, values, log_normaliser(model, track)),
                              graph, values)
         return scores[model][0]
 
-    def climb(model: HeadingModel, walks: tuple[float, ...] = WALKS_RAD2_PER_M) -> HeadingModel:
+    def climb(model: HeadingModel, walks: tuple[float, ...] = WALKS_RAD2_PER_M,
+              near: HeadingModel | None = None) -> HeadingModel:
+        score(model, near)
         while True:
             w, v = walks.index(model.walk_rad2_per_m), WHITES_RAD.index(model.white_rad)
             steps = [replace(model, walk_rad2_per_m=walks[i]) for i in (w - 1, w + 1)
                      if 0 <= i < len(walks)]
             steps += [replace(model, white_rad=WHITES_RAD[i]) for i in (v - 1, v + 1)
                       if 0 <= i < len(WHITES_RAD)]
-            best = max([model, *steps], key=score)
+            here = model
+            best = max([model, *steps], key=lambda m: score(m, here))
             if best == model:
                 return model
             model = best
@@ -275,7 +284,8 @@ def choose(base: HeadingModel, track: HeadingTrack, solve: Solve, *, mode: str =
         best = climb(replace(start, deviation_rad=0.0))
     else:
         first = climb(start)  # with the deviation or without, as `base` has it
-        other = climb(replace(first, deviation_rad=0.0 if first.deviation_rad else deviation_rad))
+        other = climb(replace(first, deviation_rad=0.0 if first.deviation_rad else deviation_rad),
+                      near=first)
         plain, compass = (other, first) if first.deviation_rad else (first, other)
         best = compass if score(compass) > score(plain) + DEVIATION_EVIDENCE else plain
     top, graph, values = scores[best]
