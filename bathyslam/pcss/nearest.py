@@ -30,6 +30,35 @@ from threadpoolctl import ThreadpoolController
 
 from bathyslam.geometry import extent, transform
 
+@cache
+def _openmp() -> ThreadpoolController:
+    """pykdtree's OpenMP runtime. Its queries run on one thread: the workers already fill the
+    cores, and a process that ran an OpenMP team and then forks gets workers that hang in
+    their first query (GNU libgomp; measured with a process pool)."""
+    return ThreadpoolController().select(user_api="openmp")
+
+
+class NearestIndex(Protocol):
+    """A cloud's index for the `nearest` pairing: `nearest(points, pose)` gives, for each of
+    (m, 3) points moved by `pose` (4x4, None: as they are), the index of its partner in the
+    cloud."""
+
+    def nearest(self, points: np.ndarray, pose: np.ndarray | None = None) -> np.ndarray: ...
+
+
+class TreeNearest:
+    """The exact 3-D nearest point: pykdtree's KD-tree, queried on one thread (the same pairs
+    as scipy's cKDTree; its trees build 4.6x and its queries 1.7x faster)."""
+
+    def __init__(self, points: np.ndarray) -> None:
+        self._tree = KDTree(np.ascontiguousarray(points, dtype=np.float64))
+
+    def nearest(self, points: np.ndarray, pose: np.ndarray | None = None) -> np.ndarray:
+        moved = points if pose is None else transform(pose, points)
+        with _openmp().limit(limits=1):
+            return self._tree.query(np.ascontiguousarray(moved, dtype=np.float64), k=1)[1]
+
+
 # points a cell holds on a flat cloud of the mean plan density (1 to 32 measured on 300 of
 # the demo's scored pairs, 2 to 8 within 5 % there, and on track neighbours, 2 the fastest)
 CELL_POINTS = 2.0
@@ -155,35 +184,6 @@ def _nearest(queries, grid, order, starts, near, xs, ys, zs, reach, out):
         out[t] = order[best_s]
         last = best_s
     return unsettled
-
-
-@cache
-def _openmp() -> ThreadpoolController:
-    """pykdtree's OpenMP runtime. Its queries run on one thread: the workers already fill the
-    cores, and a process that ran an OpenMP team and then forks gets workers that hang in
-    their first query (GNU libgomp; measured with a process pool)."""
-    return ThreadpoolController().select(user_api="openmp")
-
-
-class NearestIndex(Protocol):
-    """A cloud's index for the `nearest` pairing: `nearest(points, pose)` gives, for each of
-    (m, 3) points moved by `pose` (4x4, None: as they are), the index of its partner in the
-    cloud."""
-
-    def nearest(self, points: np.ndarray, pose: np.ndarray | None = None) -> np.ndarray: ...
-
-
-class TreeNearest:
-    """The exact 3-D nearest point: pykdtree's KD-tree, queried on one thread (the same pairs
-    as scipy's cKDTree; its trees build 4.6x and its queries 1.7x faster)."""
-
-    def __init__(self, points: np.ndarray) -> None:
-        self._tree = KDTree(np.ascontiguousarray(points, dtype=np.float64))
-
-    def nearest(self, points: np.ndarray, pose: np.ndarray | None = None) -> np.ndarray:
-        moved = points if pose is None else transform(pose, points)
-        with _openmp().limit(limits=1):
-            return self._tree.query(np.ascontiguousarray(moved, dtype=np.float64), k=1)[1]
 
 
 @dataclass(frozen=True)
