@@ -59,6 +59,30 @@ class TreeNearest:
             return self._tree.query(np.ascontiguousarray(moved, dtype=np.float64), k=1)[1]
 
 
+class CompiledNearest:
+    """A compiled search over a cloud's `points` (`_search` writes each query's partner,
+    -1 where it leaves the query to the tree) and pykdtree's KD-tree for those, built on
+    first need."""
+
+    points: np.ndarray
+    _tree: TreeNearest | None = None
+
+    def _search(self, queries: np.ndarray, out: np.ndarray) -> int:
+        """Partners of (m, 3) contiguous `queries` into `out`; how many are left (-1)."""
+        raise NotImplementedError
+
+    def nearest(self, points: np.ndarray, pose: np.ndarray | None = None) -> np.ndarray:
+        moved = np.ascontiguousarray(points if pose is None else transform(pose, points),
+                                     dtype=np.float64)
+        ids = np.empty(len(moved), dtype=np.int64)
+        if self._search(moved, ids):
+            if self._tree is None:
+                self._tree = TreeNearest(self.points)
+            left = ids < 0
+            ids[left] = self._tree.nearest(moved[left])
+        return ids
+
+
 # points a cell holds on a flat cloud of the mean plan density (1 to 32 measured on 300 of
 # the demo's scored pairs, 2 to 8 within 5 % there, and on track neighbours, 2 the fastest)
 CELL_POINTS = 2.0
@@ -109,28 +133,19 @@ class NearestCells:
                 self.shape[0], self.shape[1])
 
 
-class BucketNearest:
+class BucketNearest(CompiledNearest):
     """The exact 3-D nearest point of a cloud, from its `NearestCells` (built here unless
     given) and its points in cell order (a copy, 196 kB for 8,192 points, made where the
-    index is); queries too far from the cloud go to pykdtree's KD-tree (built on need)."""
+    index is); queries too far from the cloud go to the KD-tree."""
 
     def __init__(self, points: np.ndarray, cells: NearestCells | None = None) -> None:
         self.points = np.ascontiguousarray(points, dtype=np.float64)
         self.cells = cells or NearestCells.of(self.points)
         self._xyz = np.ascontiguousarray(self.points[self.cells.order].T)  # (3, n)
-        self._tree = None
 
-    def nearest(self, points: np.ndarray, pose: np.ndarray | None = None) -> np.ndarray:
-        moved = np.ascontiguousarray(points if pose is None else transform(pose, points),
-                                     dtype=np.float64)
-        ids = np.empty(len(moved), dtype=np.int64)
+    def _search(self, queries: np.ndarray, out: np.ndarray) -> int:
         c = self.cells
-        if _nearest(moved, c.grid, c.order, c.starts, c.near, *self._xyz, REACH, ids):
-            if self._tree is None:
-                self._tree = TreeNearest(self.points)
-            far = ids < 0
-            ids[far] = self._tree.nearest(moved[far])
-        return ids
+        return _nearest(queries, c.grid, c.order, c.starts, c.near, *self._xyz, REACH, out)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -224,7 +239,7 @@ class PlanCells:
                    ids=ids.ravel()[ii.ravel() * shape[1] + jj.ravel()])
 
 
-class PlanGrid:
+class PlanGrid(CompiledNearest):
     """The nearest point in plan, read from a cloud's `PlanCells` (built here unless given),
     and the exact 3-D nearest where depth decides. A query outside the grid reads the
     border cell below it (`plan_nearest`: within the grid at most 2 sqrt(2) cells further in
@@ -237,7 +252,6 @@ class PlanGrid:
         layout = cells or PlanCells.of(self.points)
         self.origin, self.cell, self.shape = layout.origin, layout.cell, layout.shape
         self.spacing, self.ids = layout.spacing, layout.ids
-        self._exact: TreeNearest | None = None  # built the first time depth decides
 
     def cells(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Row and column of each point's cell, clipped to the grid."""
@@ -250,17 +264,9 @@ class PlanGrid:
         i, j = self.cells(points)
         return self.ids[i * self.shape[1] + j]
 
-    def nearest(self, points: np.ndarray, pose: np.ndarray | None = None) -> np.ndarray:
-        moved = np.ascontiguousarray(points if pose is None else transform(pose, points),
-                                     dtype=np.float64)
-        ids = np.empty(len(moved), dtype=np.int64)
+    def _search(self, queries: np.ndarray, out: np.ndarray) -> int:
         grid = (float(self.origin[0]), float(self.origin[1]), float(self.cell), *self.shape)
-        if _read_grid(moved, grid, self.ids, self.points, self.spacing ** 2, ids):
-            if self._exact is None:
-                self._exact = TreeNearest(self.points)
-            deep = ids < 0
-            ids[deep] = self._exact.nearest(moved[deep])
-        return ids
+        return _read_grid(queries, grid, self.ids, self.points, self.spacing ** 2, out)
 
 
 @numba.njit(cache=True, nogil=True)
